@@ -1,0 +1,22 @@
+"""avalips: animate any blendshape avatar from speech.
+
+>>> import avalips
+>>> anim = avalips.animate("speech.wav")   # default model and avatar
+>>> anim.save("out.json")
+"""
+
+from __future__ import annotations
+
+from avalips.errors import AvalipsError
+
+__version__ = "0.1.0"
+__all__ = ["AvalipsError", "animate", "Streamer", "Animation", "__version__"]
+
+
+def __getattr__(name: str):
+    # The inference stack is imported on first use so `import avalips` stays light.
+    if name in ("animate", "Streamer", "Animation", "BatchedStreamer"):
+        from avalips import inference
+
+        return getattr(inference, name)
+    raise AttributeError(f"module 'avalips' has no attribute {name!r}")

@@ -1,0 +1,3 @@
+from avalips.cli import main
+
+raise SystemExit(main())

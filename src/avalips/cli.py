@@ -1,0 +1,164 @@
+"""The `avalips` command line: a thin layer over the package's functions.
+
+Each subcommand's arguments are declared here; its work is `cli_<name>(args)` in the module
+that owns it, imported only when that command runs (so `--help` stays fast and light).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from avalips import __version__
+from avalips.errors import AvalipsError
+
+
+def _add_animate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("audio", nargs="?", help="audio or video file (default: the packaged sample)")
+    p.add_argument("-o", "--output", help="output file; format from the suffix or --format")
+    p.add_argument("--format", help="json, csv, arkit-csv, glb, rhubarb-tsv, rhubarb-json")
+    p.add_argument("--model", default="default", help="checkpoint folder or name (default, tiny-random)")
+    p.add_argument("--avatar", default="default", help="avatar file or name")
+    p.add_argument("--viseme-set", help="viseme map name or JSON (default: the model's)")
+    p.add_argument("--smoothing-ms", type=float, default=0.0, help="smoothing time constant")
+    p.add_argument("--no-silence-gate", action="store_true", help="keep weights in silence")
+    p.add_argument("--gain", action="append", default=[], metavar="SHAPE=G", help="per-shape gain")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _add_render(p: argparse.ArgumentParser) -> None:
+    p.add_argument("audio", nargs="?", help="audio file to animate and mux in")
+    p.add_argument("-o", "--output", required=True, help="output .mp4")
+    p.add_argument("--weights", help="animation JSON to render instead of running the model")
+    p.add_argument("--model", default="default")
+    p.add_argument("--avatar", default="default")
+    p.add_argument("--size", type=int, default=512, help="frame width and height in pixels")
+    p.add_argument("--sheet", help="also write a PNG contact sheet of chosen frames")
+    p.add_argument("--sheet-frames", default="", help="comma-separated frame numbers for --sheet")
+
+
+def _add_avatar(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="avatar_command", required=True)
+    i = sub.add_parser("inspect", help="list meshes and morph targets, render each viseme")
+    i.add_argument("avatar", nargs="?", default="default")
+    i.add_argument("-o", "--output", help="viseme grid PNG (default: <avatar>_visemes.png)")
+    i.add_argument("--viseme-set", default="oculus15")
+    a = sub.add_parser("annotate", help="find the 68 landmark vertices with dlib on a render")
+    a.add_argument("avatar")
+    a.add_argument("-o", "--output", help="landmark JSON (default: beside the avatar)")
+    a.add_argument("--png", help="picture of the points on the render")
+
+
+def _add_prepare(p: argparse.ArgumentParser) -> None:
+    p.add_argument("corpus", help="corpus folder (GRID layout or generic)")
+    p.add_argument("-o", "--output", required=True, help="prepared store folder")
+    p.add_argument("--corpus-format", default="auto", choices=["auto", "grid", "folder"])
+    p.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster ('local' starts one)")
+    p.add_argument("--aligner", default="pocketsphinx", help="phone aligner")
+    p.add_argument("--limit", type=int, help="only the first N utterances")
+    p.add_argument("--report", metavar="DIR", help="also draw quality PNGs into DIR")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _add_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("prepared", help="prepared store folder")
+    p.add_argument("-o", "--output", required=True, help="run folder")
+    p.add_argument("--avatar", default="default")
+    p.add_argument("--viseme-set", default="oculus15")
+    p.add_argument("--no-phoneme-reg", action="store_true", help="the seed's baseline (no head)")
+    p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
+    p.add_argument("overrides", nargs="*", metavar="--key=value", help="config overrides")
+
+
+def _add_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="checkpoint or run folder")
+    p.add_argument("prepared", help="prepared store folder")
+    p.add_argument("--avatar", default="default")
+    p.add_argument("--split", default="test")
+    p.add_argument("--report", metavar="DIR", help="write the markdown report, plots and video")
+
+
+def _add_visemes(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="visemes_command", required=True)
+    sub.add_parser("list", help="registered viseme maps")
+    s = sub.add_parser("show", help="print one map")
+    s.add_argument("name")
+    d = sub.add_parser("derive", help="data-driven map from prepared records (Bear & Harvey)")
+    d.add_argument("prepared")
+    d.add_argument("-o", "--output", required=True)
+    d.add_argument("--classes", type=int, default=12, help="classes including silence")
+    d.add_argument("--avatar", default="default")
+
+
+def _add_export_onnx(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", nargs="?", default="default")
+    p.add_argument("-o", "--output", required=True, help="model.onnx")
+
+
+def _add_serve(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--token", help="required from clients (needed to bind beyond loopback)")
+    p.add_argument("--model", default="default")
+    p.add_argument("--avatar", default="default")
+    p.add_argument("--max-sessions", type=int, default=200)
+
+
+# name: (module owning cli_<name>, help, argument builder)
+COMMANDS = {
+    "animate": ("avalips.inference", "audio → viseme weights (json, csv, glb, ...)", _add_animate),
+    "render": ("avalips.render", "render the avatar speaking to an .mp4", _add_render),
+    "avatar": ("avalips.annotate", "inspect or annotate an avatar", _add_avatar),
+    "prepare": ("avalips.prepare", "corpus → training records", _add_prepare),
+    "train": ("avalips.train", "train a model on prepared records", _add_train),
+    "eval": ("avalips.evaluate", "evaluate a model and the baselines", _add_eval),
+    "visemes": ("avalips.phonemes", "viseme maps: list, show, derive", _add_visemes),
+    "export-onnx": ("avalips.onnx_export", "export the streaming step to ONNX", _add_export_onnx),
+    "serve": ("avalips.server", "WebSocket server and browser viewer", _add_serve),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="avalips", description="Animate any blendshape avatar from speech."
+    )
+    parser.add_argument("--version", action="version", version=f"avalips {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_text, add) in COMMANDS.items():
+        add(sub.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    if extra and args.command != "train":
+        parser.error(f"unrecognised arguments: {' '.join(extra)}")
+    if args.command == "train":
+        args.overrides = list(args.overrides) + extra
+    module_name = COMMANDS[args.command][0]
+    try:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            print(f"avalips {args.command}: not built yet in this version", file=sys.stderr)
+            return 2
+        handler = getattr(module, "cli_" + args.command.replace("-", "_"))
+        return int(handler(args) or 0)
+    except AvalipsError as exc:
+        print(f"avalips {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"avalips {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
