@@ -25,6 +25,8 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-silence-gate", action="store_true", help="keep weights in silence")
     p.add_argument("--gain", action="append", default=[], metavar="SHAPE=G", help="per-shape gain")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--engine", default="numpy", choices=["numpy", "torch"],
+                   help="inference engine: numpy (light runtime) or the torch reference")
 
 
 def _add_render(p: argparse.ArgumentParser) -> None:
