@@ -1,0 +1,452 @@
+"""Audio in, features out (DESIGN step 1).
+
+Any audio or video file becomes mono float32 at 25 000 Hz (the mean of its channels,
+resampled by soxr). Frame ``t`` is analysed on the 250 ms window of samples
+``[t*1000 - 3000, t*1000 + 3250)`` (zeros outside the clip) and gives 65 values: 13 MFCC,
+26 log mel filterbank energies and 26 spectral subband centroids, computed exactly as
+``python_speech_features`` computes ``mfcc``, ``logfbank`` and ``ssc`` on that one window.
+:func:`features` does all frames at once; :class:`FeatureStream` gives the same numbers
+from pushed chunks of any size.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.resources
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from avalips.errors import AvalipsError
+from avalips.timebase import HISTORY, HOP, HOP_MS, LOOKAHEAD, SAMPLE_RATE, WINDOW, n_frames
+
+N_MFCC = 13  # cepstra kept; c0 replaced by the log frame energy
+N_FILT = 26  # mel filters (MFB and SSC)
+NFFT = 8192  # FFT size: the next power of two above the 6250-sample window
+LOW_HZ = 0.0
+HIGH_HZ = SAMPLE_RATE / 2  # 12 500 Hz
+PREEMPH = 0.97
+CEPLIFTER = 22
+FEATURE_DIM = N_MFCC + 2 * N_FILT  # 65: MFCC, MFB, SSC in that order
+
+RESAMPLE_QUALITY = "HQ"  # soxr's high quality
+_BLOCK_FRAMES = 128  # frames per FFT batch: bounds memory (8192 x 128 complex) and stays in cache
+_EPS = np.finfo(float).eps  # what python_speech_features puts in place of a zero energy
+_SOUNDFILE_SUFFIXES = {".wav", ".flac", ".ogg", ".oga", ".mp3", ".aif", ".aiff", ".au", ".w64"}
+
+
+# --------------------------------------------------------------------------- samples
+
+
+def check_samples(x, name: str = "audio", *, min_samples: int = 0) -> np.ndarray:
+    """``x`` as 1-D float32 samples, refusing what cannot be audio.
+
+    Integer PCM is scaled by its type's full scale (int16 / 32768). Raises AvalipsError,
+    naming ``name``, for non-1-D input, NaN or infinite samples, or fewer than
+    ``min_samples`` samples (``load_audio`` asks for at least one hop, 40 ms).
+    """
+    a = np.asarray(x)
+    if a.dtype.kind in "iu":
+        info = np.iinfo(a.dtype)
+        offset = (int(info.max) + 1) // 2 if a.dtype.kind == "u" else 0
+        a = (a.astype(np.float64) - offset) / (int(info.max) + 1 - offset)
+    elif a.dtype.kind != "f":
+        raise AvalipsError(f"{name}: expected audio samples, got an array of {a.dtype}")
+    if a.ndim != 1:
+        raise AvalipsError(f"{name}: expected mono 1-D samples, got shape {a.shape}")
+    a = np.asarray(a, dtype=np.float32)
+    if not np.isfinite(a).all():
+        raise AvalipsError(f"{name}: contains NaN or infinite samples")
+    if len(a) < min_samples:
+        if len(a) == 0:
+            raise AvalipsError(f"{name}: no audio samples")
+        raise AvalipsError(f"{name}: {len(a)} samples is shorter than one frame ({HOP_MS} ms)")
+    return a
+
+
+def resample(x: np.ndarray, sr_in: int, sr_out: int = SAMPLE_RATE) -> np.ndarray:
+    """Resample 1-D ``x`` from ``sr_in`` to ``sr_out`` Hz with soxr (high quality), float32."""
+    sr_in, sr_out = _check_rate(sr_in), _check_rate(sr_out)
+    x = np.asarray(x, dtype=np.float32)
+    if sr_in == sr_out or len(x) == 0:
+        return x
+    import soxr
+
+    return soxr.resample(x, sr_in, sr_out, quality=RESAMPLE_QUALITY)
+
+
+class StreamResampler:
+    """Stateful soxr resampler: ``push`` chunks, then ``flush``; equals :func:`resample`."""
+
+    def __init__(self, sr_in: int, sr_out: int = SAMPLE_RATE) -> None:
+        self.sr_in, self.sr_out = _check_rate(sr_in), _check_rate(sr_out)
+        self._stream = None
+        if self.sr_in != self.sr_out:
+            import soxr
+
+            self._stream = soxr.ResampleStream(
+                self.sr_in, self.sr_out, 1, dtype="float32", quality=RESAMPLE_QUALITY
+            )
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        """Resampled samples available so far (soxr holds back a few for its filter)."""
+        x = np.asarray(x, dtype=np.float32)
+        if self._stream is None:
+            return x
+        return self._stream.resample_chunk(x, last=False)
+
+    def flush(self) -> np.ndarray:
+        """The held-back tail; the resampler is then ready for a new signal."""
+        if self._stream is None:
+            return np.zeros(0, np.float32)
+        tail = self._stream.resample_chunk(np.zeros(0, np.float32), last=True)
+        self._stream.clear()
+        return tail
+
+
+def _check_rate(sr) -> int:
+    if int(sr) != sr or sr <= 0:
+        raise AvalipsError(f"sample rate {sr!r}: must be a positive whole number of Hz")
+    return int(sr)
+
+
+# --------------------------------------------------------------------------- files
+
+
+def load_audio(path, *, sample_rate: int = SAMPLE_RATE) -> np.ndarray:
+    """Read any audio file or the audio track of a video: mono float32 ``[N]`` at ``sample_rate``.
+
+    Mono is the mean of the channels. wav/flac/ogg/mp3 go through soundfile, everything else
+    (and whatever soundfile refuses) through PyAV. Raises AvalipsError naming the file when it
+    is missing, unreadable, has no audio stream, is empty or shorter than one frame, or holds
+    NaN/infinite samples.
+    """
+    path = Path(path)
+    sr_in, blocks = _open_blocks(path, 60.0)
+    x = np.concatenate([np.zeros(0, np.float32), *blocks])
+    x = check_samples(x, str(path))
+    y = resample(x, sr_in, sample_rate)
+    return check_samples(y, str(path), min_samples=_min_samples(sample_rate))
+
+
+def iter_audio(
+    path, *, chunk_seconds: float = 30.0, sample_rate: int = SAMPLE_RATE
+) -> Iterator[np.ndarray]:
+    """The samples of :func:`load_audio` in chunks of about ``chunk_seconds``, in bounded memory.
+
+    Decodes and resamples incrementally (for hour-long files); the concatenated chunks equal
+    ``load_audio(path)``. The same errors are raised, a short clip's after its last chunk.
+    """
+    if not chunk_seconds > 0:
+        raise AvalipsError(f"chunk_seconds {chunk_seconds!r}: must be positive")
+    path = Path(path)
+    sr_in, blocks = _open_blocks(path, chunk_seconds)
+    rs = StreamResampler(sr_in, sample_rate)
+    want = max(1, int(round(chunk_seconds * sample_rate)))
+    pending: list[np.ndarray] = []
+    n_pending = n_in = n_out = 0
+    for block in blocks:
+        n_in += len(block)
+        y = rs.push(check_samples(block, str(path)))
+        pending.append(y)
+        n_pending += len(y)
+        if n_pending >= want:
+            out = np.concatenate(pending)
+            pending, n_pending = [], 0
+            n_out += len(out)
+            yield out
+    if n_in == 0:
+        raise AvalipsError(f"{path}: no audio samples")
+    out = np.concatenate([*pending, rs.flush()])
+    n_out += len(out)
+    if n_out < _min_samples(sample_rate):
+        raise AvalipsError(f"{path}: {n_out} samples is shorter than one frame ({HOP_MS} ms)")
+    if len(out):
+        yield out
+
+
+def sample_path() -> Path:
+    """The speech clip shipped with the package (JFK, 11 s, US public domain)."""
+    return Path(str(importlib.resources.files("avalips") / "data" / "sample" / "jfk.flac"))
+
+
+def _min_samples(sample_rate: int) -> int:
+    # one frame's hop at the output rate (40 ms)
+    return -(-HOP * sample_rate // SAMPLE_RATE)
+
+
+def _open_blocks(path: Path, block_seconds: float) -> tuple[int, Iterator[np.ndarray]]:
+    """``(sample_rate, iterator of mono float32 blocks)``; opening errors raise here.
+
+    soundfile blocks last ``block_seconds``; PyAV's are the codec's frames."""
+    if not path.exists():
+        raise AvalipsError(f"{path}: no such file")
+    if path.is_dir():
+        raise AvalipsError(f"{path}: is a folder, not an audio file")
+    if path.suffix.lower() in _SOUNDFILE_SUFFIXES:
+        import soundfile
+
+        try:
+            f = soundfile.SoundFile(str(path))
+        except (RuntimeError, soundfile.LibsndfileError, OSError):
+            pass  # e.g. an ogg/opus or a wav with an odd codec: PyAV may still read it
+        else:
+            block_frames = max(1, int(block_seconds * f.samplerate))
+            return f.samplerate, _soundfile_blocks(path, f, block_frames)
+    return _pyav_open(path)
+
+
+def _soundfile_blocks(path: Path, f, block_frames: int) -> Iterator[np.ndarray]:
+    import soundfile
+
+    with f:
+        try:
+            while True:
+                block = f.read(block_frames, dtype="float32", always_2d=True)
+                if len(block) == 0:
+                    return
+                yield block.mean(axis=1, dtype=np.float32) if block.shape[1] > 1 else block[:, 0]
+        except (RuntimeError, soundfile.LibsndfileError) as exc:
+            raise AvalipsError(f"{path}: corrupt audio ({exc})") from None
+
+
+def _pyav_open(path: Path) -> tuple[int, Iterator[np.ndarray]]:
+    import av
+
+    try:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as exc:
+        raise AvalipsError(f"{path}: cannot read as audio or video ({_one_line(exc)})") from None
+    if not container.streams.audio:
+        container.close()
+        raise AvalipsError(f"{path}: no audio stream")
+    stream = container.streams.audio[0]
+    rate = stream.rate or stream.codec_context.sample_rate
+    if not rate:
+        container.close()
+        raise AvalipsError(f"{path}: audio stream has no sample rate")
+    return int(rate), _pyav_blocks(path, container, stream, int(rate))
+
+
+def _pyav_blocks(path: Path, container, stream, rate: int) -> Iterator[np.ndarray]:
+    import av
+
+    with container:
+        try:
+            for frame in container.decode(stream):
+                if frame.sample_rate != rate:
+                    raise AvalipsError(
+                        f"{path}: sample rate changes inside the stream"
+                        f" ({rate} → {frame.sample_rate} Hz)"
+                    )
+                yield _frame_mono(frame)
+        except av.error.FFmpegError as exc:
+            raise AvalipsError(f"{path}: corrupt audio ({_one_line(exc)})") from None
+
+
+def _frame_mono(frame) -> np.ndarray:
+    """Mean of the channels of a decoded PyAV frame, float32 at full scale ±1.
+
+    Not PyAV's own mono downmix: that is (L+R)/√2 and exceeds ±1 on loud stereo.
+    """
+    a = frame.to_ndarray()
+    channels = len(frame.layout.channels)
+    if not frame.format.is_planar:
+        a = a.reshape(-1, channels).T
+    a = a[:channels, : frame.samples]
+    if a.dtype.kind == "i":
+        a = a.astype(np.float32) / np.float32(2 ** (8 * a.dtype.itemsize - 1))
+    elif a.dtype.kind == "u":
+        a = (a.astype(np.float32) - 128) / np.float32(128)
+    return a.mean(axis=0, dtype=np.float32) if channels > 1 else a[0].astype(np.float32)
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+# --------------------------------------------------------------------------- features
+
+
+def features(x: np.ndarray) -> np.ndarray:
+    """The 65 features of every frame of ``x`` (mono float32 at 25 kHz): ``[T, 65]`` float32.
+
+    ``T = n_frames(len(x))``; frame ``t`` sees samples ``[t*1000 - 3000, t*1000 + 3250)``,
+    zeros outside the clip. Columns: 13 MFCC (c0 = log frame energy), 26 log mel
+    filterbank energies, 26 spectral subband centroids in Hz.
+    """
+    x = check_samples(x)
+    t = n_frames(len(x))
+    padded = _padded(x, t)
+    return _frames_features(padded, t)[0]
+
+
+def frame_rms(x: np.ndarray) -> np.ndarray:
+    """RMS of each frame's 6250-sample window (zeros outside the clip): ``[T]`` float32."""
+    x = check_samples(x)
+    t = n_frames(len(x))
+    if t == 0:
+        return np.zeros(0, np.float32)
+    return _window_rms(_padded(x, t).astype(np.float64), t)
+
+
+class FeatureStream:
+    """Features from pushed chunks: the same numbers as :func:`features` for any chunking.
+
+    ``push(x)`` returns the features of every frame whose window is complete (frame ``t``
+    needs samples up to ``t*1000 + 3250``); ``flush()`` returns the remaining frames with
+    zeros past the end, ``n_frames(total samples)`` in all. ``last_rms`` holds the window RMS
+    of the frames the last ``push``/``flush`` returned (as :func:`frame_rms`).
+    """
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new signal."""
+        # _buf holds the samples from frames_emitted*HOP - HISTORY on (zeros before the clip)
+        self._buf = np.zeros(HISTORY, np.float32)
+        self._pending: list[np.ndarray] = []
+        self._total = 0
+        self._flushed = False
+        self.frames_emitted = 0
+        self.last_rms = np.zeros(0, np.float32)
+
+    @property
+    def samples_received(self) -> int:
+        return self._total
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        """Add samples (any count, even 0); ``[k, 65]`` features of the frames now complete."""
+        if self._flushed:
+            raise RuntimeError("FeatureStream.push after flush: call reset() first")
+        x = check_samples(x, "audio chunk")
+        if len(x):
+            self._pending.append(x)
+            self._total += len(x)
+        ready = (self._total - LOOKAHEAD) // HOP + 1 if self._total >= LOOKAHEAD else 0
+        return self._emit(ready)
+
+    def flush(self) -> np.ndarray:
+        """``[k, 65]`` features of the frames left, zero-padded past the end of the signal."""
+        if self._flushed:
+            self.last_rms = np.zeros(0, np.float32)
+            return np.zeros((0, FEATURE_DIM), np.float32)
+        t = n_frames(self._total)
+        k = t - self.frames_emitted
+        need = (k - 1) * HOP + WINDOW - (len(self._buf) + sum(len(p) for p in self._pending))
+        if k > 0 and need > 0:
+            self._pending.append(np.zeros(need, np.float32))
+        out = self._emit(t)
+        self._flushed = True
+        return out
+
+    def _emit(self, upto: int) -> np.ndarray:
+        k = upto - self.frames_emitted
+        if k <= 0:
+            self.last_rms = np.zeros(0, np.float32)
+            return np.zeros((0, FEATURE_DIM), np.float32)
+        if self._pending:
+            self._buf = np.concatenate([self._buf, *self._pending])
+            self._pending = []
+        feats, self.last_rms = _frames_features(self._buf, k)
+        self._buf = self._buf[k * HOP :]
+        self.frames_emitted = upto
+        return feats
+
+
+def _padded(x: np.ndarray, t: int) -> np.ndarray:
+    """``x`` with HISTORY zeros before it and enough zeros after for frame ``t - 1``'s window."""
+    length = max((t - 1) * HOP + WINDOW, HISTORY + len(x)) if t else HISTORY + len(x)
+    padded = np.zeros(length, np.float32)
+    padded[HISTORY : HISTORY + len(x)] = x
+    return padded
+
+
+def _frames_features(padded: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """Features and RMS of the ``t`` windows ``padded[j*HOP : j*HOP + WINDOW]``."""
+    out = np.empty((t, FEATURE_DIM), np.float32)
+    if t == 0:
+        return out, np.zeros(0, np.float32)
+    raw = padded[: (t - 1) * HOP + WINDOW].astype(np.float64)
+    # Pre-emphasis once over the signal equals psf's per-window pre-emphasis everywhere but
+    # at each window's first sample, which psf keeps raw: that column is put back below.
+    emph = raw.copy()
+    emph[1:] -= PREEMPH * raw[:-1]
+    windows = np.lib.stride_tricks.sliding_window_view(emph, WINDOW)[::HOP]
+    block = np.zeros((min(t, _BLOCK_FRAMES), NFFT))  # zero-padded FFT input, reused
+    for i in range(0, t, _BLOCK_FRAMES):
+        b = min(_BLOCK_FRAMES, t - i)
+        block[:b, :WINDOW] = windows[i : i + b]
+        block[:b, 0] = raw[(i + np.arange(b)) * HOP]
+        out[i : i + b] = _spectrum_features(block[:b])
+    return out, _window_rms(raw, t)
+
+
+def _window_rms(raw: np.ndarray, t: int) -> np.ndarray:
+    c = np.concatenate([[0.0], np.cumsum(raw * raw)])
+    starts = np.arange(t) * HOP
+    return np.sqrt(np.maximum(c[starts + WINDOW] - c[starts], 0.0) / WINDOW).astype(np.float32)
+
+
+def _spectrum_features(e: np.ndarray) -> np.ndarray:
+    """python_speech_features' mfcc, logfbank and ssc of each row of ``e`` [B, 8192]: one
+    pre-emphasised rectangular frame per row, zero-padded to NFFT. Returns ``[B, 65]``."""
+    fb, fb_hz, dct_lift = _filters()
+    spec = np.fft.rfft(e)
+    pspec = spec.real**2
+    pspec += spec.imag**2
+    pspec /= NFFT  # psf's powspec
+    energy = pspec.sum(axis=1)
+    energy[energy == 0] = _EPS
+    sums = pspec @ _stacked_filters()  # [B, 2*N_FILT]: filter energies, Hz-weighted ones
+    mel = sums[:, :N_FILT]
+    with np.errstate(divide="ignore", invalid="ignore"):  # zero rows are redone just below
+        ssc = sums[:, N_FILT:] / mel
+    has_zero = ~(pspec > 0).all(axis=1)
+    if has_zero.any():
+        # psf's ssc puts eps in every zero bin (its fbank only in zero filter sums)
+        p0 = pspec[has_zero]
+        p0[p0 == 0] = _EPS
+        ssc[has_zero] = (p0 @ fb_hz.T) / (p0 @ fb.T)
+    mel = np.where(mel == 0, _EPS, mel)
+    logmel = np.log(mel)
+    mfcc = logmel @ dct_lift
+    mfcc[:, 0] = np.log(energy)
+    return np.concatenate([mfcc, logmel, ssc], axis=1).astype(np.float32)
+
+
+@functools.cache
+def _stacked_filters() -> np.ndarray:
+    fb, fb_hz, _ = _filters()
+    return np.ascontiguousarray(np.concatenate([fb, fb_hz]).T)  # [4097, 52]
+
+
+@functools.cache
+def _filters() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(fb [26, 4097], fb * bin_hz [26, 4097], DCT-II·lifter [26, 13])`` as psf builds them."""
+    mel = np.linspace(_hz2mel(LOW_HZ), _hz2mel(HIGH_HZ), N_FILT + 2)
+    edges = np.floor((NFFT + 1) * _mel2hz(mel) / SAMPLE_RATE)
+    fb = np.zeros((N_FILT, NFFT // 2 + 1))
+    for j in range(N_FILT):
+        lo, mid, hi = edges[j], edges[j + 1], edges[j + 2]
+        rise = np.arange(int(lo), int(mid))
+        fall = np.arange(int(mid), int(hi))
+        fb[j, rise] = (rise - lo) / (mid - lo)
+        fb[j, fall] = (hi - fall) / (hi - mid)
+    bin_hz = np.linspace(1, SAMPLE_RATE / 2, NFFT // 2 + 1)  # psf's ssc frequency axis
+    n = np.arange(N_FILT)
+    k = np.arange(N_MFCC)[:, None]
+    dct = np.sqrt(2.0 / N_FILT) * np.cos(np.pi * k * (2 * n + 1) / (2 * N_FILT))  # orthonormal
+    dct[0] /= np.sqrt(2.0)
+    lift = 1 + (CEPLIFTER / 2.0) * np.sin(np.pi * np.arange(N_MFCC) / CEPLIFTER)
+    return fb, fb * bin_hz, (dct * lift[:, None]).T.copy()
+
+
+def _hz2mel(hz):
+    return 2595 * np.log10(1 + hz / 700.0)
+
+
+def _mel2hz(mel):
+    return 700 * (10 ** (mel / 2595.0) - 1)
