@@ -1,0 +1,434 @@
+"""avalips.server: the protocol, the limits and close codes, bad clients and load.
+
+Most tests run the server in-process with a stand-in streamer (``StandIn``) so that what
+is checked is the server: frames must equal what the streamer itself returns for the same
+audio, bad input must get its documented close code while a good session goes on.
+The real model behind the server is checked by test_real_streamer_through_server.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import socket
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from avalips.errors import AvalipsError
+from avalips.server import Server, ServerConfig
+
+ws_sync = pytest.importorskip("websockets.sync.client")
+ws_async = pytest.importorskip("websockets.asyncio.client")
+from websockets.exceptions import ConnectionClosed  # noqa: E402
+
+
+class StandIn:
+    """The Streamer contract in miniature: frame ``t`` once audio up to ``t/25 + 0.13`` s is in.
+
+    Weights: the RMS of the frame's 40 ms times (1, 1/2, 1/4, ...), so they follow the audio.
+    """
+
+    def __init__(self, sample_rate: int, k: int = 3, fail_after: int | None = None) -> None:
+        self.sr, self.k, self.fail_after = sample_rate, k, fail_after
+        self.shapes = [f"viseme_{i}" for i in range(k)]
+        self.x = np.zeros(0, np.float32)
+        self.next = 0
+        self.pushes = 0
+
+    def _frame(self, t: int) -> srvmod_frame:
+        a, b = round(t * self.sr / 25), round((t + 1) * self.sr / 25)
+        seg = self.x[a:b]
+        rms = float(np.sqrt(np.mean(seg.astype(np.float64) ** 2))) if len(seg) else 0.0
+        return srvmod_frame(t, t / 25, (rms * 0.5 ** np.arange(self.k)).astype(np.float32))
+
+    def push(self, chunk):
+        self.pushes += 1
+        if self.fail_after is not None and self.pushes > self.fail_after:
+            raise RuntimeError("stand-in streamer failure")
+        self.x = np.concatenate([self.x, np.asarray(chunk, np.float32)])
+        out = []
+        while (self.next / 25 + 0.13) * self.sr <= len(self.x):
+            out.append(self._frame(self.next))
+            self.next += 1
+        return out
+
+    def flush(self):
+        out = []
+        while self.next < math.ceil(len(self.x) * 25 / self.sr):
+            out.append(self._frame(self.next))
+            self.next += 1
+        return out
+
+
+class srvmod_frame:  # noqa: N801 - the shape of inference.Frame
+    def __init__(self, index, time_s, weights):
+        self.index, self.time_s, self.weights = index, time_s, weights
+
+
+@contextlib.contextmanager
+def running(factory=StandIn, **settings):
+    """A Server on a free loopback port, its event loop in a thread."""
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    settings.setdefault("port", 0)
+    settings.setdefault("close_timeout", 1.0)
+    srv = Server(ServerConfig(**settings), factory)
+    asyncio.run_coroutine_threadsafe(srv.start(), loop).result(30)
+    try:
+        yield srv
+    finally:
+        asyncio.run_coroutine_threadsafe(srv.close(), loop).result(30)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5)
+
+
+def ws_url(srv) -> str:
+    return f"ws://127.0.0.1:{srv.port}/ws"
+
+
+@pytest.fixture(scope="module")
+def jfk(speech_dir):
+    x, sr = sf.read(speech_dir / "jfk.wav", dtype="float32")
+    assert sr == 16000
+    return x[: sr * 3]  # 3 s are enough for the protocol
+
+
+def chunks(x, n):
+    return [x[i : i + n] for i in range(0, len(x), n)]
+
+
+def reference(x, sr, factory=StandIn):
+    s = factory(sr)
+    frames = []
+    for c in chunks(x, 320):
+        frames += s.push(c)
+    return frames + s.flush()
+
+
+def stream_sync(url, x, sr, *, output="json", fmt="f32le", chunk=320, token=None):
+    """Send everything, then read: returns (ready, frames, end) decoded."""
+    with ws_sync.connect(url, max_size=None) as ws:
+        start = {"type": "start", "sample_rate": sr, "format": fmt, "output": output}
+        if token is not None:
+            start["token"] = token
+        ws.send(json.dumps(start))
+        ready = json.loads(ws.recv(timeout=10))
+        for c in chunks(x, chunk):
+            ws.send(c.astype("<f4").tobytes() if fmt == "f32le" else c.astype("<i2").tobytes())
+        ws.send(json.dumps({"type": "end"}))
+        frames = []
+        while True:
+            msg = ws.recv(timeout=10)
+            if isinstance(msg, bytes):
+                i, t = np.frombuffer(msg[:4], "<u4")[0], np.frombuffer(msg[4:8], "<f4")[0]
+                frames.append((int(i), float(t), np.frombuffer(msg[8:], "<f4")))
+                continue
+            obj = json.loads(msg)
+            if obj["type"] == "end":
+                return ready, frames, obj
+            frames.append((obj["index"], obj["time_s"], np.asarray(obj["weights"], np.float32)))
+
+
+def close_code_of(url, *messages, read_first=False):
+    """Send ``messages`` (text or bytes) and return the close code the server answers with."""
+    with ws_sync.connect(url, max_size=None) as ws:
+        if read_first:
+            ws.send(messages[0])
+            ws.recv(timeout=10)
+            messages = messages[1:]
+        try:
+            for m in messages:
+                ws.send(m)
+            while True:
+                ws.recv(timeout=10)
+        except ConnectionClosed as exc:
+            return exc.rcvd.code if exc.rcvd else None, exc.rcvd.reason if exc.rcvd else ""
+
+
+# ------------------------------------------------------------------------ the protocol
+
+
+@pytest.mark.parametrize("output", ["json", "binary"])
+def test_frames_equal_the_streamers_own(jfk, output):
+    ref = reference(jfk, 16000)
+    assert len(ref) == math.ceil(len(jfk) * 25 / 16000) == 75
+    with running() as srv:
+        ready, frames, end = stream_sync(ws_url(srv), jfk, 16000, output=output)
+    assert ready["type"] == "ready" and ready["shapes"] == ["viseme_0", "viseme_1", "viseme_2"]
+    assert (ready["fps"], ready["lookahead_ms"], ready["sample_rate"]) == (25, 130, 16000)
+    assert end == {"type": "end", "frames": 75}
+    assert [f[0] for f in frames] == list(range(75))
+    np.testing.assert_allclose([f[1] for f in frames], np.arange(75) / 25, atol=1e-6)
+    got = np.stack([f[2] for f in frames])
+    want = np.stack([f.weights for f in ref])
+    np.testing.assert_allclose(got, want, atol=1e-5 if output == "json" else 0)
+    assert got[:, 0].std() > 0.01  # the stand-in follows the audio: frames are not constant
+
+
+def test_s16le_is_scaled_like_float(jfk):
+    pcm16 = np.round(jfk * 32767).astype(np.int16)
+    with running() as srv:
+        _, frames, _ = stream_sync(ws_url(srv), pcm16, 16000, output="binary", fmt="s16le")
+    want = np.stack([f.weights for f in reference(pcm16 / 32768.0, 16000)])
+    np.testing.assert_allclose(np.stack([f[2] for f in frames]), want, atol=1e-6)
+
+
+def test_frames_arrive_while_streaming_not_only_at_end(jfk):
+    """Frame t must come back once t/25 + 0.13 s of audio is sent (streaming, not batch)."""
+    with running() as srv, ws_sync.connect(ws_url(srv)) as ws:
+        ws.send(json.dumps({"type": "start", "sample_rate": 16000, "output": "json"}))
+        json.loads(ws.recv(timeout=10))
+        ws.send(jfk[: int(16000 * (0.4 + 0.13))].astype("<f4").tobytes())  # frames 0..10
+        got = [json.loads(ws.recv(timeout=10))["index"] for _ in range(11)]
+        assert got == list(range(11))
+        with pytest.raises(TimeoutError):
+            ws.recv(timeout=0.3)  # frame 11 needs more audio
+
+
+def test_a_session_can_stream_several_utterances(jfk):
+    with running() as srv, ws_sync.connect(ws_url(srv)) as ws:
+        for rate in (16000, 8000):
+            ws.send(json.dumps({"type": "start", "sample_rate": rate}))
+            assert json.loads(ws.recv(timeout=10))["sample_rate"] == rate
+            ws.send(jfk[:rate].astype("<f4").tobytes())
+            ws.send(json.dumps({"type": "end"}))
+            msgs = [json.loads(ws.recv(timeout=10)) for _ in range(26)]
+            assert [m["index"] for m in msgs[:25]] == list(range(25))  # indices restart
+            assert msgs[25] == {"type": "end", "frames": 25}
+
+
+# ------------------------------------------------------------------------ HTTP side
+
+
+def get(url):
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return r.status, r.headers.get("Content-Type"), r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, None, b""
+
+
+def test_http_serves_the_viewer_its_scripts_and_the_avatar(tmp_path):
+    glb = tmp_path / "face.glb"
+    glb.write_bytes(b"glTF" + bytes(range(256)))
+    with running(avatar=str(glb)) as srv:
+        base = f"http://127.0.0.1:{srv.port}"
+        status, ctype, body = get(base + "/")
+        assert status == 200 and ctype.startswith("text/html") and b"importmap" in body
+        for path in ("/viewer.js", "/avalips-client.js", "/capture-worklet.js"):
+            status, ctype, _ = get(base + path)
+            assert (status, ctype.split(";")[0]) == (200, "text/javascript"), path
+        status, _, body = get(base + "/vendor/three/three.module.js")
+        assert status == 200 and b"three.core.js" in body
+        assert get(base + "/avatar.glb")[::2] == (200, glb.read_bytes())
+        assert get(base + "/avatar.glb")[1] == "model/gltf-binary"
+        assert get(base + "/nothing-here")[0] == 404
+        assert get(base + "/../server.py")[0] == 404
+        assert get(base + "/%2e%2e/server.py")[0] == 404
+
+
+def test_token_guards_websocket_and_avatar(jfk, tmp_path):
+    with pytest.raises(AvalipsError, match="needs --token"):
+        Server(ServerConfig(host="0.0.0.0"), StandIn)
+    glb = tmp_path / "face.glb"
+    glb.write_bytes(b"glTF")
+    with running(token="s3cret", avatar=str(glb)) as srv:
+        base = f"http://127.0.0.1:{srv.port}"
+        assert get(base + "/avatar.glb")[0] == 403
+        assert get(base + "/avatar.glb?token=s3cret")[0] == 200
+        assert get(base + "/")[0] == 200  # the page itself is public
+        start = {"type": "start", "sample_rate": 16000}
+        assert close_code_of(ws_url(srv), json.dumps(start))[0] == 1008
+        assert close_code_of(ws_url(srv), json.dumps({**start, "token": "nope"}))[0] == 1008
+        _, frames, _ = stream_sync(ws_url(srv), jfk[:16000], 16000, token="s3cret")
+        assert len(frames) == 25
+
+
+def test_foreign_origin_is_refused():
+    with running() as srv:
+        url = ws_url(srv)
+        with pytest.raises(Exception, match="403"):
+            ws_sync.connect(url, origin="http://evil.example")
+        with ws_sync.connect(url, origin=f"http://127.0.0.1:{srv.port}"):
+            pass
+        with ws_sync.connect(url):  # no Origin: not a browser
+            pass
+
+
+# ------------------------------------------------------------------------ bad input
+
+
+START = json.dumps({"type": "start", "sample_rate": 16000, "format": "f32le"})
+BAD = {
+    "malformed JSON": ([b"{not json".decode()], 4000),
+    "JSON without type": (['{"sample_rate": 16000}'], 4000),
+    "unknown type": (['{"type": "dance"}'], 4000),
+    "binary before header": ([np.zeros(320, "<f4").tobytes()], 4001),
+    "sample rate too low": (['{"type": "start", "sample_rate": 4000}'], 4002),
+    "sample rate not a number": (['{"type": "start", "sample_rate": "16k"}'], 4002),
+    "unknown format": (['{"type": "start", "sample_rate": 16000, "format": "f64le"}'], 4003),
+    "unknown output": (['{"type": "start", "sample_rate": 16000, "output": "xml"}'], 4003),
+    "half a sample": ([START, b"\x00" * 6], 1003),
+    "NaN samples": ([START, np.full(320, np.nan, "<f4").tobytes()], 1003),
+    "oversize frame": ([START, b"\x00" * (64 * 1024 + 4)], 1009),
+    "end before start": (['{"type": "end"}'], 4000),
+    "second start": ([START, START], 4000),
+}
+
+
+def test_bad_input_gets_its_close_code_and_others_keep_streaming(jfk):
+    with running(max_message_bytes=64 * 1024) as srv:
+        url = ws_url(srv)
+        result = {}
+        good = threading.Thread(
+            target=lambda: result.update(
+                good=stream_sync(url, jfk, 16000, output="binary", chunk=160)
+            )
+        )
+        good.start()
+        for name, (messages, code) in BAD.items():
+            got, reason = close_code_of(url, *messages)
+            assert got == code, f"{name}: closed {got} ({reason}), expected {code}"
+            assert reason or code == 1009, name  # each close says what was wrong
+        good.join(60)
+        assert len(result["good"][1]) == 75
+        assert srv.closes[4000] >= 4 and srv.closes[1003] == 2
+        _, frames, _ = stream_sync(url, jfk[:16000], 16000)  # still serving
+        assert len(frames) == 25
+
+
+def test_idle_client_is_closed_with_4004():
+    with running(idle_timeout=0.3) as srv:
+        t0 = time.monotonic()
+        code, reason = close_code_of(ws_url(srv))
+        assert code == 4004 and "idle" in reason and time.monotonic() - t0 < 5
+
+
+def test_streamer_failure_closes_that_session_only(jfk):
+    def factory(rate):
+        return StandIn(rate, fail_after=2)
+
+    with running(factory) as srv:
+        code, _ = close_code_of(ws_url(srv), START, *[c.tobytes() for c in chunks(jfk, 320)[:5]])
+        assert code == 1011
+        with ws_sync.connect(ws_url(srv)) as ws:  # and the server takes new sessions
+            ws.send(START)
+            assert json.loads(ws.recv(timeout=10))["type"] == "ready"
+
+
+def _raw_ws(port: int, rcvbuf: int = 4096):
+    """A WebSocket client over a plain socket that never reads (sans-I/O websockets)."""
+    from websockets.client import ClientProtocol
+    from websockets.uri import parse_uri
+
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    sock.connect(("127.0.0.1", port))
+    proto = ClientProtocol(parse_uri(f"ws://127.0.0.1:{port}/ws"))
+    proto.send_request(proto.connect())
+    sock.sendall(b"".join(proto.data_to_send()))
+    while proto.handshake_exc is None and proto.state.name == "CONNECTING":
+        proto.receive_data(sock.recv(4096))
+    assert proto.state.name == "OPEN"
+    return sock, proto
+
+
+def test_client_that_never_reads_is_dropped_and_others_are_served(jfk):
+    """Wide frames fill the socket fast; the bounded queue then closes the reader-less client."""
+
+    def wide(rate):
+        return StandIn(rate, k=2000)
+
+    with running(wide, send_queue=8, send_timeout=0.5) as srv:
+        sock, proto = _raw_ws(srv.port)
+        proto.send_text(START.encode())
+        audio = np.tile(jfk, 4).astype("<f4").tobytes()
+        t0 = time.monotonic()
+        try:
+            for i in range(0, len(audio), 6400):
+                proto.send_binary(audio[i : i + 6400])
+                sock.sendall(b"".join(proto.data_to_send()))
+                if srv.closes[4005]:
+                    break
+        except OSError:
+            pass  # the server dropped us: that's the point
+        deadline = time.monotonic() + 10
+        while not srv.closes[4005] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert srv.closes[4005] == 1, f"never dropped ({time.monotonic() - t0:.1f} s)"
+        _, frames, _ = stream_sync(ws_url(srv), jfk[:16000], 16000)
+        assert len(frames) == 25
+        sock.close()
+        deadline = time.monotonic() + 5
+        while srv.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert srv.sessions == 0
+
+
+def test_disconnect_mid_stream_frees_the_session(jfk):
+    with running() as srv:
+        sock, proto = _raw_ws(srv.port, rcvbuf=1 << 16)
+        proto.send_text(START.encode())
+        proto.send_binary(jfk[:8000].astype("<f4").tobytes())
+        sock.sendall(b"".join(proto.data_to_send()))
+        time.sleep(0.2)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+        sock.close()  # RST, no closing handshake
+        deadline = time.monotonic() + 5
+        while srv.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert srv.sessions == 0
+        assert len(stream_sync(ws_url(srv), jfk[:16000], 16000)[1]) == 25
+
+
+# ------------------------------------------------------------------------ load
+
+
+async def _one_session(url, x, sr):
+    async with ws_async.connect(url) as ws:
+        await ws.send(json.dumps({"type": "start", "sample_rate": sr, "output": "binary"}))
+        assert json.loads(await ws.recv())["type"] == "ready"
+        for c in chunks(x, 1600):
+            await ws.send(c.astype("<f4").tobytes())
+        await ws.send(json.dumps({"type": "end"}))
+        n = 0
+        while isinstance(msg := await ws.recv(), bytes):
+            n += 1
+        return n, json.loads(msg)
+
+
+@pytest.mark.slow
+def test_hundred_clients_at_once_are_all_served(jfk):
+    with running() as srv:
+
+        async def main():
+            return await asyncio.gather(
+                *(_one_session(ws_url(srv), jfk[:16000], 16000) for _ in range(100))
+            )
+
+        results = asyncio.run(main())
+    assert results == [(25, {"type": "end", "frames": 25})] * 100
+
+
+def test_sessions_beyond_the_limit_get_1013(jfk):
+    with running(max_sessions=3) as srv, contextlib.ExitStack() as stack:
+        held = [stack.enter_context(ws_sync.connect(ws_url(srv))) for _ in range(3)]
+        for ws in held:
+            ws.send(START)
+            ws.recv(timeout=10)
+        code, reason = close_code_of(ws_url(srv), START)
+        assert code == 1013 and "3 sessions" in reason
+        stack.close()
+        deadline = time.monotonic() + 5
+        while srv.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(stream_sync(ws_url(srv), jfk[:16000], 16000)[1]) == 25
