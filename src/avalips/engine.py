@@ -1,0 +1,172 @@
+"""The light runtime's network: DESIGN step 7 in numpy, float32, no torch.
+
+Same weights, same numbers as ``model.AvalipsNet`` in eval mode (≤ 1e-5), from the same
+checkpoint. Batch norm is folded into each convolution, and each convolution is one matrix
+product over the flattened window of its last ``k`` inputs; the offline pass does that and the
+LSTM's input projection for all frames at once, so only the LSTM recurrence loops over frames.
+
+Streaming state: a tuple ``(conv_0, …, conv_{L-1}, h, c)`` of float32 arrays, batch first,
+laid out as the torch model's (``conv_l [B, k-1, in_l]`` oldest first, ``h, c [B, H]``), so
+streams can be stacked or split along axis 0.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from avalips.checkpoint import BN_EPS, Checkpoint, load_checkpoint
+from avalips.errors import AvalipsError
+
+State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
+
+
+def _fold_conv(t: dict[str, np.ndarray], layer: int) -> tuple[np.ndarray, np.ndarray]:
+    """Conv weight [C, in, k] and the batch norm after it → (W [k*in, C], b [C]).
+
+    ``W`` multiplies the window flattened oldest frame first, as the state buffers hold it.
+    """
+    w = t[f"conv.{layer}.weight"].astype(np.float64)
+    gamma, beta = t[f"bn.{layer}.weight"], t[f"bn.{layer}.bias"]
+    mean, var = t[f"bn.{layer}.running_mean"], t[f"bn.{layer}.running_var"]
+    scale = gamma.astype(np.float64) / np.sqrt(var.astype(np.float64) + BN_EPS)
+    w = w * scale[:, None, None]
+    b = beta - mean * scale
+    c_out, c_in, k = w.shape
+    wm = w.transpose(2, 1, 0).reshape(k * c_in, c_out)
+    return np.ascontiguousarray(wm, dtype=np.float32), b.astype(np.float32)
+
+
+class Engine:
+    """The network of a checkpoint (a Checkpoint, a folder, or a name), run with numpy.
+
+    ``run(raw [T, 65]) -> alpha [T, C]`` offline; ``init_state(batch)`` and
+    ``step(raw [B, 65], state) -> (alpha [B, C], state)`` for streaming. Inputs are raw
+    features (``audio.features``); the checkpoint's mean and std normalise them here.
+    """
+
+    def __init__(self, ckpt: Checkpoint | str | os.PathLike = "default") -> None:
+        self.ckpt = load_checkpoint(ckpt)
+        cfg = self.ckpt.config
+        t = self.ckpt.tensors
+        self.config = cfg
+        self.n_classes = cfg.n_classes
+        self._k = cfg.kernel_size
+        self._mean = self.ckpt.feature_mean.astype(np.float32)
+        self._inv_std = (1.0 / self.ckpt.feature_std.astype(np.float64)).astype(np.float32)
+        self._conv = [_fold_conv(t, layer) for layer in range(cfg.conv_layers)]
+        self._n_in = [cfg.n_features] + [cfg.channels] * (cfg.conv_layers - 1)
+        h = cfg.lstm_hidden
+        self._hidden = h
+        # Gates reordered from torch's (i, f, g, o) to (i, f, o, g), and the sigmoid gates'
+        # rows halved: sigmoid(z) = 0.5 * tanh(z / 2) + 0.5, so one tanh covers all four.
+        order = np.r_[0:h, h : 2 * h, 3 * h : 4 * h, 2 * h : 3 * h]
+        half = np.r_[np.full(3 * h, 0.5), np.ones(h)]
+        w_ih = t["lstm.weight_ih_l0"].astype(np.float64)[order] * half[:, None]
+        w_hh = t["lstm.weight_hh_l0"].astype(np.float64)[order] * half[:, None]
+        b = (t["lstm.bias_ih_l0"].astype(np.float64) + t["lstm.bias_hh_l0"])[order] * half
+        self._w_ih = np.ascontiguousarray(w_ih.T, dtype=np.float32)  # [channels, 4H]
+        self._w_hh = np.ascontiguousarray(w_hh.T, dtype=np.float32)  # [H, 4H]
+        # Streaming does the input and recurrent products in one: [x, h] @ [W_ih; W_hh].
+        self._w_xh = np.ascontiguousarray(np.concatenate([self._w_ih, self._w_hh]))
+        self._b_lstm = b.astype(np.float32)
+        self._w_alpha = np.ascontiguousarray(t["alpha_head.weight"].T)
+        self._b_alpha = t["alpha_head.bias"].copy()
+        self._w_phone = None
+        if cfg.phoneme_head:
+            self._w_phone = np.ascontiguousarray(t["phone_head.weight"].T)
+            self._b_phone = t["phone_head.bias"].copy()
+
+    # ------------------------------------------------------------------ offline
+
+    def _check_raw(self, raw: np.ndarray, ndim: int, name: str) -> np.ndarray:
+        raw = np.asarray(raw, dtype=np.float32)
+        n = self.config.n_features
+        if raw.ndim != ndim or raw.shape[-1] != n:
+            want = f"[T, {n}]" if name.endswith("run") else f"[B, {n}]"
+            raise AvalipsError(f"{name}: features of shape {list(raw.shape)}, expected {want}")
+        return raw
+
+    def _lstm_outputs(self, raw: np.ndarray) -> np.ndarray:
+        """raw [T, F] → LSTM outputs [T, H] (from the zero state)."""
+        raw = self._check_raw(raw, 2, "Engine.run")
+        n_t = raw.shape[0]
+        y = (raw - self._mean) * self._inv_std
+        k = self._k
+        for w, b in self._conv:
+            n_in = y.shape[1]
+            padded = np.concatenate([np.zeros((k - 1, n_in), np.float32), y])
+            z = padded[0:n_t] @ w[0:n_in]
+            for j in range(1, k):
+                z += padded[j : j + n_t] @ w[j * n_in : (j + 1) * n_in]
+            z += b
+            y = np.maximum(z, 0.0, out=z)
+        h_n = self._hidden
+        gates_x = y @ self._w_ih
+        gates_x += self._b_lstm
+        out = np.empty((n_t, h_n), np.float32)
+        h = np.zeros(h_n, np.float32)
+        c = np.zeros(h_n, np.float32)
+        w_hh = self._w_hh
+        tanh = np.tanh
+        for t in range(n_t):
+            gates = tanh(gates_x[t] + h @ w_hh)
+            sig = gates[: 3 * h_n] * 0.5 + 0.5
+            c = sig[h_n : 2 * h_n] * c + sig[:h_n] * gates[3 * h_n :]
+            h = sig[2 * h_n :] * tanh(c)
+            out[t] = h
+        return out
+
+    def run(self, raw_features: np.ndarray) -> np.ndarray:
+        """raw_features [T, n_features] (unnormalised) → alpha [T, C] on the simplex."""
+        h = self._lstm_outputs(raw_features)
+        return _softmax(h @ self._w_alpha + self._b_alpha)
+
+    def phone_probs(self, raw_features: np.ndarray) -> np.ndarray:
+        """raw_features [T, n_features] → the phoneme head's probabilities p [T, C]."""
+        if self._w_phone is None:
+            raise AvalipsError(f"model {self.ckpt.name}: has no phoneme head")
+        h = self._lstm_outputs(raw_features)
+        return _softmax(h @ self._w_phone + self._b_phone)
+
+    # ---------------------------------------------------------------- streaming
+
+    def init_state(self, batch: int = 1) -> State:
+        """Zeros: the state before the first frame (forward's left padding)."""
+        k, h = self._k, self._hidden
+        bufs = [np.zeros((batch, k - 1, n), np.float32) for n in self._n_in]
+        return (*bufs, np.zeros((batch, h), np.float32), np.zeros((batch, h), np.float32))
+
+    def step(self, raw: np.ndarray, state: State) -> tuple[np.ndarray, State]:
+        """One frame per stream: raw [B, n_features] → (alpha [B, C], new state).
+
+        The input state is not modified.
+        """
+        raw = self._check_raw(raw, 2, "Engine.step")
+        y = (raw - self._mean) * self._inv_std
+        n_b = y.shape[0]
+        new_state = []
+        for (w, b), buf in zip(self._conv, state, strict=False):
+            window = np.concatenate([buf.reshape(n_b, -1), y], axis=1)  # [B, k*in]
+            new_state.append(window[:, y.shape[1] :].reshape(buf.shape))
+            z = window @ w
+            z += b
+            y = np.maximum(z, 0.0, out=z)
+        h, c = state[-2], state[-1]
+        h_n = self._hidden
+        gates = np.concatenate([y, h], axis=1) @ self._w_xh
+        gates += self._b_lstm
+        np.tanh(gates, out=gates)
+        sig = gates[:, : 3 * h_n] * 0.5 + 0.5
+        c = sig[:, h_n : 2 * h_n] * c + sig[:, :h_n] * gates[:, 3 * h_n :]
+        h = sig[:, 2 * h_n :] * np.tanh(c)
+        new_state += [h, c]
+        return _softmax(h @ self._w_alpha + self._b_alpha), tuple(new_state)
+
+
+def _softmax(z: np.ndarray) -> np.ndarray:
+    z = z - z.max(axis=-1, keepdims=True)
+    np.exp(z, out=z)
+    z /= z.sum(axis=-1, keepdims=True)
+    return z

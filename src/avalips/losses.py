@@ -1,0 +1,103 @@
+"""The losses of DESIGN step 8 (torch), each a per-utterance mean averaged over the batch.
+
+Shapes: ``alpha [B, T, C]`` (softmax), ``logp [B, T, C]`` (phoneme head log-softmax),
+``target [B, T, 68, 2]`` aligned landmarks in avatar units (NaN where invalid is fine),
+``valid [B, T]`` bool (a real frame with landmarks), ``classes [B, T]`` int viseme classes,
+``mask [B, T]`` bool (a real, non-padding frame), ``P [C, 68, 2]`` the fixed projections
+``Pr(B_j)`` of the avatar's viseme shapes (``avatar.projection``).
+"""
+
+from __future__ import annotations
+
+from avalips.errors import require
+
+torch = require("torch", "train")
+nn = torch.nn
+
+
+def g(alpha: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """``g(α) = P_0 + Σ_{j≥1} α_j (P_j − P_0)``: alpha [..., C], P [C, 68, 2] → [..., 68, 2]."""
+    P = torch.as_tensor(P, dtype=alpha.dtype, device=alpha.device)
+    return P[0] + torch.einsum("...j,jpd->...pd", alpha[..., 1:], P[1:] - P[0])
+
+
+class ProjectionLayer(nn.Module):
+    """The fixed linear layer ``g`` (DESIGN step 5) with P [C, 68, 2] as a buffer, not trained."""
+
+    def __init__(self, P) -> None:
+        super().__init__()
+        self.register_buffer("P", torch.as_tensor(P, dtype=torch.float32).clone())
+
+    def forward(self, alpha: torch.Tensor) -> torch.Tensor:
+        return g(alpha, self.P)
+
+
+def _utterance_mean(per_frame: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """Mean over kept frames per utterance, then over utterances that keep any frame.
+
+    per_frame [B, T], keep [B, T] bool → scalar (0, still in the graph, when none is kept).
+    """
+    keep_f = keep.to(per_frame.dtype)
+    counts = keep_f.sum(dim=1)
+    sums = torch.where(keep, per_frame, torch.zeros_like(per_frame)).sum(dim=1)
+    has = counts > 0
+    if not bool(has.any()):
+        return per_frame.sum() * 0.0
+    return (sums[has] / counts[has]).mean()
+
+
+def land_loss(alpha: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, P) -> torch.Tensor:
+    """``L_land = (1/|V|) Σ_{t∈V} ‖g(α^t) − l^t‖₂`` over the 136 flattened values.
+
+    ``valid`` must be False on padding; an utterance with no valid frame contributes nothing.
+    """
+    pred = g(alpha, P)
+    # Invalid targets may be NaN: replace them before the difference so that no NaN reaches
+    # the gradient (those frames are masked out of the mean anyway).
+    tgt = torch.where(valid[..., None, None], target.to(pred.dtype), pred.detach())
+    # vector_norm's gradient at 0 is 0 (a plain sqrt's would be infinite).
+    dist = torch.linalg.vector_norm((pred - tgt).flatten(start_dim=-2), dim=-1)
+    return _utterance_mean(dist, valid)
+
+
+def phone_loss(logp: torch.Tensor, classes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``L_ph = −(1/T) Σ_t log p^t_{y_t}`` over each utterance's real frames."""
+    y = torch.where(mask, classes, torch.zeros_like(classes)).long()
+    nll = -logp.gather(-1, y[..., None])[..., 0]
+    return _utterance_mean(nll, mask)
+
+
+def reg_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``L_reg = (1/T) Σ_t Σ_k α^t_k (1 − p^t_k)`` over each utterance's real frames."""
+    per_frame = (alpha * (1.0 - logp.exp())).sum(dim=-1)
+    return _utterance_mean(per_frame, mask)
+
+
+def total_loss(
+    alpha: torch.Tensor,
+    logp: torch.Tensor | None,
+    target: torch.Tensor,
+    valid: torch.Tensor,
+    classes: torch.Tensor,
+    mask: torch.Tensor,
+    P,
+    *,
+    lambda1: float = 1.0,
+    lambda2: float = 1.0,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
+
+    Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
+    with a phoneme head) and ``total``.
+    """
+    valid = valid & mask
+    land = land_loss(alpha, target, valid, P)
+    parts = {"land": land.detach()}
+    total = land
+    if logp is not None:
+        ph = phone_loss(logp, classes, mask)
+        reg = reg_loss(alpha, logp, mask)
+        total = land + lambda1 * ph + lambda2 * reg
+        parts["phone"], parts["reg"] = ph.detach(), reg.detach()
+    parts["total"] = total.detach()
+    return total, parts

@@ -1,0 +1,106 @@
+"""Export the streaming step to ONNX (``avalips export-onnx MODEL -o model.onnx``).
+
+The graph is one frame of ``AvalipsNet.step`` with the checkpoint's normalisation inside:
+
+    inputs   features [B, 65] (raw, as audio.features gives them),
+             conv_0 … conv_{L-1} [B, k-1, in_l], h [B, H], c [B, H]
+    outputs  alpha [B, C], conv_0_out … conv_{L-1}_out, h_out, c_out
+
+``B`` is dynamic. Feed zeros as the first state, then each step's ``*_out`` back in. The
+model's name, sha256, viseme classes and the timing (fps, lookahead) are in the ONNX metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+from avalips.checkpoint import Checkpoint, load_checkpoint
+from avalips.errors import AvalipsError, require
+from avalips.timebase import FPS, LOOKAHEAD_MS
+
+OPSET = 17
+
+
+def state_names(n_conv_layers: int) -> list[str]:
+    """Names of the state inputs, in order (outputs add ``_out``)."""
+    return [f"conv_{i}" for i in range(n_conv_layers)] + ["h", "c"]
+
+
+def _classes(viseme_map) -> list[str]:
+    return list(viseme_map.classes if hasattr(viseme_map, "classes") else viseme_map["classes"])
+
+
+def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike) -> Path:
+    """Write the streaming step of ``model`` (a Checkpoint, folder or name) to ``output``."""
+    torch = require("torch", "train")
+    onnx = require("onnx", "onnx")
+    from avalips.model import AvalipsNet
+
+    ckpt = load_checkpoint(model)
+    output = Path(output)
+    if not output.parent.is_dir():
+        raise AvalipsError(f"{output}: folder {output.parent} does not exist")
+    net = AvalipsNet.from_checkpoint(ckpt)
+
+    class _Step(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = net
+            self.register_buffer("mean", torch.from_numpy(ckpt.feature_mean.copy()))
+            self.register_buffer("inv_std", torch.from_numpy(1.0 / ckpt.feature_std))
+
+        def forward(self, features, *state):
+            alpha, new_state = self.net.step((features - self.mean) * self.inv_std, state)
+            return (alpha, *new_state)
+
+    step = _Step().eval()
+    names = state_names(ckpt.config.conv_layers)
+    inputs = ["features", *names]
+    outputs = ["alpha", *[n + "_out" for n in names]]
+    args = (torch.zeros(1, ckpt.config.n_features), *net.init_state(1))
+    fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
+    os.close(fd)
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            # The TorchScript exporter: the torch.export one needs onnxscript, which the
+            # 'onnx' extra does not pull in, and gives the same graph for this network.
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                step,
+                args,
+                tmp,
+                input_names=inputs,
+                output_names=outputs,
+                dynamic_axes={n: {0: "batch"} for n in inputs + outputs},
+                opset_version=OPSET,
+                dynamo=False,
+            )
+        proto = onnx.load(tmp)
+        meta = {
+            "avalips.format": "avalips.step",
+            "avalips.model": ckpt.name,
+            "avalips.sha256": ckpt.sha256,
+            "avalips.classes": json.dumps(_classes(ckpt.viseme_map)),
+            "avalips.fps": str(FPS),
+            "avalips.lookahead_ms": str(LOOKAHEAD_MS),
+            "avalips.state": json.dumps(names),
+        }
+        for key, value in meta.items():
+            prop = proto.metadata_props.add()
+            prop.key, prop.value = key, value
+        onnx.save(proto, tmp)
+        os.replace(tmp, output)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return output
+
+
+def cli_export_onnx(args) -> int:
+    path = export_onnx(args.model, args.output)
+    print(f"wrote {path}")
+    return 0
