@@ -1,0 +1,765 @@
+"""Training (DESIGN steps 6-8): prepared records + an avatar → a checkpoint.
+
+``train(prepared, run_dir, ...)`` builds the targets of step 6, splits the utterances
+(speaker-disjoint with several speakers, utterance-disjoint and seeded with one), trains the
+network of step 7 with the losses of step 8 and keeps in ``run_dir``:
+
+- ``config.json``: the resolved training configuration (and the split),
+- ``log.csv``: one row per epoch (losses, validation lip error, learning rate, seconds),
+- ``last.pt``: model, optimiser, scheduler and counters after the last finished epoch,
+  for ``--resume``,
+- ``best/``: the best checkpoint on validation, a checkpoint folder ``load_checkpoint`` reads.
+
+Multi-process data parallel runs under ``torchrun`` (``LOCAL_RANK``/``WORLD_SIZE`` set):
+NCCL on GPUs, gloo on CPUs; rank 0 writes the run folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from avalips.errors import AvalipsError, require
+from avalips.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets
+from avalips.timebase import FPS
+
+MOUTH = slice(48, 68)  # 0-based mouth landmarks of the 68-point markup
+EYE_OUTER = (36, 45)  # outer eye corners, for the inter-ocular distance
+
+
+@dataclass
+class TrainConfig:
+    """Every training number; each can be overridden with ``--key=value``."""
+
+    # optimiser (DESIGN step 8)
+    lr: float = 1e-3
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    weight_decay: float = 1e-7
+    lr_factor: float = 0.5
+    lr_patience: int = 5
+    epochs: int = 400
+    early_stop: int = 20  # epochs without validation improvement before stopping
+    batch_size: int = 16  # whole utterances per batch
+    grad_clip: float = 0.0  # 0: off
+    # losses
+    phoneme_reg: bool = True
+    lambda1: float = 1.0
+    lambda2: float = 1.0
+    # network (DESIGN step 7)
+    conv_layers: int = 4
+    kernel_size: int = 3
+    channels: int = 256
+    lstm_hidden: int = 256
+    # targets (DESIGN step 6)
+    normalisation: str = "rest"
+    align: str = "rigid"
+    # data
+    seed: int = 0
+    val_fraction: float = 0.1  # of utterances, when there is one speaker
+    test_fraction: float = 0.1
+    limit: int = 0  # use only the first N utterances (0: all)
+    threads: int = 2
+    # augmentation (augment.py): each switchable
+    aug_speed: bool = False
+    aug_noise: bool = False
+    aug_silence: bool = False
+    aug_pitch: bool = False
+    aug_formant: bool = False
+    aug_copies: int = 2  # precomputed augmented copies per utterance and kind
+    aug_prob: float = 0.5  # chance that an utterance is replaced by an augmented copy
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def model_config(self, n_classes: int):
+        from avalips.model import ModelConfig
+
+        return ModelConfig(
+            conv_layers=self.conv_layers,
+            kernel_size=self.kernel_size,
+            channels=self.channels,
+            lstm_hidden=self.lstm_hidden,
+            n_classes=n_classes,
+            phoneme_head=self.phoneme_reg,
+        )
+
+
+def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> TrainConfig:
+    """``["--lr=3e-4", "--aug-speed", "--channels=128"]`` → a TrainConfig.
+
+    A bare ``--flag`` sets a boolean to True; ``--no-flag`` to False.
+    """
+    cfg = dataclasses.replace(base) if base else TrainConfig()
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for item in overrides:
+        if not item.startswith("--"):
+            raise AvalipsError(f"override '{item}' is not of the form --key=value")
+        key, sep, value = item[2:].partition("=")
+        key = key.replace("-", "_")
+        if not sep and key.startswith("no_") and key[3:] in fields:
+            key, value, sep = key[3:], "false", "="
+        if key not in fields:
+            raise AvalipsError(f"unknown training option '--{key}' (known: {', '.join(fields)})")
+        kind = type(getattr(TrainConfig(), key))
+        if not sep:
+            if kind is not bool:
+                raise AvalipsError(f"option '--{key}' needs a value (--{key}=...)")
+            value = "true"
+        try:
+            if kind is bool:
+                if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                    raise ValueError(value)
+                parsed = value.lower() in ("1", "true", "yes")
+            else:
+                parsed = kind(value)
+        except ValueError:
+            raise AvalipsError(f"option '--{key}': '{value}' is not a {kind.__name__}") from None
+        setattr(cfg, key, parsed)
+    _check_config(cfg)
+    return cfg
+
+
+def _check_config(cfg: TrainConfig) -> None:
+    if cfg.normalisation not in NORMALISATIONS:
+        raise AvalipsError(f"--normalisation must be one of {', '.join(NORMALISATIONS)}")
+    if cfg.align not in ALIGN_SUBSETS:
+        raise AvalipsError(f"--align must be one of {', '.join(ALIGN_SUBSETS)}")
+    for name in ("lr", "batch_size", "epochs", "channels", "lstm_hidden", "conv_layers"):
+        if getattr(cfg, name) <= 0:
+            raise AvalipsError(f"--{name} must be positive")
+    if not (0 <= cfg.val_fraction < 1 and 0 <= cfg.test_fraction < 1):
+        raise AvalipsError("--val-fraction and --test-fraction must lie in [0, 1)")
+
+
+# ---------------------------------------------------------------- splits
+
+
+def split_ids(
+    utterances: list[tuple[str, str]],
+    seed: int,
+    val_fraction: float = 0.1,
+    test_fraction: float = 0.1,
+) -> dict[str, list[str]]:
+    """``[(id, speaker)]`` → ``{"train", "val", "test": [ids]}``, seeded.
+
+    With three or more speakers the split is speaker-disjoint in GRID's proportions
+    (24/6/4 of 34 speakers); otherwise utterance-disjoint with the given fractions.
+    """
+    rng = np.random.default_rng(seed)
+    speakers = sorted({s for _, s in utterances})
+    out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    if len(speakers) >= 3:
+        order = [speakers[i] for i in rng.permutation(len(speakers))]
+        n_test = max(1, round(len(speakers) * 4 / 34))
+        n_val = max(1, round(len(speakers) * 6 / 34))
+        part = {s: "test" for s in order[:n_test]}
+        part.update({s: "val" for s in order[n_test : n_test + n_val]})
+        for uid, s in sorted(utterances):
+            out[part.get(s, "train")].append(uid)
+        return out
+    ids = sorted(uid for uid, _ in utterances)
+    order = [ids[i] for i in rng.permutation(len(ids))]
+    n_test = int(round(len(ids) * test_fraction))
+    n_val = int(round(len(ids) * val_fraction))
+    out["test"] = sorted(order[:n_test])
+    out["val"] = sorted(order[n_test : n_test + n_val])
+    out["train"] = sorted(order[n_test + n_val :])
+    return out
+
+
+# ---------------------------------------------------------------- data
+
+
+@dataclass
+class Utterance:
+    """One training item: raw features, targets and masks, all per frame."""
+
+    id: str
+    speaker: str
+    features: np.ndarray  # [T, 65] raw (not normalised)
+    targets: np.ndarray  # [T, 68, 2] avatar units, NaN where invalid
+    valid: np.ndarray  # [T] bool: landmarks usable
+    classes: np.ndarray  # [T] int64 viseme class of the aligned phone
+    source: str | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Utterance], dict]:
+    """Records of a store → Utterances with DESIGN step 6 targets, and the speaker norms."""
+    records = list(store.records)
+    if cfg.limit:
+        records = records[: cfg.limit]
+    if not records:
+        raise AvalipsError(f"{store.path}: the store holds no usable records")
+    targets, norms = make_targets(
+        records, neutral, normalisation=cfg.normalisation, subset=cfg.align
+    )
+    out = []
+    for r in records:
+        t = targets[r.id]
+        valid = np.asarray(r.valid, bool) & np.isfinite(t).all(axis=(1, 2))
+        out.append(
+            Utterance(
+                id=r.id,
+                speaker=r.speaker,
+                features=np.asarray(r.features, np.float32),
+                targets=np.nan_to_num(t),
+                valid=valid,
+                classes=vmap.phone_ids_to_classes(np.asarray(r.phones)).astype(np.int64),
+                source=_record_source(r),
+            )
+        )
+    return out, norms
+
+
+def _record_source(record) -> str | None:
+    meta = getattr(record, "meta", None)
+    if isinstance(meta, str):
+        try:
+            meta = json.loads(meta)
+        except ValueError:
+            return None
+    if isinstance(meta, dict):
+        return meta.get("source") or meta.get("audio") or meta.get("video")
+    return None
+
+
+def check_store(store, prepared: Path) -> None:
+    """Refuse a store whose features were made with another configuration than this code's."""
+    from avalips import timebase
+    from avalips.audio import FEATURE_DIM
+
+    info = getattr(store, "info", None)
+    if info is None:
+        path = Path(prepared) / "store.json"
+        info = json.loads(path.read_text()) if path.exists() else {}
+    fc = info.get("features") or info.get("feature_config") or {}
+    tb = fc.get("timebase", fc) if isinstance(fc, dict) else {}
+    for key in (
+        "SAMPLE_RATE",
+        "HOP",
+        "WINDOW",
+        "LOOKAHEAD",
+        "sample_rate",
+        "hop",
+        "window",
+        "lookahead",
+    ):
+        if key in tb and int(tb[key]) != int(getattr(timebase, key.upper())):
+            raise AvalipsError(
+                f"{prepared}: records were made with {key}={tb[key]}, this avalips uses "
+                f"{getattr(timebase, key.upper())}: prepare them again"
+            )
+    dim = fc.get("dim") or fc.get("n_features") or fc.get("feature_dim")
+    if dim is not None and int(dim) != FEATURE_DIM:
+        raise AvalipsError(
+            f"{prepared}: records carry {dim} features per frame, this avalips uses {FEATURE_DIM}"
+        )
+
+
+def _check_utterances(utts: list[Utterance], split: dict, prepared) -> None:
+    from avalips.audio import FEATURE_DIM
+
+    for u in utts:
+        if u.features.ndim != 2 or u.features.shape[1] != FEATURE_DIM:
+            raise AvalipsError(
+                f"{prepared}: record {u.id} has features of shape {u.features.shape}, "
+                f"expected [T, {FEATURE_DIM}]: another feature configuration"
+            )
+        if len(u.targets) != len(u.features):
+            raise AvalipsError(
+                f"{prepared}: record {u.id} has {len(u.targets)} landmark frames for {len(u.features)} feature frames"
+            )
+        if not np.isfinite(u.features).all():
+            raise AvalipsError(f"{prepared}: record {u.id} has non-finite features")
+    by_id = {u.id: u for u in utts}
+    for name in ("train", "val"):
+        if not split[name]:
+            raise AvalipsError(f"{prepared}: the {name} split is empty ({len(utts)} utterances)")
+        if sum(int(by_id[i].valid.sum()) for i in split[name]) == 0:
+            raise AvalipsError(f"{prepared}: no valid landmarks in the {name} split (all NaN)")
+
+
+def feature_stats(utts: list[Utterance]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and standard deviation over every frame of ``utts``."""
+    x = np.concatenate([u.features for u in utts]).astype(np.float64)
+    mean, std = x.mean(axis=0), x.std(axis=0)
+    return mean.astype(np.float32), np.maximum(std, 1e-6).astype(np.float32)
+
+
+def pad_batch(items: list[Utterance], mean: np.ndarray, std: np.ndarray):
+    """Whole utterances → padded torch tensors ``x [B,T,65]``, ``target [B,T,68,2]``,
+    ``valid [B,T]``, ``classes [B,T]``, ``mask [B,T]`` (real frames)."""
+    import torch
+
+    T = max(len(u.features) for u in items)
+    B = len(items)
+    x = np.zeros((B, T, mean.shape[0]), np.float32)
+    tgt = np.zeros((B, T, 68, 2), np.float32)
+    valid = np.zeros((B, T), bool)
+    mask = np.zeros((B, T), bool)
+    cls = np.zeros((B, T), np.int64)
+    for b, u in enumerate(items):
+        n = len(u.features)
+        x[b, :n] = (u.features - mean) / std
+        tgt[b, :n] = u.targets
+        valid[b, :n] = u.valid
+        mask[b, :n] = True
+        cls[b, :n] = u.classes
+    return tuple(torch.from_numpy(a) for a in (x, tgt, valid, cls, mask))
+
+
+# ---------------------------------------------------------------- metrics
+
+
+def blend_project(alpha, P):
+    """``g(α)`` of DESIGN step 5 in torch: ``alpha [..., C]``, ``P [C, 68, 2]`` → ``[..., 68, 2]``."""
+    import torch
+
+    return P[0] + torch.einsum("...c,cpk->...pk", alpha[..., 1:], P[1:] - P[0])
+
+
+def lip_error_parts(pred, target, valid):
+    """Sum over valid frames of the per-frame lip error (fraction of IOD) and their count.
+
+    torch tensors ``pred, target [B,T,68,2]``, ``valid [B,T]``.
+    """
+    d = (pred[..., MOUTH, :] - target[..., MOUTH, :]).norm(dim=-1).mean(dim=-1)
+    iod = (target[..., EYE_OUTER[0], :] - target[..., EYE_OUTER[1], :]).norm(dim=-1)
+    e = d / iod.clamp_min(1e-9)
+    v = valid.float()
+    return float((e * v).sum()), float(v.sum())
+
+
+# ---------------------------------------------------------------- the loop
+
+
+class NonFiniteLoss(AvalipsError):
+    """The loss became NaN or infinite."""
+
+
+def _dist():
+    """(rank, world, local_rank) under torchrun, else (0, 1, 0)."""
+    if "LOCAL_RANK" in os.environ and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ["LOCAL_RANK"])
+    return 0, 1, 0
+
+
+def train(
+    prepared,
+    run_dir,
+    *,
+    config: TrainConfig | None = None,
+    avatar="default",
+    viseme_set="oculus15",
+    resume: bool = False,
+    progress: bool = True,
+    store=None,
+) -> Path:
+    """Train a model; returns the path of the best checkpoint folder (``run_dir/best``)."""
+    torch = require("torch", "train")
+    from avalips.losses import total_loss
+    from avalips.model import AvalipsNet
+
+    run_dir = Path(run_dir)
+    cfg = config or TrainConfig()
+    _check_config(cfg)
+    rank, world, local_rank = _dist()
+    torch.set_num_threads(max(1, cfg.threads))
+
+    # --- everything that can refuse happens before the first step
+    vmap = _viseme_map(viseme_set)
+    av = _avatar(avatar)
+    P = np.asarray(projection_for(av, vmap), np.float64)
+    store = store or _open_store(prepared)
+    check_store(store, Path(prepared))
+    utts, norms = load_utterances(store, vmap, P[0], cfg)
+    split = split_ids(
+        [(u.id, u.speaker) for u in utts], cfg.seed, cfg.val_fraction, cfg.test_fraction
+    )
+    _check_utterances(utts, split, prepared)
+    by_id = {u.id: u for u in utts}
+    train_u = [by_id[i] for i in split["train"]]
+    val_u = [by_id[i] for i in split["val"]]
+    mean, std = feature_stats(train_u)
+
+    resolved = {
+        "format": "avalips.run",
+        "prepared": str(prepared),
+        "avatar": {"name": av.name, "sha256": av.sha256},
+        "viseme_map": vmap.to_dict(),
+        "train": cfg.to_dict(),
+        "split": split,
+        "speaker_norms": {s: n.to_dict() for s, n in norms.items()},
+    }
+    if resume:
+        old = _read_json(run_dir / "config.json")
+        for key in ("avatar", "split", "viseme_map"):
+            if old.get(key) != json.loads(json.dumps(resolved[key])):
+                raise AvalipsError(
+                    f"{run_dir}: cannot resume: the run was started with another {key.replace('_', ' ')}"
+                )
+        if old.get("train") != resolved["train"]:
+            diff = [
+                k for k in resolved["train"] if old.get("train", {}).get(k) != resolved["train"][k]
+            ]
+            raise AvalipsError(f"{run_dir}: cannot resume with other options ({', '.join(diff)})")
+        if not (run_dir / "last.pt").exists():
+            raise AvalipsError(f"{run_dir}: nothing to resume (no last.pt)")
+    elif (run_dir / "last.pt").exists():
+        raise AvalipsError(f"{run_dir}: already holds a run; use --resume or another folder")
+
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    torch.manual_seed(cfg.seed)
+    model_cfg = cfg.model_config(vmap.n_classes)
+    net = AvalipsNet(model_cfg).to(device)
+    model = net
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(
+            net, device_ids=[local_rank] if device.type == "cuda" else None
+        )
+    opt = torch.optim.Adam(
+        net.parameters(),
+        lr=cfg.lr,
+        betas=(cfg.beta1, cfg.beta2),
+        eps=cfg.eps,
+        weight_decay=cfg.weight_decay,
+    )
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience
+    )
+    Pt = torch.tensor(P, dtype=torch.float32, device=device)
+
+    augmenter = None
+    if any((cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)):
+        from avalips.augment import Augmenter
+
+        augmenter = Augmenter(cfg, run_dir / "augment_cache" if rank == 0 else None)
+        augmenter.prepare(train_u, progress=progress and rank == 0)
+
+    start_epoch, best, best_epoch = 0, math.inf, -1
+    if resume:
+        state = torch.load(run_dir / "last.pt", map_location=device, weights_only=False)
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start_epoch, best, best_epoch = state["epoch"] + 1, state["best"], state["best_epoch"]
+        torch.set_rng_state(state["torch_rng"])
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(run_dir / "config.json", resolved)
+        _truncate_log(run_dir / "log.csv", start_epoch)
+
+    tqdm = require("tqdm", "train").tqdm
+    writer = _tensorboard(run_dir) if rank == 0 else None
+    rng = np.random.default_rng(cfg.seed + 1000 * start_epoch + rank)
+    lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
+    training_summary = {
+        "prepared": str(prepared),
+        "utterances": {k: len(v) for k, v in split.items()},
+        "split_seed": cfg.seed,
+        "test_ids": split["test"],
+        "val_ids": split["val"],
+        "normalisation": cfg.normalisation,
+        "align": cfg.align,
+        "speakers": sorted(norms),
+        "speaker_norms": {s: n.to_dict() for s, n in norms.items()},
+        "config": cfg.to_dict(),
+    }
+
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        order = rng.permutation(len(train_u))
+        batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
+        batches = batches[rank::world]
+        sums = {"loss": 0.0, "land": 0.0, "phone": 0.0, "reg": 0.0}
+        frames = 0
+        bar = tqdm(
+            batches, desc=f"epoch {epoch}", leave=False, disable=not (progress and rank == 0)
+        )
+        for b, idx in enumerate(bar):
+            items = [train_u[i] for i in idx]
+            if augmenter is not None:
+                items = [augmenter.pick(u, rng) for u in items]
+            x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
+            alpha, logp = model(x)
+            loss, parts = total_loss(
+                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1]
+            )
+            if not torch.isfinite(loss):
+                raise NonFiniteLoss(
+                    f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, batch {b}; "
+                    f"the last good checkpoint is {run_dir / 'last.pt'}"
+                )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            opt.step()
+            sums["loss"] += float(loss.detach()) * len(items)
+            for k in ("land", "phone", "reg"):
+                if k in parts:
+                    sums[k] += float(parts[k]) * len(items)
+            frames += int(mask.sum())
+            bar.set_postfix(land=f"{float(parts.get('land', loss)):.4f}")
+        n_train = sum(len(batches[i]) for i in range(len(batches)))
+        val = evaluate_split(net, val_u, mean, std, Pt, lam, cfg.batch_size, device)
+        sched.step(val["land"])
+        seconds = time.perf_counter() - t0
+        row = {
+            "epoch": epoch,
+            "train_loss": sums["loss"] / n_train,
+            "train_land": sums["land"] / n_train,
+            "train_phone": sums["phone"] / n_train,
+            "train_reg": sums["reg"] / n_train,
+            "val_loss": val["loss"],
+            "val_land": val["land"],
+            "val_lip_error_pct": val["lip_error_pct"],
+            "val_class_acc": val["class_acc"],
+            "lr": opt.param_groups[0]["lr"],
+            "seconds": seconds,
+            "frames_per_s": frames * world / seconds,
+        }
+        improved = val["land"] < best
+        if improved:
+            best, best_epoch = val["land"], epoch
+        if rank == 0:
+            if improved:
+                _save_best(
+                    run_dir / "best",
+                    net,
+                    model_cfg,
+                    vmap,
+                    mean,
+                    std,
+                    av,
+                    training_summary,
+                    epoch,
+                    val,
+                )
+            _append_log(run_dir / "log.csv", row)
+            if writer is not None:
+                for k, v in row.items():
+                    if k != "epoch":
+                        writer.add_scalar(k, v, epoch)
+            tmp = run_dir / "last.pt.tmp"
+            torch.save(
+                {
+                    "model": net.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(),
+                    "epoch": epoch,
+                    "best": best,
+                    "best_epoch": best_epoch,
+                    "torch_rng": torch.get_rng_state(),
+                },
+                tmp,
+            )
+            os.replace(tmp, run_dir / "last.pt")
+            if progress:
+                print(
+                    f"epoch {epoch}: train land {row['train_land']:.4f}  val land {val['land']:.4f}  "
+                    f"val lip {val['lip_error_pct']:.3f}%  lr {row['lr']:.2g}  {seconds:.1f}s"
+                    + ("  *" if improved else ""),
+                    flush=True,
+                )
+        if epoch - best_epoch >= cfg.early_stop:
+            break
+    if writer is not None:
+        writer.close()
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return run_dir / "best"
+
+
+def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device) -> dict:
+    """Mean losses, lip error (% IOD) and class accuracy of ``net`` over ``utts`` in eval mode."""
+    import torch
+
+    from avalips.losses import total_loss
+
+    net.eval()
+    sums = {"loss": 0.0, "land": 0.0}
+    err, nerr, correct, total = 0.0, 0.0, 0, 0
+    with torch.no_grad():
+        for i in range(0, len(utts), batch_size):
+            items = utts[i : i + batch_size]
+            x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
+            alpha, logp = net(x)
+            loss, parts = total_loss(
+                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1]
+            )
+            sums["loss"] += float(loss.detach()) * len(items)
+            sums["land"] += float(parts.get("land", loss)) * len(items)
+            e, n = lip_error_parts(blend_project(alpha, Pt), tgt, valid)
+            err, nerr = err + e, nerr + n
+            if logp is not None:
+                correct += int(((logp.argmax(-1) == cls) & mask).sum())
+                total += int(mask.sum())
+    net.train()
+    return {
+        "loss": sums["loss"] / len(utts),
+        "land": sums["land"] / len(utts),
+        "lip_error_pct": 100.0 * err / max(nerr, 1.0),
+        "class_acc": correct / total if total else float("nan"),
+    }
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def projection_for(avatar, vmap) -> np.ndarray:
+    """``P [N+1, 68, 2]`` of the avatar for the map: its own viseme shapes, or, for a derived map
+    carrying per-class shape recipes, the recipes' mixes of the avatar's ARKit-style shapes."""
+    recipes = getattr(vmap, "shapes", None) or _map_recipes(vmap)
+    if recipes and avatar.missing_shapes(vmap):
+        from avalips.derive import recipe_projection
+
+        return recipe_projection(avatar, vmap, recipes)
+    return avatar.projection(vmap)
+
+
+def _map_recipes(vmap) -> dict | None:
+    src = getattr(vmap, "source", None)
+    if src and str(src).endswith(".json") and Path(src).exists():
+        try:
+            return json.loads(Path(src).read_text()).get("shapes")
+        except ValueError:
+            return None
+    return None
+
+
+def _avatar(avatar):
+    if isinstance(avatar, (str, Path)):
+        from avalips.avatar import load_avatar
+
+        return load_avatar(avatar)
+    return avatar
+
+
+def _open_store(prepared):
+    from avalips.dataset import open_store
+
+    return open_store(prepared)
+
+
+def _viseme_map(name_or_path):
+    if hasattr(name_or_path, "phone_ids_to_classes"):
+        return name_or_path
+    from avalips.phonemes import load_viseme_map
+
+    return load_viseme_map(str(name_or_path))
+
+
+def _save_best(path: Path, net, model_cfg, vmap, mean, std, avatar, summary, epoch, val) -> None:
+    from avalips.checkpoint import save_checkpoint
+
+    training = dict(summary, best_epoch=epoch, val=val)
+    save_checkpoint(
+        path,
+        model_cfg,
+        net.state_tensors(),
+        viseme_map=vmap,
+        feature_mean=mean,
+        feature_std=std,
+        avatar={"name": avatar.name, "sha256": avatar.sha256},
+        training=training,
+    )
+
+
+def _tensorboard(run_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    try:
+        return SummaryWriter(str(run_dir / "tb"))
+    except Exception:  # tensorboard installed but unusable: the CSV log is enough
+        return None
+
+
+def _append_log(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def _truncate_log(path: Path, start_epoch: int) -> None:
+    """On resume, drop log rows of epochs after the checkpoint (a run killed mid-epoch)."""
+    if not path.exists():
+        return
+    if start_epoch == 0:
+        path.unlink()
+        return
+    rows = read_log(path)
+    keep = [r for r in rows if int(r["epoch"]) < start_epoch]
+    path.unlink()
+    for r in keep:
+        _append_log(path, r)
+
+
+def read_log(path) -> list[dict]:
+    """The rows of a run's ``log.csv``, numbers as floats (epoch as int)."""
+    with Path(path).open() as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for r in rows:
+        out.append({k: (int(v) if k == "epoch" else float(v)) for k, v in r.items()})
+    return out
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise AvalipsError(f"{path}: cannot read the run's config ({exc})") from None
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def cli_train(args) -> int:
+    base = TrainConfig(phoneme_reg=not args.no_phoneme_reg)
+    cfg = parse_overrides(list(getattr(args, "overrides", []) or []), base)
+    best = train(
+        args.prepared,
+        args.output,
+        config=cfg,
+        avatar=args.avatar,
+        viseme_set=args.viseme_set,
+        resume=args.resume,
+        progress=True,
+    )
+    if _dist()[0] == 0:
+        print(f"best checkpoint: {best}")
+    return 0
+
+
+__all__ = ["TrainConfig", "parse_overrides", "split_ids", "train", "cli_train", "FPS"]

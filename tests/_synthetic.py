@@ -1,0 +1,114 @@
+"""A tiny synthetic prepared store and avatar for training/evaluation tests.
+
+The mouth opens with the loudness of a synthetic signal, so a model can learn it.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+N_PHONES = 40
+
+
+class FakeMap:
+    """Stand-in VisemeMap: 3 classes (sil, closed, open); phone ids 1..19 → 1, 20.. → 2."""
+
+    name = "fake3"
+    classes = ("sil", "A", "B")
+    n_classes = 3
+
+    def phone_ids_to_classes(self, ids):
+        ids = np.asarray(ids)
+        return np.where(ids == 0, 0, np.where(ids < 20, 1, 2))
+
+    def to_dict(self):
+        return {"name": self.name, "classes": list(self.classes)}
+
+
+class FakeAvatar:
+    name = "fake"
+    sha256 = "0" * 64
+
+    def __init__(self, seed=0):
+        rng = np.random.default_rng(seed)
+        base = rng.normal(0, 1, (68, 2))
+        base[36], base[45] = (-1.0, 0.5), (1.0, 0.5)  # IOD = 2
+        self.P = np.stack([base, base.copy(), base.copy()])
+        self.P[1, 48:68, 1] += 0.2  # class A lifts the mouth
+        self.P[2, 48:68, 1] -= 0.3  # class B opens it
+
+    def projection(self, vmap):
+        return self.P
+
+    def missing_shapes(self, vmap):
+        return []
+
+
+def make_store(n_utt=12, T=30, seed=0, avatar=None, speakers=("s1",)):
+    """Records whose landmarks follow the classes through the avatar (in pixels, y down)."""
+    avatar = avatar or FakeAvatar()
+    rng = np.random.default_rng(seed)
+    records = []
+    for i in range(n_utt):
+        phones = np.zeros(T, np.int16)
+        on = rng.integers(5, 10)
+        for t in range(on, T - 5):
+            phones[t] = 5 if (t // 4) % 2 else 25
+        cls = FakeMap().phone_ids_to_classes(phones)
+        up = avatar.P[cls]  # [T,68,2] avatar frame, rest = P0
+        px = (up * 50 + [180, 140]) * np.array([1.0, -1.0])
+        feats = rng.normal(0, 0.1, (T, 65)).astype(np.float32)
+        feats[:, 0] += 3.0 * (cls == 1) - 3.0 * (cls == 2)
+        feats[:, 1] += 2.0 * (cls > 0)
+        records.append(
+            SimpleNamespace(
+                id=f"u{i:03d}",
+                speaker=speakers[i % len(speakers)],
+                features=feats,
+                landmarks=px.astype(np.float32),
+                valid=np.ones(T, bool),
+                phones=phones,
+                meta="{}",
+            )
+        )
+    return SimpleNamespace(records=records, path="synthetic", info={})
+
+
+def _standin_procrustes():
+    """TEMPORARY until avalips.procrustes lands: the contract's align(), Kabsch + scale."""
+    import sys
+    import types
+
+    try:
+        import avalips.procrustes  # noqa: F401
+
+        return
+    except ModuleNotFoundError:
+        pass
+    mod = types.ModuleType("avalips.procrustes")
+    mod.RIGID_LANDMARKS = (0, 16, 28, 31, 35, 36, 39, 42, 45)
+
+    def align(src, dst, subset=mod.RIGID_LANDMARKS):
+        out = np.full(src.shape, np.nan)
+        idx = list(subset)
+        for f, s in enumerate(src):
+            a, b = s[idx], dst[idx]
+            if not np.isfinite(a).all():
+                continue
+            ma, mb = a.mean(0), b.mean(0)
+            A, B = a - ma, b - mb
+            U, S, Vt = np.linalg.svd(A.T @ B)
+            d = np.sign(np.linalg.det(U @ Vt))
+            D = np.diag([1.0, d])
+            R = U @ D @ Vt
+            scale = (S * [1.0, d]).sum() / (A**2).sum()
+            out[f] = (s - ma) @ R * scale + mb
+        return out
+
+    mod.align = align
+    sys.modules["avalips.procrustes"] = mod
+
+
+_standin_procrustes()

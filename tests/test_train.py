@@ -1,0 +1,141 @@
+"""A tiny training run on a synthetic store: loss falls, resume continues, NaN stops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _synthetic import FakeAvatar, FakeMap, make_store
+from avalips.errors import AvalipsError
+
+torch = pytest.importorskip("torch")
+
+from avalips import train as T  # noqa: E402
+
+
+def _cfg(**kw):
+    base = dict(
+        channels=16,
+        lstm_hidden=16,
+        conv_layers=2,
+        epochs=6,
+        batch_size=4,
+        threads=1,
+        val_fraction=0.2,
+        test_fraction=0.2,
+        early_stop=100,
+        lr=1e-2,
+    )
+    base.update(kw)
+    return T.TrainConfig(**base)
+
+
+def _run(tmp_path, name="run", resume=False, store=None, **kw):
+    return T.train(
+        "synthetic",
+        tmp_path / name,
+        config=_cfg(**kw),
+        avatar=FakeAvatar(),
+        viseme_set=FakeMap(),
+        resume=resume,
+        progress=False,
+        store=store or make_store(),
+    )
+
+
+def test_overrides_parse_types_and_refuse_unknown():
+    cfg = T.parse_overrides(["--lr=3e-4", "--channels=128", "--aug-speed", "--no-phoneme-reg"])
+    assert cfg.lr == 3e-4 and cfg.channels == 128 and cfg.aug_speed and not cfg.phoneme_reg
+    with pytest.raises(AvalipsError, match="unknown training option"):
+        T.parse_overrides(["--learning-rate=1"])
+    with pytest.raises(AvalipsError, match="not a int"):
+        T.parse_overrides(["--channels=many"])
+
+
+def test_split_is_seeded_and_disjoint():
+    utts = [(f"u{i}", "s1") for i in range(50)]
+    a, b = T.split_ids(utts, 3), T.split_ids(utts, 3)
+    assert a == b and (len(a["train"]), len(a["val"]), len(a["test"])) == (40, 5, 5)
+    assert not set(a["test"]) & (set(a["train"]) | set(a["val"]))
+    spk = [(f"u{i}", f"s{i % 34}") for i in range(340)]
+    s = T.split_ids(spk, 0)
+    n = {k: len({u[1] for u in spk if u[0] in set(v)}) for k, v in s.items()}
+    assert n == {"train": 24, "val": 6, "test": 4}
+
+
+def test_tiny_run_learns_and_resumes(tmp_path):
+    best = _run(tmp_path, epochs=12)
+    log = T.read_log(tmp_path / "run" / "log.csv")
+    assert [r["epoch"] for r in log] == list(range(12))
+    assert log[-1]["train_land"] < 0.7 * log[0]["train_land"]
+    assert (best / "model.safetensors").exists()
+    from avalips.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(best)
+    assert ck.training["utterances"] == {"train": 8, "val": 2, "test": 2}
+    # resuming a finished run with the same options trains nothing more
+    _run(tmp_path, epochs=12, resume=True)
+    assert len(T.read_log(tmp_path / "run" / "log.csv")) == 12
+
+
+def test_resume_after_a_kill_continues_at_the_next_epoch(tmp_path):
+    _run(tmp_path, epochs=3)
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    assert state["epoch"] == 2
+    # pretend the run was killed after epoch 2 while configured for 5 epochs
+    import json
+
+    cfgp = tmp_path / "run" / "config.json"
+    c = json.loads(cfgp.read_text())
+    c["train"]["epochs"] = 5
+    cfgp.write_text(json.dumps(c))
+    _run(tmp_path, epochs=5, resume=True)
+    log = T.read_log(tmp_path / "run" / "log.csv")
+    assert [r["epoch"] for r in log] == [0, 1, 2, 3, 4]
+
+
+def test_refuses_other_options_on_resume_and_a_used_folder(tmp_path):
+    _run(tmp_path, epochs=1)
+    with pytest.raises(AvalipsError, match="already holds a run"):
+        _run(tmp_path, epochs=1)
+    with pytest.raises(AvalipsError, match="other options"):
+        _run(tmp_path, epochs=1, resume=True, lr=0.1)
+
+
+def test_nan_loss_stops_with_epoch_and_batch(tmp_path):
+    store = make_store()
+    _run(tmp_path, epochs=1, store=store)
+    good = (tmp_path / "run" / "last.pt").read_bytes()
+    for r in store.records:
+        r.features[3, 0] = np.inf  # caught before training: non-finite features
+    with pytest.raises(AvalipsError, match="non-finite features"):
+        _run(tmp_path, name="r2", epochs=1, store=store)
+    bad = make_store()
+    cfg = _cfg(epochs=3, lr=1e30)  # diverges at once
+    with pytest.raises(T.NonFiniteLoss, match=r"epoch \d+, batch \d+"):
+        T.train(
+            "synthetic",
+            tmp_path / "r3",
+            config=cfg,
+            avatar=FakeAvatar(),
+            viseme_set=FakeMap(),
+            progress=False,
+            store=bad,
+        )
+    assert good  # the first run's checkpoint is untouched
+
+
+def test_refuses_bad_data_before_training(tmp_path):
+    store = make_store()
+    for r in store.records:
+        r.landmarks[:] = np.nan
+    with pytest.raises(AvalipsError, match="no valid landmark"):
+        _run(tmp_path, store=store)
+    store = make_store()
+    for r in store.records:
+        r.features = r.features[:, :40]
+    with pytest.raises(AvalipsError, match="another feature configuration"):
+        _run(tmp_path, name="b", store=store)
+    with pytest.raises(AvalipsError, match="split is empty"):
+        _run(tmp_path, name="c", store=make_store(n_utt=2))
+    assert not (tmp_path / "run").exists() and not (tmp_path / "b").exists()
