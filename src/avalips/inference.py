@@ -1,0 +1,807 @@
+"""Audio → viseme weights, offline or streaming, on one code path (DESIGN step 9).
+
+Every sample goes the same way: (resampling to 25 kHz) → :class:`audio.FeatureStream` →
+the engine (the numpy network of ``engine.py``, state carried across calls) →
+:class:`postprocess.PostProcess` (stateful) → weights in the avatar's morph-target names.
+:func:`animate` pushes a file through that pipeline in bounded chunks; :class:`Streamer`
+pushes whatever the caller hands it. So the offline result *is* a streamed result, and a
+file resampled by :func:`audio.iter_audio` meets the same soxr stream resampler as a
+:class:`Streamer` at the file's rate.
+
+>>> import avalips
+>>> anim = avalips.animate("speech.wav")
+>>> anim.weights.shape, anim.shapes[:2], anim.fps
+((275, 15), ['viseme_sil', 'viseme_PP'], 25)
+>>> s = avalips.Streamer(sample_rate=16000)
+>>> for frame in s.push(chunk): ...          # float32 mono PCM, any length
+>>> rest = s.flush()
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import math
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from avalips.errors import AvalipsError, require
+from avalips.postprocess import SILENCE_GATE_DB, PostProcess
+from avalips.timebase import FPS, LOOKAHEAD_MS, SAMPLE_RATE, frame_time
+
+ENGINES = ("numpy", "torch")
+CHUNK_SECONDS = 30.0  # offline: audio decoded and analysed per piece (bounded memory)
+_GENERIC_SIL = "viseme_sil"
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass
+class Frame:
+    """One streamed frame: its number, its time ``index / 25`` s and ``weights [K]``
+    (in :attr:`Streamer.shapes` order)."""
+
+    index: int
+    time_s: float
+    weights: np.ndarray
+
+
+@dataclass
+class Latency:
+    """What a streamed frame waits for, in ms: the lookahead inside its feature window,
+    audio held back before analysis (the resampler's filter), and the measured compute."""
+
+    lookahead_ms: float
+    buffering_ms: float
+    compute_ms: float
+
+    @property
+    def total_ms(self) -> float:
+        return self.lookahead_ms + self.buffering_ms + self.compute_ms
+
+
+@dataclass
+class Animation:
+    """Viseme weights of a clip: ``weights [T, K]`` float32 in [0, 1], row ``t`` at time
+    ``start_s + t / fps``, column ``k`` driving morph target ``shapes[k]``.
+
+    ``classes`` are the viseme set's classes (``classes[0]`` silence); ``shapes`` are the
+    avatar's targets for classes 1..N in class order, preceded by the silence target
+    (``viseme_sil``, receiving alpha_0) when the avatar has one. ``model_info`` is
+    ``{"name", "sha256"}``; ``source`` ``{"audio", "duration_s", "sample_rate"}``.
+    """
+
+    weights: np.ndarray
+    shapes: list[str]
+    fps: int = FPS
+    start_s: float = 0.0
+    viseme_set: str = "oculus15"
+    classes: tuple[str, ...] = ()
+    lookahead_ms: int = LOOKAHEAD_MS
+    model_info: dict[str, str] = field(default_factory=dict)
+    source: dict[str, Any] = field(default_factory=dict)
+    avatar: Any = field(default=None, repr=False)  # the Avatar it was made for (glb export)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.weights.shape[0])
+
+    @property
+    def times(self) -> np.ndarray:
+        """``[T]`` seconds of each row."""
+        return self.start_s + np.arange(self.n_frames) / self.fps
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.source.get("duration_s") or self.n_frames / self.fps)
+
+    def alpha(self) -> np.ndarray:
+        """``[T, N+1]`` weights of every class (alpha_0 rebuilt when no shape carries it)."""
+        n = len(self.classes)
+        if n == 0:
+            raise AvalipsError("animation does not record its viseme classes")
+        if len(self.shapes) == n:
+            return self.weights.astype(np.float32)
+        if len(self.shapes) != n - 1:
+            raise AvalipsError(f"animation has {len(self.shapes)} shapes for {n} classes")
+        rest = np.clip(1.0 - self.weights.sum(axis=1, keepdims=True), 0.0, 1.0)
+        return np.concatenate([rest, self.weights], axis=1).astype(np.float32)
+
+    def save(self, path, format: str | None = None, avatar=None, audio=None) -> Path:
+        """Write to ``path`` in ``format`` (default: from the suffix; see :mod:`avalips.export`).
+
+        ``avatar`` (an Avatar or name) and ``audio`` (source file) are used by the ``glb``
+        format; they default to what the animation was made from.
+        """
+        from avalips import export
+
+        return export.save(self, path, format=format, avatar=avatar, audio_path=audio)
+
+    @classmethod
+    def load(cls, path) -> Animation:
+        """Read an animation JSON written by :meth:`save`."""
+        from avalips import export
+
+        return export.load_json(path)
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+
+class _TorchEngine:
+    """The torch reference network behind the numpy engine's interface (``--engine torch``)."""
+
+    def __init__(self, ckpt) -> None:
+        self.torch = require("torch", "train")
+        from avalips.model import AvalipsNet
+
+        self.net = AvalipsNet.from_checkpoint(ckpt).eval()
+        self.mean = ckpt.feature_mean.astype(np.float32)
+        self.std = ckpt.feature_std.astype(np.float32)
+
+    def _norm(self, raw: np.ndarray):
+        return self.torch.from_numpy(((raw - self.mean) / self.std).astype(np.float32))
+
+    def run(self, raw: np.ndarray) -> np.ndarray:
+        with self.torch.no_grad():
+            return self.net(self._norm(raw)[None])[0][0].numpy()
+
+    def init_state(self, batch: int = 1):
+        return self.net.init_state(batch)
+
+    def step(self, raw: np.ndarray, state):
+        with self.torch.no_grad():
+            alpha, state = self.net.step(self._norm(raw), state)
+        return alpha.numpy(), state
+
+
+def _viseme_map(vm) -> Any:
+    # checkpoint.py keeps a plain dict until phonemes.VisemeMap is importable
+    if isinstance(vm, Mapping):
+        return SimpleNamespace(
+            name=vm["name"],
+            classes=tuple(vm["classes"]),
+            **{k: v for k, v in vm.items() if k not in ("name", "classes")},
+        )
+    return vm
+
+
+class _Runtime:
+    """A loaded model, engine and avatar: what every stream of one configuration shares."""
+
+    def __init__(self, model, avatar, viseme_set, engine) -> None:
+        from avalips.checkpoint import load_checkpoint
+
+        self.ckpt = load_checkpoint(model)
+        self.viseme_map = _viseme_map(self.ckpt.viseme_map)
+        self.classes = tuple(self.viseme_map.classes)
+        if viseme_set is not None and viseme_set != self.viseme_map.name:
+            raise AvalipsError(
+                f"viseme set '{viseme_set}': model '{self.ckpt.name}' predicts the classes of "
+                f"'{self.viseme_map.name}' (choose a model trained on '{viseme_set}')"
+            )
+        self.engine = _make_engine(self.ckpt, engine)
+        self.avatar = _load_avatar(avatar)
+        if self.avatar is None:  # no avatar: the Oculus/ReadyPlayerMe naming
+            targets = [f"viseme_{c}" for c in self.classes[1:]]
+            sil = _GENERIC_SIL
+        else:
+            targets = list(self.avatar.viseme_shape_names(self.viseme_map))
+            sil = self.avatar.silence_target
+        self.shapes = ([sil] if sil else []) + targets
+        # column k of the output carries class columns[k]
+        self.columns = np.arange(0 if sil else 1, len(self.classes))
+
+    def gains(self, gains: Mapping[str, float] | None) -> np.ndarray | None:
+        """Per-class gains from ``{shape or class name: gain}``."""
+        if not gains:
+            return None
+        out = np.ones(len(self.classes), np.float32)
+        for name, g in gains.items():
+            if name in self.shapes:
+                cls = int(self.columns[self.shapes.index(name)])
+            elif name in self.classes:
+                cls = self.classes.index(name)
+            else:
+                raise AvalipsError(
+                    f"gain for '{name}': no such shape (shapes: {', '.join(self.shapes)})"
+                )
+            out[cls] = float(g)
+        return out
+
+    def advance(self, raw: np.ndarray, state) -> tuple[np.ndarray, Any]:
+        """``alpha [k, C]`` of ``k`` consecutive frames of one stream, continuing ``state``."""
+        if len(raw) == 0:
+            return np.zeros((0, len(self.classes)), np.float32), state
+        run_stream = getattr(self.engine, "run_stream", None)
+        if run_stream is not None:
+            return run_stream(raw, state)
+        if len(raw) > 1 and hasattr(self.engine, "_conv"):
+            return _numpy_run_stream(self.engine, raw, state)
+        out = np.empty((len(raw), len(self.classes)), np.float32)
+        for i in range(len(raw)):
+            a, state = self.engine.step(raw[i : i + 1], state)
+            out[i] = a[0]
+        return out, state
+
+
+def _numpy_run_stream(e, raw: np.ndarray, state) -> tuple[np.ndarray, Any]:
+    """``Engine.run`` continuing a batch-1 streaming state: ``(alpha [T, C], state)``.
+
+    TEMPORARY: engine.Engine offers ``run`` (from the zero state) and ``step`` (one frame);
+    offline chunks need the whole-sequence products *and* the carried state. This mirrors
+    ``Engine._lstm_outputs`` on the engine's own folded weights until the engine provides
+    ``run_stream(raw, state)`` itself (then this is unused). Equal to ``step`` frame by frame
+    (tests/test_inference.py checks it).
+    """
+    raw = np.asarray(raw, dtype=np.float32)
+    n_t = raw.shape[0]
+    y = (raw - e._mean) * e._inv_std
+    k = e._k
+    bufs = []
+    for (w, b), buf in zip(e._conv, state[:-2], strict=True):
+        n_in = y.shape[1]
+        padded = np.concatenate([buf[0], y])
+        bufs.append(np.ascontiguousarray(padded[n_t:])[None])
+        z = padded[0:n_t] @ w[0:n_in]
+        for j in range(1, k):
+            z += padded[j : j + n_t] @ w[j * n_in : (j + 1) * n_in]
+        z += b
+        y = np.maximum(z, 0.0, out=z)
+    h_n = e._hidden
+    gates_x = y @ e._w_ih
+    gates_x += e._b_lstm
+    out = np.empty((n_t, h_n), np.float32)
+    h, c = state[-2][0].copy(), state[-1][0].copy()
+    w_hh, tanh = e._w_hh, np.tanh
+    for t in range(n_t):
+        gates = tanh(gates_x[t] + h @ w_hh)
+        sig = gates[: 3 * h_n] * 0.5 + 0.5
+        c = sig[h_n : 2 * h_n] * c + sig[:h_n] * gates[3 * h_n :]
+        h = sig[2 * h_n :] * tanh(c)
+        out[t] = h
+    z = out @ e._w_alpha + e._b_alpha
+    z -= z.max(axis=1, keepdims=True)
+    np.exp(z, out=z)
+    z /= z.sum(axis=1, keepdims=True)
+    return z, (*bufs, h[None], c[None])
+
+
+def _make_engine(ckpt, engine):
+    if not isinstance(engine, str):
+        return engine  # an object with run / init_state / step (tests, custom engines)
+    if engine == "numpy":
+        from avalips.engine import Engine
+
+        return Engine(ckpt)
+    if engine == "torch":
+        return _TorchEngine(ckpt)
+    raise AvalipsError(f"engine '{engine}': expected one of {', '.join(ENGINES)}")
+
+
+def _load_avatar(avatar):
+    if avatar is None or not isinstance(avatar, (str, Path)):
+        return avatar
+    from avalips.avatar import load_avatar
+
+    return load_avatar(avatar)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_runtime(model, avatar, viseme_set, engine) -> _Runtime:
+    return _Runtime(model, avatar, viseme_set, engine)
+
+
+def _runtime(model, avatar, viseme_set, engine) -> _Runtime:
+    # Sessions of a server make one Streamer each: load model and avatar once per configuration.
+    key = (model, avatar, viseme_set, engine)
+    if all(isinstance(k, (str, type(None))) for k in key):
+        return _cached_runtime(*key)
+    return _Runtime(*key)
+
+
+def _check_rate(sample_rate) -> float:
+    ok = isinstance(sample_rate, (int, float, np.integer, np.floating)) and not isinstance(
+        sample_rate, bool
+    )
+    if (
+        not ok
+        or not math.isfinite(sample_rate)
+        or sample_rate <= 0
+        or int(sample_rate) != sample_rate
+    ):
+        raise AvalipsError(f"sample_rate {sample_rate!r}: must be a positive whole number of Hz")
+    return int(sample_rate)
+
+
+def _check_chunk(chunk) -> np.ndarray:
+    if not isinstance(chunk, np.ndarray):
+        raise AvalipsError(
+            f"audio chunk: expected a numpy float32 array, got {type(chunk).__name__}"
+        )
+    if chunk.dtype != np.float32:
+        raise AvalipsError(f"audio chunk: expected float32 samples, got {chunk.dtype}")
+    if chunk.ndim != 1:
+        raise AvalipsError(f"audio chunk: expected mono 1-D samples, got shape {chunk.shape}")
+    if not np.isfinite(chunk).all():
+        raise AvalipsError("audio chunk: contains NaN or infinite samples")
+    return chunk
+
+
+class _Stream:
+    """One signal through resampler → features → engine → post-processing."""
+
+    def __init__(self, rt: _Runtime, sample_rate: int, post: dict) -> None:
+        from avalips.audio import FeatureStream
+
+        self.rt = rt
+        self.sample_rate = sample_rate
+        self._post_args = post
+        self.features = FeatureStream()
+        self.post = PostProcess(**post)
+        self.reset()
+
+    def reset(self) -> None:
+        from avalips.audio import StreamResampler
+
+        self.resampler = (
+            StreamResampler(self.sample_rate) if self.sample_rate != SAMPLE_RATE else None
+        )
+        self.features.reset()
+        self.post.reset()
+        self.state = self.rt.engine.init_state(1)
+        self.frames = 0
+        self.samples_in = 0
+        self.samples_out = 0
+        self.held_ms = 0.0
+        self.flushed = False
+
+    def analyse(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Features ``[k, 65]`` and window RMS ``[k]`` of the frames ``x`` completes."""
+        y = self.resampler.push(x) if self.resampler is not None else x
+        self.samples_in += len(x)
+        self.samples_out += len(y)
+        self.held_ms = max(
+            self.held_ms,
+            1000.0 * (self.samples_in / self.sample_rate - self.samples_out / SAMPLE_RATE),
+        )
+        return self.features.push(y), self.features.last_rms
+
+    def analyse_end(self) -> tuple[np.ndarray, np.ndarray]:
+        """Features and RMS of every frame left at the end of the signal."""
+        parts = []
+        if self.resampler is not None:
+            tail = self.resampler.flush()
+            self.samples_out += len(tail)
+            parts.append((self.features.push(tail), self.features.last_rms))
+        parts.append((self.features.flush(), self.features.last_rms))
+        self.flushed = True
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def finish(self, alpha: np.ndarray, rms: np.ndarray) -> np.ndarray:
+        """Post-process ``alpha [k, C]`` and pick the output columns: ``[k, K]``."""
+        w = self.post(alpha, rms)[:, self.rt.columns]
+        self.frames += len(w)
+        return w
+
+    def run(self, feats: np.ndarray, rms: np.ndarray) -> np.ndarray:
+        alpha, self.state = self.rt.advance(feats, self.state)
+        return self.finish(alpha, rms)
+
+
+def _post_args(rt: _Runtime, smoothing_ms, silence_gate_db, gains, clamp=True) -> dict:
+    return {
+        "clamp": clamp,
+        "silence_gate_db": silence_gate_db,
+        "smoothing_ms": float(smoothing_ms),
+        "gains": rt.gains(gains),
+    }
+
+
+# --------------------------------------------------------------------------- offline
+
+
+def animate(
+    audio,
+    *,
+    model="default",
+    avatar="default",
+    viseme_set: str | None = None,
+    sample_rate: int | None = None,
+    smoothing_ms: float = 0.0,
+    silence_gate_db: float | None = SILENCE_GATE_DB,
+    gains: Mapping[str, float] | None = None,
+    engine="numpy",
+    progress: bool = False,
+    chunk_seconds: float = CHUNK_SECONDS,
+) -> Animation:
+    """Animate a whole recording: the weights of every frame of ``audio``.
+
+    ``audio`` is a path to any audio or video file (decoded and analysed in pieces of
+    ``chunk_seconds``, so an hour-long file runs in bounded memory), or a 1-D float32
+    array at ``sample_rate`` Hz (default 25 000). ``model``: checkpoint folder or name
+    ("default", "tiny-random"); ``avatar``: avatar file, name or None (then the shapes are
+    named ``viseme_sil``, ``viseme_PP``, ...); ``viseme_set``: must be the model's when given.
+    Post-processing: ``smoothing_ms`` (0 = off), ``silence_gate_db`` (None = off),
+    ``gains`` ``{shape or class name: gain}``. ``engine``: "numpy" (light runtime) or
+    "torch" (the reference). ``progress`` draws a tqdm bar over the audio's seconds.
+
+    Equal, to float precision, to pushing the same audio through a :class:`Streamer` at
+    the same rate in any chunking and calling ``flush()``.
+    """
+    rt = _runtime(model, avatar, viseme_set, engine)
+    post = _post_args(rt, smoothing_ms, silence_gate_db, gains)
+    if isinstance(audio, (str, Path)):
+        from avalips.audio import iter_audio
+
+        path = Path(audio)
+        chunks: Iterable[np.ndarray] = iter_audio(path, chunk_seconds=chunk_seconds)
+        stream = _Stream(rt, SAMPLE_RATE, post)  # iter_audio resampled with the same stream
+        native = _native_rate(path)
+        source = {"audio": str(audio), "sample_rate": native}
+        total = _duration(path)
+    else:
+        rate = _check_rate(SAMPLE_RATE if sample_rate is None else sample_rate)
+        x = _check_chunk(np.asarray(audio)) if isinstance(audio, np.ndarray) else None
+        if x is None:
+            raise AvalipsError(
+                f"audio: expected a file path or a float32 array, got {type(audio).__name__}"
+            )
+        if len(x) == 0:
+            raise AvalipsError("audio: no samples")
+        step = max(1, int(chunk_seconds * rate))
+        chunks = (x[i : i + step] for i in range(0, len(x), step))
+        stream = _Stream(rt, rate, post)
+        source = {"audio": None, "sample_rate": rate}
+        total = len(x) / rate
+    weights = []
+    bar = _progress(total, progress)
+    try:
+        for chunk in chunks:
+            weights.append(stream.run(*stream.analyse(chunk)))
+            if bar is not None:
+                bar.update(len(chunk) / stream.sample_rate)
+        weights.append(stream.run(*stream.analyse_end()))
+    finally:
+        if bar is not None:
+            bar.close()
+    n_in = stream.samples_in
+    source["duration_s"] = n_in / stream.sample_rate
+    return Animation(
+        weights=np.concatenate(weights).astype(np.float32),
+        shapes=list(rt.shapes),
+        viseme_set=rt.viseme_map.name,
+        classes=rt.classes,
+        model_info=rt.ckpt.info(),
+        source=source,
+        avatar=rt.avatar,
+    )
+
+
+def _native_rate(path: Path) -> int | None:
+    try:
+        import soundfile
+
+        return int(soundfile.info(str(path)).samplerate)
+    except Exception:  # not a soundfile format (video, mp4 audio): the rate is PyAV's business
+        return None
+
+
+def _duration(path: Path) -> float | None:
+    try:
+        import soundfile
+
+        return float(soundfile.info(str(path)).duration)
+    except Exception:
+        return None
+
+
+def _progress(total, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        unit="s",
+        unit_scale=True,
+        desc="animate",
+        leave=False,
+        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
+    )
+
+
+# --------------------------------------------------------------------------- streaming
+
+
+class Streamer:
+    """Real-time animation: push PCM as it arrives, get each frame once its lookahead is in.
+
+    ``Streamer(sample_rate=16000)`` accepts float32 mono chunks of any length at that rate
+    (resampled to 25 kHz with soxr's stream resampler). :meth:`push` returns every frame
+    whose 130 ms of lookahead has arrived; :meth:`flush` the rest at the end of the stream;
+    :meth:`reset` starts a new one. Model, avatar and post-processing options are those of
+    :func:`animate`, and so are the numbers: streaming a clip in any chunking gives the
+    offline weights.
+
+    A bad chunk (not float32, not 1-D, NaN/inf) raises AvalipsError and changes nothing:
+    the next good chunk continues as if the bad one never came.
+    """
+
+    def __init__(
+        self,
+        sample_rate: int = SAMPLE_RATE,
+        *,
+        model="default",
+        avatar="default",
+        viseme_set: str | None = None,
+        smoothing_ms: float = 0.0,
+        silence_gate_db: float | None = SILENCE_GATE_DB,
+        gains: Mapping[str, float] | None = None,
+        engine="numpy",
+    ) -> None:
+        rate = _check_rate(sample_rate)
+        self._rt = _runtime(model, avatar, viseme_set, engine)
+        self._stream = _Stream(
+            self._rt, rate, _post_args(self._rt, smoothing_ms, silence_gate_db, gains)
+        )
+        self._compute = collections.deque(maxlen=512)  # seconds per frame, recent pushes
+
+    @property
+    def sample_rate(self) -> int:
+        return self._stream.sample_rate
+
+    @property
+    def shapes(self) -> list[str]:
+        """Morph-target names, the order of every :attr:`Frame.weights`."""
+        return list(self._rt.shapes)
+
+    @property
+    def model_info(self) -> dict[str, str]:
+        return self._rt.ckpt.info()
+
+    @property
+    def frames_emitted(self) -> int:
+        return self._stream.frames
+
+    def push(self, chunk: np.ndarray) -> list[Frame]:
+        """Add float32 mono samples (any count); the frames now complete, oldest first."""
+        chunk = _check_chunk(chunk)
+        if self._stream.flushed:
+            raise AvalipsError("Streamer.push after flush(): call reset() to start a new stream")
+        return self._emit(*self._stream.analyse(chunk))
+
+    def flush(self) -> list[Frame]:
+        """End of stream: the remaining frames (the last windows padded with silence)."""
+        if self._stream.flushed:
+            return []
+        return self._emit(*self._stream.analyse_end())
+
+    def reset(self) -> None:
+        """Forget everything: the next push starts a new stream at frame 0."""
+        self._stream.reset()
+
+    @property
+    def latency(self) -> Latency:
+        """Lookahead (130 ms), buffering (the resampler's worst hold-back so far) and the
+        median measured compute per frame of recent pushes."""
+        compute = float(np.median(self._compute)) * 1000 if self._compute else 0.0
+        return Latency(LOOKAHEAD_MS, self._stream.held_ms, compute)
+
+    def _emit(self, feats: np.ndarray, rms: np.ndarray) -> list[Frame]:
+        if len(feats) == 0:
+            return []
+        first = self._stream.frames
+        t0 = time.perf_counter()
+        w = self._stream.run(feats, rms)
+        self._compute.append((time.perf_counter() - t0) / len(w))
+        return [Frame(first + i, frame_time(first + i), w[i]) for i in range(len(w))]
+
+
+# --------------------------------------------------------------------------- many streams
+
+
+def _take(state, idx):
+    if isinstance(state, np.ndarray):
+        return state[idx]
+    if isinstance(state, dict):
+        return {k: _take(v, idx) for k, v in state.items()}
+    return type(state)(_take(s, idx) for s in state)
+
+
+def _put(state, idx, sub) -> None:
+    if isinstance(state, np.ndarray):
+        state[idx] = sub
+    elif isinstance(state, dict):
+        for k in state:
+            _put(state[k], idx, sub[k])
+    else:
+        for s, t in zip(state, sub, strict=True):
+            _put(s, idx, t)
+
+
+def _cat(a, b):
+    if isinstance(a, np.ndarray):
+        return np.concatenate([a, b])
+    if isinstance(a, dict):
+        return {k: _cat(a[k], b[k]) for k in a}
+    return type(a)(_cat(x, y) for x, y in zip(a, b, strict=True))
+
+
+class BatchedStreamer:
+    """Many independent streams, their network steps batched: one engine call per frame tick.
+
+    >>> bs = BatchedStreamer(sample_rate=16000)
+    >>> a, b = bs.open(), bs.open()
+    >>> bs.push(a, chunk_a); bs.push(b, chunk_b)     # analyse (features) only
+    >>> frames = bs.step()                           # {stream id: [Frame, ...]}
+    >>> rest = bs.flush(a)                           # end stream a: its last frames
+
+    Each stream gives exactly what its own :class:`Streamer` would (same options). The
+    engine's state must be numpy arrays (nested in tuples, lists or dicts) with the batch
+    on axis 0, as ``engine.Engine``'s are.
+    """
+
+    def __init__(
+        self,
+        sample_rate: int = SAMPLE_RATE,
+        *,
+        model="default",
+        avatar="default",
+        viseme_set: str | None = None,
+        smoothing_ms: float = 0.0,
+        silence_gate_db: float | None = SILENCE_GATE_DB,
+        gains: Mapping[str, float] | None = None,
+        engine="numpy",
+    ) -> None:
+        self.sample_rate = _check_rate(sample_rate)
+        self._rt = _runtime(model, avatar, viseme_set, engine)
+        self._post = _post_args(self._rt, smoothing_ms, silence_gate_db, gains)
+        self._streams: dict[int, _Stream] = {}
+        self._slot: dict[int, int] = {}  # stream id -> row of the batched state
+        self._free: list[int] = []
+        self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._state = None  # batched engine state, one row per slot
+        self._rows = 0
+        self._next_id = 0
+
+    @property
+    def shapes(self) -> list[str]:
+        return list(self._rt.shapes)
+
+    def __len__(self) -> int:
+        return len(self._streams)
+
+    def open(self, sample_rate: int | None = None) -> int:
+        """Start a stream (at ``sample_rate``, default the batch's); returns its id."""
+        rate = self.sample_rate if sample_rate is None else _check_rate(sample_rate)
+        sid = self._next_id
+        self._next_id += 1
+        stream = _Stream(self._rt, rate, self._post)
+        if self._free:
+            row = self._free.pop()
+            _put(self._state, [row], stream.state)
+        else:
+            row = self._rows
+            self._state = stream.state if self._state is None else _cat(self._state, stream.state)
+            self._rows += 1
+        self._streams[sid], self._slot[sid], self._pending[sid] = stream, row, []
+        return sid
+
+    def push(self, sid: int, chunk: np.ndarray) -> None:
+        """Analyse a chunk of stream ``sid``; its frames come out of the next :meth:`step`."""
+        stream = self._get(sid)
+        feats, rms = stream.analyse(_check_chunk(chunk))
+        if len(feats):
+            self._pending[sid].append((feats, rms))
+
+    def step(self) -> dict[int, list[Frame]]:
+        """Run every queued frame: tick ``j`` steps the ``j``-th queued frame of all streams
+        that have one, in one batched engine call. Returns ``{stream id: [Frame, ...]}``."""
+        queued = {}
+        for sid, parts in self._pending.items():
+            if parts:
+                queued[sid] = (
+                    np.concatenate([p[0] for p in parts]),
+                    np.concatenate([p[1] for p in parts]),
+                )
+                self._pending[sid] = []
+        return self._run(queued)
+
+    def flush(self, sid: int) -> list[Frame]:
+        """End stream ``sid``: its queued and remaining frames. The stream is then closed."""
+        stream = self._get(sid)
+        parts = self._pending[sid] + [stream.analyse_end()]
+        self._pending[sid] = []
+        feats = np.concatenate([p[0] for p in parts])
+        rms = np.concatenate([p[1] for p in parts])
+        frames = self._run({sid: (feats, rms)}).get(sid, [])
+        self.close(sid)
+        return frames
+
+    def close(self, sid: int) -> None:
+        """Drop stream ``sid`` (its queued frames are discarded)."""
+        self._get(sid)
+        self._free.append(self._slot.pop(sid))
+        del self._streams[sid], self._pending[sid]
+
+    def _get(self, sid: int) -> _Stream:
+        try:
+            return self._streams[sid]
+        except KeyError:
+            raise AvalipsError(f"stream {sid!r}: no such open stream") from None
+
+    def _run(self, queued: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict[int, list[Frame]]:
+        if not queued:
+            return {}
+        c = len(self._rt.classes)
+        alphas = {sid: np.empty((len(f), c), np.float32) for sid, (f, _) in queued.items()}
+        longest = max(len(f) for f, _ in queued.values())
+        for j in range(longest):
+            sids = [sid for sid, (f, _) in queued.items() if len(f) > j]
+            rows = np.array([self._slot[s] for s in sids])
+            everyone = len(rows) == self._rows and (rows == np.arange(self._rows)).all()
+            state = self._state if everyone else _take(self._state, rows)
+            raw = np.stack([queued[s][0][j] for s in sids])
+            alpha, state = self._rt.engine.step(raw, state)
+            if everyone:
+                self._state = state
+            else:
+                _put(self._state, rows, state)
+            for i, s in enumerate(sids):
+                alphas[s][j] = alpha[i]
+        out = {}
+        for sid, (_, rms) in queued.items():
+            stream = self._streams[sid]
+            first = stream.frames
+            w = stream.finish(alphas[sid], rms)
+            out[sid] = [Frame(first + i, frame_time(first + i), w[i]) for i in range(len(w))]
+        return out
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _parse_gains(items: Iterable[str]) -> dict[str, float]:
+    gains = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            gains[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise AvalipsError(f"--gain {item!r}: expected SHAPE=GAIN, e.g. viseme_aa=1.2")
+    return gains
+
+
+def cli_animate(args) -> int:
+    """``avalips animate [AUDIO] -o OUT``: animate a file (default: the packaged sample)."""
+    from avalips import export
+    from avalips.audio import sample_path
+
+    audio = Path(args.audio) if args.audio else sample_path()
+    out = Path(args.output) if args.output else Path(audio.stem + ".json")
+    fmt = export.resolve_format(out, args.format)  # fail on a bad format before any work
+    export.check_output(out)
+    anim = animate(
+        audio,
+        model=args.model,
+        avatar=args.avatar,
+        viseme_set=args.viseme_set,
+        smoothing_ms=args.smoothing_ms,
+        silence_gate_db=None if args.no_silence_gate else SILENCE_GATE_DB,
+        gains=_parse_gains(args.gain),
+        engine=getattr(args, "engine", "numpy"),
+        progress=not args.no_progress,
+    )
+    written = export.save(anim, out, format=fmt, audio_path=audio)
+    print(f"{written}: {anim.n_frames} frames x {len(anim.shapes)} shapes ({fmt})")
+    return 0
