@@ -1,0 +1,124 @@
+"""Read a prepared store (see prepare.py and docs/internals.md) into RAM for training.
+
+Records are small (a 3 s GRID clip is ~30 kB), so :func:`open_store` loads every ``ok``
+utterance's arrays at once with a few threads (790 GRID clips in about a second) and
+splits by speaker.
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from avalips.errors import AvalipsError
+
+_ARRAYS = ("features", "landmarks", "valid", "phones")
+
+
+@dataclass
+class Record:
+    """One prepared utterance: ``features [T, 65]`` float32, ``landmarks [T, 68, 2]``
+    float32 pixels (y down, NaN where invalid), ``valid [T]`` bool, ``phones [T]`` int16
+    (ids into ``phonemes.PHONES``), ``meta`` (the record's JSON metadata)."""
+
+    id: str
+    speaker: str
+    features: np.ndarray
+    landmarks: np.ndarray
+    valid: np.ndarray
+    phones: np.ndarray
+    meta: dict = field(repr=False)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.valid)
+
+
+def load_record(path: str | Path) -> Record:
+    """One record file; raises AvalipsError naming it when it is unreadable or inconsistent."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in _ARRAYS}
+            meta = json.loads(str(z["meta"]))
+    except (OSError, KeyError, ValueError) as exc:
+        raise AvalipsError(f"{path}: not a prepared record ({exc})") from None
+    t = len(arrays["valid"])
+    shapes = {"features": (t, 65), "landmarks": (t, 68, 2), "phones": (t,)}
+    for k, shape in shapes.items():
+        if arrays[k].shape != shape:
+            raise AvalipsError(f"{path}: {k} has shape {arrays[k].shape}, expected {shape}")
+    return Record(meta["id"], meta["speaker"], **arrays, meta=meta)
+
+
+@dataclass
+class Store:
+    """A prepared store held in RAM: ``records`` (status ok), ``manifest`` (every row),
+    ``config`` (store.json)."""
+
+    path: Path
+    config: dict
+    manifest: list[dict]
+    records: list[Record]
+
+    def speakers(self) -> list[str]:
+        return sorted({r.speaker for r in self.records})
+
+    def split(
+        self, seed: int = 0, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    ) -> tuple[list[Record], list[Record], list[Record]]:
+        """Train / validation / test records. Speaker-disjoint when there are several
+        speakers (speakers are shuffled with ``seed`` and dealt out until each part holds its
+        fraction of the utterances; train always gets one); utterance-disjoint, shuffled with
+        ``seed``, when there is one."""
+        if len(fractions) != 3 or min(fractions) < 0 or not 0.999 < sum(fractions) < 1.001:
+            raise AvalipsError(f"split fractions {fractions}: need three shares summing to 1")
+        rng = np.random.default_rng(seed)
+        speakers = self.speakers()
+        if len(speakers) <= 1:
+            order = [self.records[i] for i in rng.permutation(len(self.records))]
+            n = len(order)
+            a = int(round(fractions[0] * n))
+            b = a + int(round(fractions[1] * n))
+            return order[:a], order[a:b], order[b:]
+        by_spk = {s: [r for r in self.records if r.speaker == s] for s in speakers}
+        order = [speakers[i] for i in rng.permutation(len(speakers))]
+        total = len(self.records)
+        parts: list[list[Record]] = [[], [], []]
+        goal = np.cumsum(fractions) * total
+        done = 0
+        for i, s in enumerate(order):
+            left = len(order) - i
+            # the part whose cumulative target this speaker's midpoint falls under
+            mid = done + len(by_spk[s]) / 2
+            part = int(np.searchsorted(goal, mid, side="right"))
+            part = min(part, 2)
+            if i == 0:
+                part = 0
+            # keep a speaker for each later non-empty share while speakers remain
+            needed = [k for k in (1, 2) if fractions[k] > 0 and not parts[k] and k > part]
+            if left <= len(needed):
+                part = needed[0]
+            parts[part] += by_spk[s]
+            done += len(by_spk[s])
+        return parts[0], parts[1], parts[2]
+
+
+def open_store(path: str | Path, *, workers: int = 4) -> Store:
+    """Load the store at ``path``: every ``ok`` utterance of its manifest, in manifest order."""
+    path = Path(path)
+    try:
+        config = json.loads((path / "store.json").read_text(encoding="utf-8"))
+        lines = (path / "manifest.jsonl").read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError as exc:
+        raise AvalipsError(f"{path}: not a prepared store (no {Path(exc.filename).name})") from None
+    manifest = [json.loads(line) for line in lines if line.strip()]
+    ok = [r for r in manifest if r["status"] == "ok"]
+    files = [path / "records" / r["speaker"] / f"{r['id']}.npz" for r in ok]
+    with ThreadPoolExecutor(workers) as pool:
+        records = list(pool.map(load_record, files))
+    return Store(path, config, manifest, records)

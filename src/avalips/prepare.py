@@ -1,0 +1,486 @@
+"""Corpus → prepared store of training records (DESIGN steps 1–3).
+
+Per utterance: audio features ``[T, 65]`` (step 1), video landmarks ``[T, 68, 2]`` with
+``valid [T]`` (step 3), and phone ids ``[T]`` (step 2: frame ``t`` takes the phone covering
+``t · 40 ms``), written to ``OUT/records/<speaker>/<id>.npz`` with a JSON ``meta``; a manifest
+``OUT/manifest.jsonl`` lists every utterance with its status and reason; ``OUT/store.json``
+holds the store's configuration and tool versions. Layout: docs/internals.md.
+
+**Frame counts.** Audio gives ``n_frames(N) = ceil(N / 1000)`` frames, the video one per
+decoded picture. When they differ by at most ``MAX_FRAME_MISMATCH``, both are truncated to the
+shorter (GRID's four 74-frame clips have 2.98 s of audio = 75 audio frames: the last audio
+frame is dropped) and the record says so (``meta.frames_audio``, ``meta.frames_video``,
+``meta.truncated``); a larger difference skips the utterance.
+
+**Atomic and resumable.** Each record is written to a temporary file and renamed; finished
+utterances are journalled to ``manifest.partial.jsonl`` as they complete, and the sorted
+manifest replaces it at the end. A re-run reads both and skips every utterance already done
+(ok with its record on disk, or skipped), so it rewrites the manifest identically.
+
+**Bad input** (no face, corrupt or truncated file, no audio track, a transcript that does
+not match the audio, a missing alignment file, a non-25 fps video) skips the utterance with
+its reason; the run continues and exits 0 unless nothing could be prepared.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import sys
+import tempfile
+import time
+from collections import Counter
+from dataclasses import asdict
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from avalips import __version__
+from avalips.align import Alignment, TranscriptMismatch, get_aligner, phones_per_frame
+from avalips.audio import FEATURE_DIM, features, load_audio
+from avalips.corpus import Utterance, Word, load_corpus
+from avalips.errors import AvalipsError, require
+from avalips.landmarks import MIN_VALID_FRACTION, track_video, video_fps
+from avalips.timebase import FPS, HOP, LOOKAHEAD_MS, SAMPLE_RATE, WINDOW
+
+STORE_FORMAT = "avalips.prepared"
+STORE_VERSION = 1
+MAX_FRAME_MISMATCH = 2  # audio vs video frames; more means the two do not belong together
+MANIFEST = "manifest.jsonl"
+JOURNAL = "manifest.partial.jsonl"
+_TOOLS = ("avalips", "numpy", "av", "dlib-bin", "pocketsphinx", "soxr", "soundfile")
+
+
+def tool_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in _TOOLS:
+        try:
+            out[name] = __version__ if name == "avalips" else metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "missing"
+    return out
+
+
+def store_config(aligner: str) -> dict:
+    """What ``store.json`` records: anything that changes the records' content."""
+    return {
+        "format": STORE_FORMAT,
+        "version": STORE_VERSION,
+        "timebase": {
+            "sample_rate": SAMPLE_RATE,
+            "fps": FPS,
+            "hop": HOP,
+            "window": WINDOW,
+            "lookahead_ms": LOOKAHEAD_MS,
+        },  # fmt: skip
+        "features": {"dim": FEATURE_DIM, "order": ["mfcc13", "logfbank26", "ssc26"]},
+        "landmarks": {"points": 68, "units": "pixels, y down", "markup": "iBUG 68"},
+        "phones": _phones(),
+        "aligner": aligner,
+        "tools": tool_versions(),
+    }
+
+
+def _phones() -> list[str]:
+    from avalips.align import PHONES
+
+    return list(PHONES)
+
+
+# ---------------------------------------------------------------- one utterance
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def record_path(out: str | Path, speaker: str, uid: str) -> Path:
+    return Path(out) / "records" / speaker / f"{uid}.npz"
+
+
+def _row(utt: Utterance, status: str, reason: str = "", **extra) -> dict:
+    row = {"id": utt.id, "speaker": utt.speaker, "status": status, "reason": reason,
+           "frames": 0, "valid_frames": 0, "align_method": None}  # fmt: skip
+    row.update(extra)
+    return row
+
+
+def _short(msg: str, utt: Utterance) -> str:
+    """A reason without the machine's paths (the manifest row names the utterance)."""
+    for p in {str(utt.video), str(utt.audio)}:
+        msg = msg.replace(p + ": ", "").replace(p, Path(p).name)
+    return " ".join(msg.split())
+
+
+def _source_rate(path: Path) -> int | None:
+    av = require("av", "prepare")
+    try:
+        if path.suffix.lower() in (".wav", ".flac"):
+            import soundfile
+
+            return int(soundfile.info(str(path)).samplerate)
+        with av.open(str(path)) as c:
+            return int(c.streams.audio[0].rate) if c.streams.audio else None
+    except Exception:  # noqa: BLE001 - only informative; load_audio reports real faults
+        return None
+
+
+def prepare_utterance(utt: Utterance, out: str, aligner: str = "pocketsphinx") -> dict:
+    """Prepare one utterance into ``out``; return its manifest row (never raises for bad
+    input: the row's status is ``skipped`` and ``reason`` says why)."""
+    try:
+        return _prepare(utt, Path(out), aligner)
+    except AvalipsError as exc:
+        return _row(utt, "skipped", _short(str(exc), utt))
+    except Exception as exc:  # noqa: BLE001 - a library failing on odd input must not end the run
+        return _row(utt, "skipped", _short(f"error: {type(exc).__name__}: {exc}", utt))
+
+
+def _prepare(utt: Utterance, out: Path, aligner_name: str) -> dict:
+    if utt.problem:
+        return _row(utt, "skipped", utt.problem)
+    fps = video_fps(utt.video)
+    if abs(fps - FPS) > 0.01:
+        return _row(utt, "skipped", f"video is {fps:.3g} fps, not {FPS}")
+    audio = load_audio(utt.audio)
+    feats = features(audio)
+    try:
+        alignment = get_aligner(aligner_name).align(
+            audio, utt.transcript, utt.words, source=utt.video
+        )
+    except TranscriptMismatch as exc:
+        return _row(utt, "skipped", str(exc))
+    track = track_video(utt.video)
+    t_audio, t_video = len(feats), track.n_frames
+    if abs(t_audio - t_video) > MAX_FRAME_MISMATCH:
+        return _row(
+            utt,
+            "skipped",
+            f"audio has {t_audio} frames, video {t_video}: they do not belong together",
+        )
+    t = min(t_audio, t_video)
+    valid = track.valid[:t]
+    n_valid = int(valid.sum())
+    row = dict(frames=t, valid_frames=n_valid, align_method=alignment.method,
+               frames_audio=t_audio, frames_video=t_video)  # fmt: skip
+    if n_valid < MIN_VALID_FRACTION * t:
+        return _row(utt, "skipped", f"face found in only {n_valid} of {t} frames", **row)
+    phones = phones_per_frame(alignment.phones, t)
+    meta = _meta(utt, alignment, track, t_audio, t_video, t)
+    _atomic_savez(
+        record_path(out, utt.speaker, utt.id),
+        features=feats[:t].astype(np.float32),
+        landmarks=track.landmarks[:t].astype(np.float32),
+        valid=valid,
+        phones=phones,
+        meta=np.array(json.dumps(meta, sort_keys=True)),
+    )
+    return _row(utt, "ok", **row)
+
+
+def _meta(utt: Utterance, al: Alignment, track, t_audio: int, t_video: int, t: int) -> dict:
+    return {
+        "id": utt.id,
+        "speaker": utt.speaker,
+        "source": {
+            "video": str(utt.video),
+            "audio": str(utt.audio),
+            "audio_sample_rate": _source_rate(utt.audio),
+        },  # fmt: skip
+        "transcript": utt.transcript,
+        "corpus_words": [asdict(w) for w in utt.words] if utt.words else None,
+        "sample_rate": SAMPLE_RATE,
+        "fps": FPS,
+        "frames": t,
+        "frames_audio": t_audio,
+        "frames_video": t_video,
+        "truncated": t_audio != t_video,
+        "video_size": list(track.size),
+        "detections": track.detections,
+        "redetections": track.redetections,
+        "align_method": al.method,
+        "alignment": al.to_dict(),
+        "tools": tool_versions(),
+    }
+
+
+# ---------------------------------------------------------------- the corpus
+
+
+def _read_rows(path: Path) -> list[dict]:
+    rows = []
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass  # a torn last line of a killed run
+    return rows
+
+
+def _done_rows(out: Path) -> dict[str, dict]:
+    done = {}
+    for row in _read_rows(out / MANIFEST) + _read_rows(out / JOURNAL):
+        key = f"{row['speaker']}/{row['id']}"
+        if row["status"] == "skipped" or record_path(out, row["speaker"], row["id"]).is_file():
+            done[key] = row
+    return done
+
+
+def _open_store(out: Path, aligner: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = store_config(aligner)
+    path = out / "store.json"
+    if path.is_file():
+        old = json.loads(path.read_text(encoding="utf-8"))
+        mine = {k: v for k, v in cfg.items() if k != "tools"}
+        theirs = {k: v for k, v in old.items() if k != "tools"}
+        if mine != theirs:
+            raise AvalipsError(f"{out}: prepared with other settings; use a new output folder")
+        return
+    _atomic_write_bytes(path, (json.dumps(cfg, indent=1, sort_keys=True) + "\n").encode())
+
+
+def _run_pool(todo, out, aligner, workers, bar, on_row):
+    if workers <= 1:
+        for utt in todo:
+            on_row(prepare_utterance(utt, str(out), aligner))
+            bar.update()
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    env = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    os.environ.update({k: v or "1" for k, v in env.items()})  # one thread per worker
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(prepare_utterance, u, str(out), aligner) for u in todo]
+        for f in as_completed(futures):
+            on_row(f.result())
+            bar.update()
+
+
+def _run_ray(todo, out, aligner, address, bar, on_row):
+    ray = require("ray", "ray")
+    if not ray.is_initialized():
+        ray.init(address=None if address == "local" else address, include_dashboard=False,
+                 log_to_driver=False)  # fmt: skip
+    task = ray.remote(num_cpus=1)(prepare_utterance)
+    pending = [task.remote(u, str(out), aligner) for u in todo]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        for ref in done:
+            on_row(ray.get(ref))
+            bar.update()
+
+
+def prepare_corpus(
+    corpus: str | Path,
+    out: str | Path,
+    *,
+    corpus_format: str = "auto",
+    workers: int = 0,
+    ray: str | None = None,
+    aligner: str = "pocketsphinx",
+    limit: int | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """Prepare every utterance of ``corpus`` into ``out``; return the manifest rows."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    get_aligner(aligner)  # fail on a bad name before any work
+    utts = load_corpus(corpus, corpus_format)
+    if limit is not None:
+        utts = utts[:limit]
+    _open_store(out, aligner)
+    done = _done_rows(out)
+    keys = {u.key for u in utts}
+    rows = {k: r for k, r in done.items() if k in keys}
+    todo = [u for u in utts if u.key not in rows]
+    workers = workers or os.cpu_count() or 1
+    journal = open(out / JOURNAL, "a", encoding="utf-8")  # noqa: SIM115 - closed below
+
+    def on_row(row: dict) -> None:
+        rows[f"{row['speaker']}/{row['id']}"] = row
+        journal.write(json.dumps(row, sort_keys=True) + "\n")
+        journal.flush()
+        n_ok = sum(r["status"] == "ok" for r in rows.values())
+        bar.set_postfix(ok=n_ok, skipped=len(rows) - n_ok, refresh=False)
+
+    bar = tqdm(total=len(utts), initial=len(utts) - len(todo), unit="utt",
+               disable=not progress, dynamic_ncols=True, desc="prepare")  # fmt: skip
+    try:
+        if ray:
+            _run_ray(todo, out, aligner, ray, bar, on_row)
+        else:
+            _run_pool(todo, out, aligner, min(workers, max(len(todo), 1)), bar, on_row)
+    finally:
+        bar.close()
+        journal.close()
+    ordered = [rows[u.key] for u in utts]
+    text = "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered)
+    _atomic_write_bytes(out / MANIFEST, text.encode())
+    (out / JOURNAL).unlink(missing_ok=True)
+    return ordered
+
+
+# ---------------------------------------------------------------- summary and report
+
+
+def _reason_kind(reason: str) -> str:
+    """Group reasons for the summary: the reason without numbers and the parenthesis."""
+    r = re.sub(r"\(.*\)", "", reason)
+    r = re.sub(r"\b[\w.-]+\.(mpg|mkv|mp4|avi|mov|webm|align|txt|lab|wav)\b", "FILE", r)
+    return re.sub(r"\d+", "N", r).strip(" :")
+
+
+def summarize(rows: list[dict], seconds: float | None = None) -> str:
+    """The end-of-run summary: done, skipped with reasons, faceless frames, alignment
+    methods, frame-count mismatches."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    skipped = [r for r in rows if r["status"] != "ok"]
+    frames = sum(r["frames"] for r in ok)
+    faceless = sum(r["frames"] - r["valid_frames"] for r in ok)
+    lines = [f"utterances: {len(rows)}  done: {len(ok)}  skipped: {len(skipped)}"]
+    if skipped:
+        lines.append("skipped:")
+        kinds: dict[str, list[dict]] = {}
+        for r in skipped:
+            kinds.setdefault(_reason_kind(r["reason"]), []).append(r)
+        for kind, rs in sorted(kinds.items(), key=lambda kv: -len(kv[1])):
+            ids = ", ".join(f"{r['speaker']}/{r['id']}" for r in rs[:5])
+            more = f" (+{len(rs) - 5} more)" if len(rs) > 5 else ""
+            lines.append(f"  {len(rs):5d}  {kind}: {ids}{more}")
+            if len(rs) == 1:
+                lines.append(f"         {rs[0]['reason']}")
+    pct = 100 * faceless / frames if frames else 0.0
+    lines.append(f"frames: {frames}  without a face: {faceless} ({pct:.2f} %)")
+    with_faceless = sum(r["frames"] > r["valid_frames"] for r in ok)
+    lines.append(f"utterances with faceless frames: {with_faceless}")
+    methods = Counter(r["align_method"] for r in ok)
+    lines.append("alignment: " + ", ".join(f"{m} {n}" for m, n in sorted(methods.items())))
+    fallbacks = sum(n for m, n in methods.items() if m != "pocketsphinx")
+    lines.append(f"alignment fallbacks (wider beam or corpus word timings): {fallbacks}")
+    trunc = [r for r in ok if r.get("frames_audio") != r.get("frames_video")]
+    lines.append(
+        f"audio/video frame counts differing (truncated to the shorter): {len(trunc)}"
+        + (
+            " — "
+            + ", ".join(f"{r['id']} a{r['frames_audio']}/v{r['frames_video']}" for r in trunc[:8])
+            if trunc
+            else ""
+        )  # fmt: skip
+    )
+    if seconds is not None and seconds > 0:
+        lines.append(f"time: {seconds:.1f} s")
+    return "\n".join(lines)
+
+
+def write_report(
+    out: str | Path, rows: list[dict], report_dir: str | Path, n: int = 4
+) -> list[Path]:
+    """PNGs for up to ``n`` prepared utterances: a video frame with its 68 landmarks, the
+    mouth opening over time and the phone/word timeline."""
+    from avalips.dataset import load_record
+
+    mpl = require("matplotlib", "train")
+    mpl.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from avalips.landmarks import iter_gray_frames
+
+    report_dir = Path(report_dir)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    ok = [r for r in rows if r["status"] == "ok"]
+    step = max(len(ok) // n, 1)
+    for r in ok[::step][:n]:
+        rec = load_record(record_path(out, r["speaker"], r["id"]))
+        meta = rec.meta
+        opening = np.linalg.norm(rec.landmarks[:, 66] - rec.landmarks[:, 62], axis=1)
+        k = int(np.nanargmax(opening)) if np.isfinite(opening).any() else 0
+        gray = next(g for i, g in iter_gray_frames(meta["source"]["video"]) if i == k)
+        fig = plt.figure(figsize=(9, 7.5))
+        ax = fig.add_axes([0.05, 0.38, 0.9, 0.58])
+        ax.imshow(gray, cmap="gray")
+        pts = rec.landmarks[k]
+        for lo, hi, colour in ((0, 17, "y"), (17, 27, "c"), (27, 36, "m"), (36, 48, "lime"),
+                               (48, 68, "r")):  # fmt: skip
+            ax.plot(pts[lo:hi, 0], pts[lo:hi, 1], "o", ms=2.5, color=colour)
+        ax.set_title(f"{r['speaker']}/{r['id']}  frame {k} ({k / FPS:.2f} s)  "
+                     f"“{meta['transcript']}”  [{meta['align_method']}]", fontsize=9)  # fmt: skip
+        ax.axis("off")
+        tl = fig.add_axes([0.07, 0.06, 0.88, 0.28])
+        t = np.arange(len(rec.valid)) / FPS
+        tl.plot(t, opening, "k-", lw=1, label="mouth opening (px, 62–66)")
+        top = np.nanmax(opening) if np.isfinite(opening).any() else 1.0
+        for label, s, e in meta["alignment"]["phones"]:
+            if label != "sil":
+                tl.axvspan(s, e, ymin=0.0, ymax=0.12, color="tab:blue", alpha=0.25, lw=0.5, ec="k")
+                tl.text((s + e) / 2, -0.06 * top, label, ha="center", fontsize=6)
+        for label, s, e in meta["alignment"]["words"]:
+            tl.text((s + e) / 2, 1.08 * top, label, ha="center", fontsize=7, color="tab:blue")
+        for w in meta["corpus_words"] or []:
+            tl.axvline(w["start"], color="tab:orange", lw=0.6, ls="--")
+        inv = ~rec.valid
+        if inv.any():
+            tl.fill_between(t, 0, top, where=inv, color="red", alpha=0.15, label="no face")
+        tl.axvline(k / FPS, color="r", lw=0.8)
+        tl.set_ylim(-0.12 * top, 1.18 * top)
+        tl.set_xlim(0, len(t) / FPS)
+        tl.set_xlabel("s   (phones: blue; corpus word starts: orange dashes)")
+        tl.legend(fontsize=7, loc="upper right")
+        path = report_dir / f"{r['speaker']}_{r['id']}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def cli_prepare(args) -> int:
+    t0 = time.perf_counter()
+    rows = prepare_corpus(
+        args.corpus,
+        args.output,
+        corpus_format=args.corpus_format,
+        workers=args.workers,
+        ray=args.ray,
+        aligner=args.aligner,
+        limit=args.limit,
+        progress=not args.no_progress,
+    )
+    print(summarize(rows, time.perf_counter() - t0))
+    if args.report:
+        for path in write_report(args.output, rows, args.report):
+            print(f"report: {path}")
+    if not any(r["status"] == "ok" for r in rows):
+        print("avalips prepare: nothing could be prepared", file=sys.stderr)
+        return 1
+    return 0
+
+
+__all__ = ["prepare_corpus", "prepare_utterance", "summarize", "write_report", "cli_prepare",
+           "record_path", "store_config", "Word"]  # fmt: skip
