@@ -12,19 +12,12 @@ import numpy as np
 N_PHONES = 40
 
 
-class FakeMap:
-    """Stand-in VisemeMap: 3 classes (sil, closed, open); phone ids 1..19 → 1, 20.. → 2."""
+def FakeMap():
+    """A 3-class VisemeMap: silence, phone ids 1..19 → class A, 20.. → class B."""
+    from avalips.phonemes import PHONES, VisemeMap
 
-    name = "fake3"
-    classes = ("sil", "A", "B")
-    n_classes = 3
-
-    def phone_ids_to_classes(self, ids):
-        ids = np.asarray(ids)
-        return np.where(ids == 0, 0, np.where(ids < 20, 1, 2))
-
-    def to_dict(self):
-        return {"name": self.name, "classes": list(self.classes)}
+    p2c = {p: (0 if i == 0 else 1 if i < 20 else 2) for i, p in enumerate(PHONES)}
+    return VisemeMap("fake3", ("sil", "A", "B"), p2c, source="test")
 
 
 class FakeAvatar:

@@ -222,48 +222,61 @@ def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Uttera
     return out, norms
 
 
-def _record_source(record) -> str | None:
+def record_meta(record) -> dict:
+    """A record's ``meta`` as a dict (the store keeps it as a JSON string)."""
     meta = getattr(record, "meta", None)
-    if isinstance(meta, str):
+    if isinstance(meta, (str, bytes)):
         try:
             meta = json.loads(meta)
         except ValueError:
-            return None
-    if isinstance(meta, dict):
-        return meta.get("source") or meta.get("audio") or meta.get("video")
-    return None
+            return {}
+    if hasattr(meta, "item") and not isinstance(meta, dict):  # a 0-d numpy array
+        return record_meta(type("R", (), {"meta": meta.item()}))
+    return meta if isinstance(meta, dict) else {}
 
 
-def check_store(store, prepared: Path) -> None:
-    """Refuse a store whose features were made with another configuration than this code's."""
+def _record_source(record, kind: str = "audio") -> str | None:
+    """The path of a record's source audio (or ``kind="video"``), where the store names it."""
+    src = record_meta(record).get("source")
+    if isinstance(src, dict):
+        return src.get(kind) or src.get("video")
+    return src if isinstance(src, str) else None
+
+
+def check_store(store, prepared, avatar=None) -> None:
+    """Refuse a store whose records were made with another configuration than this code's, or
+    (where the store names one) for another avatar than ``avatar``."""
     from avalips import timebase
     from avalips.audio import FEATURE_DIM
 
-    info = getattr(store, "info", None)
-    if info is None:
+    info = getattr(store, "config", None) or getattr(store, "info", None)
+    if not isinstance(info, dict):
         path = Path(prepared) / "store.json"
         info = json.loads(path.read_text()) if path.exists() else {}
-    fc = info.get("features") or info.get("feature_config") or {}
-    tb = fc.get("timebase", fc) if isinstance(fc, dict) else {}
-    for key in (
-        "SAMPLE_RATE",
-        "HOP",
-        "WINDOW",
-        "LOOKAHEAD",
-        "sample_rate",
-        "hop",
-        "window",
-        "lookahead",
-    ):
+    tb = info.get("timebase") or {}
+    for key in ("sample_rate", "fps", "hop", "window", "lookahead_ms"):
         if key in tb and int(tb[key]) != int(getattr(timebase, key.upper())):
             raise AvalipsError(
-                f"{prepared}: records were made with {key}={tb[key]}, this avalips uses "
+                f"{prepared}: records were made with {key} {tb[key]}, this avalips uses "
                 f"{getattr(timebase, key.upper())}: prepare them again"
             )
-    dim = fc.get("dim") or fc.get("n_features") or fc.get("feature_dim")
+    dim = (info.get("features") or {}).get("dim")
     if dim is not None and int(dim) != FEATURE_DIM:
         raise AvalipsError(
-            f"{prepared}: records carry {dim} features per frame, this avalips uses {FEATURE_DIM}"
+            f"{prepared}: records carry {dim} features per frame, this avalips uses "
+            f"{FEATURE_DIM}: another feature configuration, prepare them again"
+        )
+    phones = info.get("phones")
+    if phones is not None:
+        from avalips.phonemes import PHONES
+
+        if tuple(phones) != tuple(PHONES):
+            raise AvalipsError(f"{prepared}: records use another phone set than this avalips")
+    made_for = info.get("avatar")
+    if made_for and avatar is not None and made_for.get("sha256") != avatar.sha256:
+        raise AvalipsError(
+            f"{prepared}: records were made for avatar '{made_for.get('name')}', "
+            f"not '{avatar.name}': prepare them again or train with that avatar"
         )
 
 
@@ -382,7 +395,7 @@ def train(
     av = _avatar(avatar)
     P = np.asarray(projection_for(av, vmap), np.float64)
     store = store or _open_store(prepared)
-    check_store(store, Path(prepared))
+    check_store(store, prepared, av)
     utts, norms = load_utterances(store, vmap, P[0], cfg)
     split = split_ids(
         [(u.id, u.speaker) for u in utts], cfg.seed, cfg.val_fraction, cfg.test_fraction
