@@ -1,0 +1,50 @@
+"""Avatars: meshes with morph targets, the landmark projection `g`, loaders (DESIGN 4-5).
+
+numpy only: no renderer, no torch.
+"""
+
+from avalips.avatar.core import (
+    N_LANDMARKS,
+    RIGID_LANDMARKS,
+    SILENCE_TARGET,
+    Avatar,
+    Mesh,
+    blend,
+    g,
+    project,
+    vertex_normals,
+)
+from avalips.avatar.gltf import read_gltf, write_glb
+from avalips.avatar.load import DEFAULT_AVATAR, default_avatar_path, landmarks_path, load_avatar
+from avalips.avatar.recipe import (
+    ARKIT_NAMES,
+    DEFAULT_RECIPE,
+    Recipe,
+    load_recipe,
+    mix_targets,
+    visemes_to_arkit,
+)
+
+__all__ = [
+    "ARKIT_NAMES",
+    "Avatar",
+    "DEFAULT_AVATAR",
+    "DEFAULT_RECIPE",
+    "Mesh",
+    "N_LANDMARKS",
+    "RIGID_LANDMARKS",
+    "Recipe",
+    "SILENCE_TARGET",
+    "blend",
+    "default_avatar_path",
+    "g",
+    "landmarks_path",
+    "load_avatar",
+    "load_recipe",
+    "mix_targets",
+    "project",
+    "read_gltf",
+    "vertex_normals",
+    "visemes_to_arkit",
+    "write_glb",
+]

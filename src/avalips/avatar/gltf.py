@@ -1,0 +1,657 @@
+"""glTF 2.0 (.glb / .gltf) morph-target meshes in and out, with numpy only.
+
+The reader validates on the way in: every accessor, buffer view and buffer is checked against
+what the file declares and what it holds before a byte is read (never outside a declared
+buffer), component types and counts, morph-target lengths, indices and finite vertices. Any
+fault raises AvalipsError naming the file and the object. Node transforms are applied (for
+skinned meshes the rest pose of the joints, as the spec asks). Supports interleaved views,
+sparse accessors, normalized integers (KHR_mesh_quantization), data: URIs and external
+buffers. The writer emits what the default avatar needs: float positions, sparse int16
+morph deltas (KHR_mesh_quantization), per-mesh materials, extras.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from avalips.avatar.core import Mesh
+from avalips.errors import AvalipsError
+
+_COMPONENTS = {
+    5120: np.dtype("<i1"),
+    5121: np.dtype("<u1"),
+    5122: np.dtype("<i2"),
+    5123: np.dtype("<u2"),
+    5125: np.dtype("<u4"),
+    5126: np.dtype("<f4"),
+}
+_NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+_GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
+_SUPPORTED_EXTENSIONS = {"KHR_mesh_quantization", "KHR_materials_unlit"}
+_QUANT = 32767.0  # SHORT normalized: decoded = c / 32767
+
+
+@dataclass
+class GltfContent:
+    """What the reader returns: meshes in world space and the avalips annotation, if any."""
+
+    meshes: list[Mesh]
+    landmarks: dict | None = None  # {"landmarks": [68], "rigid": [...], "mesh": name}
+    extras: dict = field(default_factory=dict)
+
+
+class _Reader:
+    def __init__(self, path: Path):
+        self.path = path
+        self.bin: bytes | None = None
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise AvalipsError(f"{path}: cannot read ({exc.strerror})") from None
+        if raw[:4] == b"glTF":
+            text = self._split_glb(raw)
+        else:
+            text = raw
+        try:
+            self.doc = json.loads(text)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise AvalipsError(f"{path}: not a glTF file (JSON: {exc})") from None
+        if not isinstance(self.doc, dict) or not isinstance(self.doc.get("asset"), dict):
+            raise AvalipsError(f"{path}: not a glTF file (no 'asset')")
+        version = str(self.doc["asset"].get("version", ""))
+        if not version.startswith("2."):
+            raise AvalipsError(f"{path}: glTF version {version!r}, only 2.x is supported")
+        unsupported = set(self.doc.get("extensionsRequired", [])) - _SUPPORTED_EXTENSIONS
+        if unsupported:
+            raise AvalipsError(f"{path}: requires unsupported extension(s) {sorted(unsupported)}")
+        self._buffers: dict[int, bytes] = {}
+
+    def fail(self, what: str) -> AvalipsError:
+        return AvalipsError(f"{self.path}: {what}")
+
+    def _split_glb(self, raw: bytes) -> bytes:
+        if len(raw) < 20:
+            raise self.fail("truncated GLB header")
+        magic, version, length = struct.unpack_from("<III", raw, 0)
+        if magic != _GLB_MAGIC or version != 2:
+            raise self.fail(f"GLB header magic/version {magic:#x}/{version}, want glTF/2")
+        if length > len(raw):
+            raise self.fail(f"GLB declares {length} bytes but the file has {len(raw)}")
+        pos, chunks = 12, []
+        while pos + 8 <= length:
+            size, kind = struct.unpack_from("<II", raw, pos)
+            if pos + 8 + size > length:
+                raise self.fail(f"GLB chunk at byte {pos} ({size} bytes) runs past the end")
+            chunks.append((kind, raw[pos + 8 : pos + 8 + size]))
+            pos += 8 + size
+        if not chunks or chunks[0][0] != _JSON_CHUNK:
+            raise self.fail("GLB does not start with a JSON chunk")
+        bins = [c for k, c in chunks[1:] if k == _BIN_CHUNK]
+        self.bin = bins[0] if bins else None
+        return chunks[0][1]
+
+    def item(self, kind: str, index, what: str) -> dict:
+        items = self.doc.get(kind, [])
+        if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(items):
+            raise self.fail(f"{what} refers to {kind}[{index!r}], but the file has {len(items)}")
+        item = items[index]
+        if not isinstance(item, dict):
+            raise self.fail(f"{kind}[{index}] is not an object")
+        return item
+
+    def buffer(self, index: int, what: str) -> bytes:
+        if index in self._buffers:
+            return self._buffers[index]
+        buf = self.item("buffers", index, what)
+        declared = buf.get("byteLength")
+        if not isinstance(declared, int) or declared < 0:
+            raise self.fail(f"buffers[{index}] has no valid byteLength")
+        uri = buf.get("uri")
+        if uri is None:
+            if index != 0 or self.bin is None:
+                raise self.fail(f"buffers[{index}] has no uri and there is no GLB binary chunk")
+            data = self.bin
+        elif uri.startswith("data:"):
+            try:
+                data = base64.b64decode(uri.split(",", 1)[1], validate=True)
+            except (IndexError, ValueError):
+                raise self.fail(f"buffers[{index}] has a malformed data: URI") from None
+        else:
+            file = self.path.parent / uri
+            try:
+                data = file.read_bytes()
+            except OSError as exc:
+                raise self.fail(f"buffers[{index}] file '{uri}' missing ({exc.strerror})") from None
+        if len(data) < declared:
+            raise self.fail(f"buffers[{index}] declares {declared} bytes but holds {len(data)}")
+        self._buffers[index] = data[:declared]
+        return self._buffers[index]
+
+    def view(self, index: int, what: str) -> tuple[bytes, int | None]:
+        bv = self.item("bufferViews", index, what)
+        offset, length = bv.get("byteOffset", 0), bv.get("byteLength")
+        if not isinstance(length, int) or not isinstance(offset, int) or offset < 0 or length < 0:
+            raise self.fail(f"bufferViews[{index}] has an invalid byteOffset/byteLength")
+        data = self.buffer(bv.get("buffer"), f"bufferViews[{index}]")
+        if offset + length > len(data):
+            raise self.fail(
+                f"bufferViews[{index}] (bytes {offset}..{offset + length}) runs past the end of "
+                f"buffers[{bv['buffer']}] ({len(data)} bytes)"
+            )
+        stride = bv.get("byteStride")
+        if stride is not None and (not isinstance(stride, int) or not 4 <= stride <= 252):
+            raise self.fail(f"bufferViews[{index}] has an invalid byteStride {stride!r}")
+        return data[offset : offset + length], stride
+
+    def _read(self, view: bytes, offset, count: int, dtype, ncomp: int, stride, what: str):
+        elem = dtype.itemsize * ncomp
+        stride = stride or elem
+        if not isinstance(offset, int) or offset < 0:
+            raise self.fail(f"{what} has an invalid byteOffset {offset!r}")
+        if stride < elem:
+            raise self.fail(f"{what}: byteStride {stride} is smaller than an element ({elem})")
+        end = offset + stride * (count - 1) + elem
+        if end > len(view):
+            raise self.fail(
+                f"{what} reads bytes {offset}..{end} past the end of its bufferView "
+                f"({len(view)} bytes)"
+            )
+        if stride == elem:
+            return np.frombuffer(view, dtype, count * ncomp, offset).reshape(count, ncomp)
+        rows = np.frombuffer(view, np.uint8, end - offset, offset)
+        rows = np.concatenate([rows, np.zeros(stride - elem, np.uint8)]).reshape(count, stride)
+        return np.ascontiguousarray(rows[:, :elem]).view(dtype).reshape(count, ncomp)
+
+    def accessor(self, index, what: str, types: tuple[str, ...], integer=False) -> np.ndarray:
+        """[count, ncomp] float32 (normalized ints decoded), or raw integers if `integer`."""
+        acc = self.item("accessors", index, what)
+        what = f"accessors[{index}] ({what})"
+        ctype, kind, count = acc.get("componentType"), acc.get("type"), acc.get("count")
+        if ctype not in _COMPONENTS:
+            raise self.fail(f"{what} has an invalid componentType {ctype!r}")
+        if kind not in types:
+            raise self.fail(f"{what} has type {kind!r}, expected {' or '.join(types)}")
+        if not isinstance(count, int) or count < 1:
+            raise self.fail(f"{what} has an invalid count {count!r}")
+        dtype, ncomp = _COMPONENTS[ctype], _NCOMP[kind]
+        if kind == "MAT4" and ctype != 5126:
+            raise self.fail(f"{what}: MAT4 must be float")
+        if "bufferView" in acc:
+            view, stride = self.view(acc["bufferView"], what)
+            out = self._read(view, acc.get("byteOffset", 0), count, dtype, ncomp, stride, what)
+        else:
+            out = np.zeros((count, ncomp), dtype)
+        if "sparse" in acc:
+            out = out.copy()
+            sp = acc["sparse"]
+            n = sp.get("count") if isinstance(sp, dict) else None
+            if not isinstance(n, int) or not 1 <= n <= count:
+                raise self.fail(f"{what} has an invalid sparse count {n!r}")
+            ind, val = sp.get("indices", {}), sp.get("values", {})
+            ictype = ind.get("componentType")
+            if ictype not in (5121, 5123, 5125):
+                raise self.fail(f"{what} sparse indices have componentType {ictype!r}")
+            iview, _ = self.view(ind.get("bufferView"), what + " sparse indices")
+            idx = self._read(
+                iview,
+                ind.get("byteOffset", 0),
+                n,
+                _COMPONENTS[ictype],
+                1,
+                None,
+                what + " sparse indices",
+            )[:, 0]
+            if idx.max() >= count:
+                raise self.fail(f"{what} sparse index {int(idx.max())} >= count {count}")
+            vview, _ = self.view(val.get("bufferView"), what + " sparse values")
+            out[idx] = self._read(
+                vview, val.get("byteOffset", 0), n, dtype, ncomp, None, what + " sparse values"
+            )
+        if integer:
+            if ctype == 5126 or acc.get("normalized"):
+                raise self.fail(f"{what} must hold plain integers, not componentType {ctype}")
+            return out
+        if acc.get("normalized"):
+            if ctype not in _NORM:
+                raise self.fail(f"{what} is normalized but its components are {dtype}")
+            return np.maximum(out / _NORM[ctype], -1.0).astype(np.float32)
+        return out.astype(np.float32)
+
+
+def _node_matrix(node: dict) -> np.ndarray:
+    if "matrix" in node:
+        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    t = np.asarray(node.get("translation", [0, 0, 0]), np.float64)
+    x, y, z, w = np.asarray(node.get("rotation", [0, 0, 0, 1]), np.float64)
+    s = np.asarray(node.get("scale", [1, 1, 1]), np.float64)
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    m = np.eye(4)
+    m[:3, :3] = r * s
+    m[:3, 3] = t
+    return m
+
+
+def _world_matrices(rd: _Reader) -> dict[int, np.ndarray]:
+    nodes = rd.doc.get("nodes", [])
+    parent: dict[int, int] = {}
+    for i, node in enumerate(nodes):
+        for c in node.get("children", []):
+            rd.item("nodes", c, f"nodes[{i}].children")
+            if c in parent or c == i:
+                raise rd.fail(f"nodes[{c}] has more than one parent (not a tree)")
+            parent[c] = i
+    world: dict[int, np.ndarray] = {}
+
+    def get(i: int, depth: int = 0) -> np.ndarray:
+        if i not in world:
+            if depth > len(nodes):
+                raise rd.fail("the node hierarchy has a cycle")
+            local = _node_matrix(nodes[i])
+            world[i] = get(parent[i], depth + 1) @ local if i in parent else local
+        return world[i]
+
+    for i in range(len(nodes)):
+        get(i)
+    return world
+
+
+def _scene_nodes(rd: _Reader) -> list[int]:
+    """Nodes reached from the default scene (all nodes when the file has no scene)."""
+    nodes = rd.doc.get("nodes", [])
+    scenes = rd.doc.get("scenes")
+    if not scenes:
+        return list(range(len(nodes)))
+    scene = rd.item("scenes", rd.doc.get("scene", 0), "scene")
+    out, stack = [], list(scene.get("nodes", []))[::-1]
+    while stack:
+        i = stack.pop()
+        node = rd.item("nodes", i, "scene")
+        out.append(i)
+        stack.extend(node.get("children", [])[::-1])
+    return out
+
+
+def _triangles(rd: _Reader, prim: dict, n_vertices: int, what: str) -> np.ndarray | None:
+    mode = prim.get("mode", 4)
+    if mode not in (4, 5, 6):
+        return None  # points and lines carry no surface
+    if "indices" in prim:
+        idx = rd.accessor(prim["indices"], what + " indices", ("SCALAR",), integer=True)
+        if idx.dtype.kind != "u":
+            raise rd.fail(f"{what}: indices must be unsigned integers, not {idx.dtype}")
+        idx = idx[:, 0].astype(np.int64)
+    else:
+        idx = np.arange(n_vertices)
+    if idx.size and idx.max() >= n_vertices:
+        raise rd.fail(f"{what}: index {int(idx.max())} out of range ({n_vertices} vertices)")
+    if mode == 4:
+        if idx.size % 3:
+            raise rd.fail(f"{what}: {idx.size} triangle indices, not a multiple of 3")
+        return idx.reshape(-1, 3).astype(np.int32)
+    k = np.arange(max(idx.size - 2, 0))
+    if mode == 5:  # strip: every other triangle flips to keep the winding
+        tri = np.stack([idx[k], idx[k + 1 + (k % 2)], idx[k + 2 - (k % 2)]], axis=1)
+    else:
+        tri = np.stack([np.full_like(k, idx[0]), idx[k + 1], idx[k + 2]], axis=1)
+    return tri.astype(np.int32)
+
+
+def _skin_matrices(rd: _Reader, skin_index, world, prim, n, what) -> np.ndarray:
+    """[V, 4, 4] rest-pose skinning matrix per vertex (linear blend of the joints)."""
+    skin = rd.item("skins", skin_index, what)
+    joints = skin.get("joints", [])
+    for j in joints:
+        rd.item("nodes", j, f"skins[{skin_index}].joints")
+    if "inverseBindMatrices" in skin:
+        ibm = rd.accessor(skin["inverseBindMatrices"], "inverseBindMatrices", ("MAT4",))
+        if len(ibm) < len(joints):
+            raise rd.fail(
+                f"skins[{skin_index}]: {len(ibm)} inverse bind matrices, {len(joints)} joints"
+            )
+        ibm = ibm.astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
+    else:
+        ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
+    jm = np.stack([world[j] @ ibm[k] for k, j in enumerate(joints)]) if joints else np.eye(4)[None]
+    attrs = prim["attributes"]
+    if "JOINTS_0" not in attrs or "WEIGHTS_0" not in attrs:
+        return np.broadcast_to(np.eye(4), (n, 4, 4))
+    jv = rd.accessor(attrs["JOINTS_0"], what + " JOINTS_0", ("VEC4",), integer=True)
+    jv = jv.astype(np.int64)
+    wv = rd.accessor(attrs["WEIGHTS_0"], what + " WEIGHTS_0", ("VEC4",)).astype(np.float64)
+    if len(jv) != n or len(wv) != n:
+        raise rd.fail(f"{what}: JOINTS_0/WEIGHTS_0 count differs from POSITION ({n})")
+    if jv.size and (jv.max() >= len(jm) or jv.min() < 0):
+        raise rd.fail(f"{what}: joint index {int(jv.max())} out of range ({len(jm)} joints)")
+    total = wv.sum(1, keepdims=True)
+    wv = np.where(total > 0, wv / np.where(total > 0, total, 1), [[1, 0, 0, 0]])
+    return np.einsum("vk,vkij->vij", wv, jm[jv])
+
+
+def _texture_bytes(rd: _Reader, material: dict) -> bytes | None:
+    tex = material.get("pbrMetallicRoughness", {}).get("baseColorTexture")
+    if not isinstance(tex, dict):
+        return None
+    texture = rd.item("textures", tex.get("index"), "baseColorTexture")
+    if "source" not in texture:
+        return None
+    image = rd.item("images", texture["source"], "texture")
+    if "bufferView" in image:
+        return bytes(rd.view(image["bufferView"], "image")[0])
+    uri = image.get("uri", "")
+    if uri.startswith("data:"):
+        try:
+            return base64.b64decode(uri.split(",", 1)[1])
+        except (IndexError, ValueError):
+            raise rd.fail("image with a malformed data: URI") from None
+    try:
+        return (rd.path.parent / uri).read_bytes()
+    except OSError:
+        return None  # a missing texture still leaves a usable mesh
+
+
+def read_gltf(path: str | Path) -> GltfContent:
+    """Read the meshes of a .glb/.gltf, in world space, with their morph targets.
+
+    Only meshes with morph targets are kept when the file has any (a body or hair without
+    targets does not move with speech); otherwise all meshes.
+    """
+    rd = _Reader(Path(path))
+    world = _world_matrices(rd)
+    meshes: list[Mesh] = []
+    annotation, names_seen = None, set()
+    for ni in _scene_nodes(rd):
+        node = rd.doc["nodes"][ni]
+        if "mesh" not in node:
+            continue
+        mi = node["mesh"]
+        gm = rd.item("meshes", mi, f"nodes[{ni}]")
+        prims = gm.get("primitives", [])
+        target_names = (
+            gm.get("extras", {}).get("targetNames") if isinstance(gm.get("extras"), dict) else None
+        )
+        base_name = gm.get("name") or node.get("name") or f"mesh{mi}"
+        first_index = len(meshes)
+        for pi, prim in enumerate(prims):
+            what = f"meshes[{mi}] '{base_name}' primitive {pi}"
+            mesh = _read_primitive(rd, prim, what, target_names, world, node, ni)
+            if mesh is None:
+                continue
+            name = base_name if len(prims) == 1 else f"{base_name}.{pi}"
+            while name in names_seen:
+                name += f"@{node.get('name', ni)}"
+            names_seen.add(name)
+            mesh.name = name
+            meshes.append(mesh)
+        extras = gm.get("extras", {}) if isinstance(gm.get("extras"), dict) else {}
+        av = extras.get("avalips") or (node.get("extras") or {}).get("avalips")
+        if isinstance(av, dict) and annotation is None and len(meshes) > first_index:
+            annotation = {
+                "landmarks": av.get("landmarks"),
+                "rigid": av.get("rigid"),
+                "mesh": av.get("landmark_mesh", meshes[first_index].name),
+            }
+    root_av = (
+        (rd.doc.get("extras") or {}).get("avalips")
+        if isinstance(rd.doc.get("extras"), dict)
+        else None
+    )
+    if annotation is None and isinstance(root_av, dict):
+        annotation = {
+            "landmarks": root_av.get("landmarks"),
+            "rigid": root_av.get("rigid"),
+            "mesh": root_av.get("landmark_mesh"),
+        }
+    if not meshes:
+        raise rd.fail("no triangle meshes in the scene")
+    if any(m.targets for m in meshes):
+        meshes = [m for m in meshes if m.targets]
+    return GltfContent(meshes=meshes, landmarks=annotation, extras=rd.doc.get("extras") or {})
+
+
+def _read_primitive(rd, prim, what, target_names, world, node, ni) -> Mesh | None:
+    attrs = prim.get("attributes") if isinstance(prim, dict) else None
+    if not isinstance(attrs, dict) or "POSITION" not in attrs:
+        raise rd.fail(f"{what} has no POSITION attribute")
+    pos = rd.accessor(attrs["POSITION"], what + " POSITION", ("VEC3",)).astype(np.float64)
+    n = len(pos)
+    faces = _triangles(rd, prim, n, what)
+    if faces is None:
+        return None
+    normals = None
+    if "NORMAL" in attrs:
+        normals = rd.accessor(attrs["NORMAL"], what + " NORMAL", ("VEC3",)).astype(np.float64)
+        if len(normals) != n:
+            raise rd.fail(f"{what}: NORMAL has {len(normals)} vertices, POSITION {n}")
+    uvs = colors = None
+    if "TEXCOORD_0" in attrs:
+        uvs = rd.accessor(attrs["TEXCOORD_0"], what + " TEXCOORD_0", ("VEC2",)).astype(np.float32)
+        if len(uvs) != n:
+            raise rd.fail(f"{what}: TEXCOORD_0 has {len(uvs)} vertices, POSITION {n}")
+    if "COLOR_0" in attrs:
+        c = rd.accessor(attrs["COLOR_0"], what + " COLOR_0", ("VEC3", "VEC4")).astype(np.float32)
+        if len(c) != n:
+            raise rd.fail(f"{what}: COLOR_0 has {len(c)} vertices, POSITION {n}")
+        colors = np.concatenate([c, np.ones((n, 1), np.float32)], 1) if c.shape[1] == 3 else c
+    targets_in = prim.get("targets", [])
+    names = target_names or (prim.get("extras") or {}).get("targetNames")
+    if names is None:
+        names = [f"target_{k}" for k in range(len(targets_in))]
+    if len(names) != len(targets_in) or len(set(names)) != len(names):
+        raise rd.fail(
+            f"{what}: {len(targets_in)} morph targets but targetNames lists "
+            f"{len(names)} (or repeats a name)"
+        )
+    targets = {}
+    for name, tg in zip(names, targets_in, strict=True):
+        if "POSITION" not in tg:
+            targets[str(name)] = np.zeros((n, 3))
+            continue
+        d = rd.accessor(tg["POSITION"], f"{what} morph target '{name}'", ("VEC3",))
+        if len(d) != n:
+            raise rd.fail(f"{what}: morph target '{name}' has {len(d)} vertices, the base {n}")
+        targets[str(name)] = d.astype(np.float64)
+    for label, arr in [
+        ("POSITION", pos),
+        *((f"morph target '{k}'", v) for k, v in targets.items()),
+    ]:
+        if not np.isfinite(arr).all():
+            bad = int(np.flatnonzero(~np.isfinite(arr).all(1))[0])
+            raise rd.fail(f"{what}: {label} has a NaN or infinite value at vertex {bad}")
+    # Bring everything to world space: rest-pose skinning, else the node's transform.
+    if "skin" in node:
+        m = _skin_matrices(rd, node["skin"], world, prim, n, what)
+        if not np.allclose(m, np.eye(4), atol=1e-6):
+            lin = m[:, :3, :3]
+            pos = np.einsum("vij,vj->vi", lin, pos) + m[:, :3, 3]
+            targets = {k: np.einsum("vij,vj->vi", lin, d) for k, d in targets.items()}
+            if normals is not None:
+                normals = np.einsum("vij,vj->vi", lin, normals)
+        det = np.linalg.det(m[:, :3, :3]).mean()
+    else:
+        m = world[ni]
+        lin = m[:3, :3]
+        pos = pos @ lin.T + m[:3, 3]
+        targets = {k: d @ lin.T for k, d in targets.items()}
+        if normals is not None:
+            normals = normals @ np.linalg.inv(lin)
+        det = np.linalg.det(lin)
+    if det < 0:  # a mirroring transform turns the winding around
+        faces = faces[:, ::-1].copy()
+    if normals is not None:
+        length = np.linalg.norm(normals, axis=1, keepdims=True)
+        normals = (normals / np.where(length > 0, length, 1)).astype(np.float32)
+    material = {}
+    if "material" in prim:
+        material = rd.item("materials", prim["material"], what)
+    factor = material.get("pbrMetallicRoughness", {}).get("baseColorFactor", [1, 1, 1, 1])
+    mesh = Mesh(
+        name="",
+        positions=pos.astype(np.float32),
+        faces=faces,
+        normals=normals,
+        uvs=uvs,
+        colors=colors,
+        color=tuple(float(x) for x in factor),
+        targets={k: v.astype(np.float32) for k, v in targets.items()},
+    )
+    mesh.texture = _texture_bytes(rd, material)
+    return mesh
+
+
+# ---- writing -------------------------------------------------------------------------
+
+
+class _Blob:
+    def __init__(self):
+        self.parts: list[bytes] = []
+        self.size = 0
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def view(self, data: bytes) -> int:
+        pad = -self.size % 4
+        if pad:
+            self.parts.append(b"\0" * pad)
+            self.size += pad
+        self.views.append({"buffer": 0, "byteOffset": self.size, "byteLength": len(data)})
+        self.parts.append(data)
+        self.size += len(data)
+        return len(self.views) - 1
+
+    def accessor(self, arr: np.ndarray, kind: str, ctype: int, minmax=False, **extra) -> int:
+        view = self.view(arr.astype(_COMPONENTS[ctype]).tobytes())
+        acc = {"bufferView": view, "componentType": ctype, "count": len(arr), "type": kind, **extra}
+        if minmax:
+            acc["min"] = [float(x) for x in arr.min(0)]
+            acc["max"] = [float(x) for x in arr.max(0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def sparse_target(self, delta: np.ndarray, quantize: bool) -> int:
+        n = delta.shape[0]
+        q = quantize and np.abs(delta).max(initial=0) <= 1.0
+        values = np.round(delta * _QUANT).astype(np.int16) if q else delta.astype(np.float32)
+        keep = np.flatnonzero(np.abs(values).max(1) > 0)
+        ctype = 5122 if q else 5126
+        acc: dict = {"componentType": ctype, "count": n, "type": "VEC3"}
+        if q:
+            acc["normalized"] = True
+        if keep.size == 0:
+            acc["min"], acc["max"] = [0, 0, 0], [0, 0, 0]
+        else:
+            kv = values[keep]
+            cast = int if q else float
+            acc["min"] = [cast(min(0, x)) for x in kv.min(0)]
+            acc["max"] = [cast(max(0, x)) for x in kv.max(0)]
+            ictype = 5123 if n <= 65535 else 5125
+            acc["sparse"] = {
+                "count": int(keep.size),
+                "indices": {
+                    "bufferView": self.view(keep.astype(_COMPONENTS[ictype]).tobytes()),
+                    "componentType": ictype,
+                },
+                "values": {"bufferView": self.view(kv.tobytes())},
+            }
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def write_glb(
+    path: str | Path,
+    meshes: list[Mesh],
+    *,
+    landmarks: dict | None = None,
+    quantize: bool = True,
+    generator: str = "avalips",
+    extras: dict | None = None,
+) -> None:
+    """Write meshes (sharing target names) to a .glb, atomically.
+
+    Morph deltas go as sparse accessors; with `quantize`, as SHORT normalized values
+    (KHR_mesh_quantization: steps of 1/32767 avatar units, so for metres 0.03 mm) when they
+    fit in [-1, 1]. landmarks: {"landmarks": [68], "rigid": [...], "mesh": name} is stored in
+    that mesh's extras as {"avalips": {"landmarks", "rigid", "landmark_mesh"}}.
+    """
+    blob = _Blob()
+    names = list(dict.fromkeys(n for m in meshes for n in m.targets))
+    doc_meshes, materials = [], []
+    for mesh in meshes:
+        attrs = {"POSITION": blob.accessor(mesh.positions, "VEC3", 5126, minmax=True)}
+        if mesh.normals is not None:
+            attrs["NORMAL"] = blob.accessor(mesh.normals, "VEC3", 5126)
+        if mesh.uvs is not None:
+            attrs["TEXCOORD_0"] = blob.accessor(mesh.uvs, "VEC2", 5126)
+        if mesh.colors is not None:
+            c = np.round(np.clip(mesh.colors, 0, 1) * 255)
+            attrs["COLOR_0"] = blob.accessor(c, "VEC4", 5121, normalized=True)
+        ictype = 5123 if mesh.n_vertices <= 65535 else 5125
+        indices = blob.accessor(mesh.faces.reshape(-1, 1), "SCALAR", ictype)
+        zero = np.zeros((mesh.n_vertices, 3), np.float32)
+        targets = [
+            {"POSITION": blob.sparse_target(mesh.targets.get(n, zero), quantize)} for n in names
+        ]
+        materials.append(
+            {
+                "name": mesh.name,
+                "pbrMetallicRoughness": {
+                    "baseColorFactor": [float(x) for x in mesh.color],
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": 0.6,
+                },
+            }
+        )
+        prim = {"attributes": attrs, "indices": indices, "material": len(materials) - 1, "mode": 4}
+        if names:
+            prim["targets"] = targets
+        gm: dict = {"name": mesh.name, "primitives": [prim]}
+        if names:
+            gm["weights"] = [0.0] * len(names)
+            gm["extras"] = {"targetNames": names}
+        if landmarks and landmarks.get("mesh") == mesh.name:
+            gm.setdefault("extras", {})["avalips"] = {
+                "landmarks": [int(i) for i in landmarks["landmarks"]],
+                "rigid": [int(i) for i in landmarks.get("rigid", [])],
+                "landmark_mesh": mesh.name,
+            }
+        doc_meshes.append(gm)
+    quantized = any(a.get("normalized") and a["componentType"] == 5122 for a in blob.accessors)
+    doc = {
+        "asset": {"version": "2.0", "generator": generator},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(len(meshes)))}],
+        "nodes": [{"name": m.name, "mesh": i} for i, m in enumerate(meshes)],
+        "meshes": doc_meshes,
+        "materials": materials,
+        "accessors": blob.accessors,
+        "bufferViews": blob.views,
+        "buffers": [{"byteLength": blob.size}],
+    }
+    if quantized:
+        doc["extensionsUsed"] = doc["extensionsRequired"] = ["KHR_mesh_quantization"]
+    if extras:
+        doc["extras"] = extras
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    binary = b"".join(blob.parts)
+    binary += b"\0" * (-len(binary) % 4)
+    total = 12 + 8 + len(text) + 8 + len(binary)
+    out = struct.pack("<III", _GLB_MAGIC, 2, total)
+    out += struct.pack("<II", len(text), _JSON_CHUNK) + text
+    out += struct.pack("<II", len(binary), _BIN_CHUNK) + binary
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(out)
+    tmp.replace(path)

@@ -1,0 +1,87 @@
+"""A folder of Wavefront OBJ files as one morph-target mesh.
+
+`neutral.obj` is the base mesh; every other `<name>.obj` is the whole mesh in shape `<name>`
+(same vertices, same order), stored as the delta from neutral. Faces come from neutral.obj
+(polygons fan-split into triangles); texture coordinates and normals are not read.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from avalips.avatar.core import Mesh, vertex_normals
+from avalips.errors import AvalipsError
+
+NEUTRAL = "neutral.obj"
+
+
+def read_obj(path: Path, *, faces: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """(positions [V, 3] float64, faces [F, 3] int32 or None) of one OBJ file."""
+    verts, tris = [], []
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError as exc:
+        raise AvalipsError(f"{path}: cannot read ({exc.strerror})") from None
+    for lineno, line in enumerate(lines, 1):
+        parts = line.split()
+        if not parts:
+            continue
+        try:
+            if parts[0] == "v":
+                verts.append([float(x) for x in parts[1:4]])
+                if len(verts[-1]) != 3:
+                    raise ValueError("a vertex needs x y z")
+            elif parts[0] == "f" and faces:
+                corner = [int(p.split("/")[0]) for p in parts[1:]]
+                if len(corner) < 3:
+                    raise ValueError("a face needs 3 corners")
+                n = len(verts)
+                corner = [c - 1 if c > 0 else n + c for c in corner]
+                tris += [[corner[0], corner[k], corner[k + 1]] for k in range(1, len(corner) - 1)]
+        except ValueError as exc:
+            raise AvalipsError(
+                f"{path}: line {lineno}: cannot parse '{line.strip()}' ({exc})"
+            ) from None
+    if not verts:
+        raise AvalipsError(f"{path}: no vertices")
+    pos = np.array(verts, dtype=np.float64)
+    bad = ~np.isfinite(pos).all(1)
+    if bad.any():
+        raise AvalipsError(f"{path}: vertex {int(np.flatnonzero(bad)[0]) + 1} is NaN or infinite")
+    if not faces:
+        return pos, None
+    f = np.array(tris, dtype=np.int64).reshape(-1, 3)
+    if f.size and (f.min() < 0 or f.max() >= len(pos)):
+        raise AvalipsError(f"{path}: a face refers to a vertex outside 1..{len(pos)}")
+    return pos, f.astype(np.int32)
+
+
+def read_obj_folder(folder: Path) -> Mesh:
+    """The folder's neutral.obj plus one morph target per other .obj file."""
+    neutral_path = folder / NEUTRAL
+    if not neutral_path.is_file():
+        raise AvalipsError(f"{folder}: an OBJ avatar folder needs {NEUTRAL}")
+    base, faces = read_obj(neutral_path)
+    if faces is None or not len(faces):
+        raise AvalipsError(f"{neutral_path}: no faces")
+    targets = {}
+    for path in sorted(folder.glob("*.obj")):
+        if path.name == NEUTRAL:
+            continue
+        pos, _ = read_obj(path, faces=False)
+        if len(pos) != len(base):
+            raise AvalipsError(
+                f"{path}: {len(pos)} vertices, but {NEUTRAL} has {len(base)} (a shape must "
+                "have the same vertices as the neutral mesh)"
+            )
+        targets[path.stem] = (pos - base).astype(np.float32)
+    return Mesh(
+        name=folder.name,
+        positions=base.astype(np.float32),
+        faces=faces,
+        normals=vertex_normals(base, faces),
+        color=(0.8, 0.64, 0.55, 1.0),
+        targets=targets,
+    )
