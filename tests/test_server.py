@@ -75,7 +75,8 @@ class srvmod_frame:  # noqa: N801 - the shape of inference.Frame
 
 @contextlib.contextmanager
 def running(factory=StandIn, **settings):
-    """A Server on a free loopback port, its event loop in a thread."""
+    """A Server on a free loopback port, its event loop in a thread (factory None: the real
+    Streamer of ``model`` and ``avatar``)."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True)
     thread.start()
@@ -432,3 +433,23 @@ def test_sessions_beyond_the_limit_get_1013(jfk):
         while srv.sessions and time.monotonic() < deadline:
             time.sleep(0.05)
         assert len(stream_sync(ws_url(srv), jfk[:16000], 16000)[1]) == 25
+
+
+# ------------------------------------------------------------------------ the real streamer
+
+
+def test_real_streamer_through_server_equals_streamer(jfk):
+    """The packaged model and default avatar behind the server: same frames as Streamer."""
+    from avalips.inference import Streamer
+
+    direct = Streamer(sample_rate=16000, model="tiny-random", avatar="default")
+    want = [f for c in chunks(jfk, 4000) for f in direct.push(c)] + direct.flush()
+    with running(model="tiny-random", avatar="default", factory=None) as srv:
+        ready, frames, end = stream_sync(ws_url(srv), jfk, 16000, output="binary", chunk=320)
+        assert srv._avatar_path.name == "default.glb"
+    assert ready["shapes"] == direct.shapes and ready["shapes"][0] == "viseme_sil"
+    assert end["frames"] == len(want) == 75
+    np.testing.assert_array_equal([f[0] for f in frames], [f.index for f in want])
+    np.testing.assert_allclose(
+        np.stack([f[2] for f in frames]), [f.weights for f in want], atol=1e-6
+    )

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import hmac
 import importlib.resources
 import ipaddress
@@ -106,13 +107,21 @@ StreamerFactory = Callable[[int], object]  # sample_rate -> object with push/flu
 
 
 def default_streamer_factory(model: str = "default", avatar: str = "default") -> StreamerFactory:
-    """Load the model and avatar once; each call makes a Streamer for one session."""
+    """A factory of Streamers for one model and avatar, loaded now (errors surface at start).
+
+    inference caches the loaded runtime per configuration, so each session's Streamer
+    costs only its own stream state.
+    """
     from avalips import inference
 
-    probe = inference.Streamer(sample_rate=16_000, model=model, avatar=avatar)
-    if hasattr(probe, "spawn"):
-        return lambda rate: probe.spawn(sample_rate=rate)
-    return lambda rate: inference.Streamer(sample_rate=rate, model=model, avatar=avatar)
+    inference.Streamer(sample_rate=16_000, model=model, avatar=avatar)
+    return functools.partial(_make_streamer, model, avatar)
+
+
+def _make_streamer(model: str, avatar: str, sample_rate: int):
+    from avalips import inference
+
+    return inference.Streamer(sample_rate=sample_rate, model=model, avatar=avatar)
 
 
 def shape_names(streamer) -> list[str]:

@@ -1,0 +1,358 @@
+// The avalips viewer: an avatar glTF whose viseme morph targets follow the server's frames,
+// from the microphone (live) or from an audio file (played in sync with the weights).
+import * as THREE from "three";
+import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { AvalipsClient, defaultServerUrl } from "./avalips-client.js";
+
+const params = new URLSearchParams(location.search);
+const token = params.get("token") || undefined;
+const START_DELAY_S = 0.3; // file playback starts this long after streaming: frames arrive first
+const CHUNK_S = 0.1; // file audio goes to the server in chunks of this length
+
+const $ = (id) => document.getElementById(id);
+const status = (text) => ($("status").textContent = text);
+
+// ------------------------------------------------------------------ scene
+
+const stage = $("stage");
+const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(window.devicePixelRatio);
+stage.appendChild(renderer.domElement);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x1d2126);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x404040, 1.6));
+const key = new THREE.DirectionalLight(0xffffff, 2.2);
+key.position.set(0.6, 1, 2);
+scene.add(key);
+const camera = new THREE.PerspectiveCamera(30, 1, 0.01, 1000);
+const controls = new OrbitControls(camera, renderer.domElement);
+
+function resize() {
+  const w = stage.clientWidth, h = stage.clientHeight;
+  renderer.setSize(w, h, false);
+  camera.aspect = w / Math.max(1, h);
+  camera.updateProjectionMatrix();
+}
+new ResizeObserver(resize).observe(stage);
+resize();
+
+// ------------------------------------------------------------------ avatar
+
+const state = {
+  avatar: null, // the glTF scene
+  bindings: new Map(), // shape name -> [[mesh, morph index], ...]
+  shapes: [], // the server's shape names, in frame order
+  weights: new Float32Array(0), // what the mesh shows now
+  mode: "idle", // idle | file | mic
+  latency: [], // recent per-frame processing latencies (ms)
+  history: [], // [{t, weights}] what reached the mesh, for tests and curious users
+  framesReceived: 0,
+};
+
+async function loadAvatar(source, name) {
+  const loader = new GLTFLoader();
+  const gltf = await (source instanceof ArrayBuffer
+    ? loader.parseAsync(source, "")
+    : loader.loadAsync(source));
+  if (state.avatar) scene.remove(state.avatar);
+  state.avatar = gltf.scene;
+  scene.add(gltf.scene);
+  const morphed = [];
+  gltf.scene.traverse((o) => {
+    if (o.isMesh && o.morphTargetDictionary) morphed.push(o);
+  });
+  frame(morphed.length ? morphed : [gltf.scene]);
+  state.morphMeshes = morphed;
+  bindShapes();
+  status(`${name}: ${morphed.length} meshes with morph targets`);
+}
+
+function frame(objects) {
+  // Look at the face: the box of the meshes that carry morph targets, from the front (+z).
+  const box = new THREE.Box3();
+  for (const o of objects) box.expandByObject(o);
+  const size = box.getSize(new THREE.Vector3());
+  const center = box.getCenter(new THREE.Vector3());
+  const extent = Math.max(size.x, size.y) || 1;
+  const dist = (extent / 2 / Math.tan(THREE.MathUtils.degToRad(camera.fov / 2))) * 1.25;
+  camera.position.set(center.x, center.y, center.z + size.z / 2 + dist);
+  camera.near = dist / 100;
+  camera.far = dist * 100;
+  camera.updateProjectionMatrix();
+  controls.target.copy(center);
+  controls.update();
+}
+
+function bindShapes() {
+  state.bindings = new Map();
+  for (const name of state.shapes) {
+    const hits = [];
+    for (const mesh of state.morphMeshes || []) {
+      const dict = mesh.morphTargetDictionary;
+      let i = dict[name];
+      if (i === undefined) {
+        const lower = name.toLowerCase();
+        const k = Object.keys(dict).find((n) => n.toLowerCase() === lower);
+        if (k !== undefined) i = dict[k];
+      }
+      if (i !== undefined) hits.push([mesh, i]);
+    }
+    state.bindings.set(name, hits);
+  }
+  drawBars();
+}
+
+function applyWeights(weights) {
+  state.weights = weights;
+  state.shapes.forEach((name, k) => {
+    for (const [mesh, i] of state.bindings.get(name) || []) mesh.morphTargetInfluences[i] = weights[k];
+  });
+}
+
+// ------------------------------------------------------------------ panel
+
+let barFills = [];
+function drawBars() {
+  const bars = $("bars");
+  bars.textContent = "";
+  barFills = state.shapes.map((name) => {
+    const row = document.createElement("div");
+    row.className = "bar" + ((state.bindings.get(name) || []).length ? "" : " missing");
+    row.title = (state.bindings.get(name) || []).length ? name : `${name}: not on this avatar`;
+    row.innerHTML = `<span></span><div class="track"><div class="fill"></div></div><span>0.00</span>`;
+    row.firstChild.textContent = name.replace(/^viseme_/, "");
+    bars.appendChild(row);
+    return [row.querySelector(".fill"), row.lastChild];
+  });
+}
+
+function updatePanel() {
+  barFills.forEach(([fill, num], k) => {
+    const w = state.weights[k] || 0;
+    fill.style.width = `${Math.round(w * 100)}%`;
+    num.textContent = w.toFixed(2);
+  });
+  if (state.latency.length) {
+    const sorted = [...state.latency].sort((a, b) => a - b);
+    const median = sorted[Math.floor(sorted.length / 2)];
+    const lookahead = client ? client.lookaheadMs : 130;
+    $("latency").textContent =
+      `latency: ${Math.round(lookahead + median)} ms (${lookahead} lookahead + ${Math.round(median)} processing)`;
+  }
+}
+
+// ------------------------------------------------------------------ server
+
+let client = null;
+async function session(sampleRate) {
+  if (client) client.close();
+  client = await AvalipsClient.connect(defaultServerUrl(), { sampleRate, token });
+  client.onclose = (ev) => {
+    if (ev.code !== 1000 && ev.code !== 1005) status(`server closed the stream: ${ev.code} ${ev.reason}`);
+  };
+  if (client.shapes.join() !== state.shapes.join()) {
+    state.shapes = client.shapes;
+    state.weights = new Float32Array(state.shapes.length);
+    bindShapes();
+  }
+  return client;
+}
+
+function noteFrame(f) {
+  state.framesReceived++;
+  if (Number.isFinite(f.latencyMs)) {
+    state.latency.push(f.latencyMs);
+    if (state.latency.length > 50) state.latency.shift();
+  }
+}
+
+// ------------------------------------------------------------------ sources
+
+let audioCtx = null;
+function context() {
+  if (!audioCtx) audioCtx = new AudioContext();
+  if (audioCtx.state === "suspended") audioCtx.resume();
+  return audioCtx;
+}
+
+let playback = null; // {t0, duration, timeline: [Float32Array], source}
+
+async function playFile(file) {
+  stopAll();
+  const ctx = context();
+  status(`decoding ${file.name}…`);
+  const buffer = await ctx.decodeAudioData(await file.arrayBuffer());
+  const pcm = mono(buffer);
+  const c = await session(buffer.sampleRate);
+  const timeline = [];
+  c.onframe = (f) => {
+    timeline[f.index] = f.weights;
+    noteFrame(f);
+  };
+  const done = streamFast(c, pcm, buffer.sampleRate);
+  const source = ctx.createBufferSource();
+  source.buffer = buffer;
+  source.connect(ctx.destination);
+  const t0 = ctx.currentTime + START_DELAY_S;
+  source.start(t0);
+  playback = { t0, duration: buffer.duration, timeline, source, ended: false };
+  state.mode = "file";
+  state.history = [];
+  source.onended = () => {
+    if (playback && playback.source === source) playback.ended = true;
+  };
+  status(`playing ${file.name} (${buffer.duration.toFixed(1)} s)`);
+  await done;
+  return new Promise((resolve) => source.addEventListener("ended", () => resolve(), { once: true }));
+}
+
+async function streamFast(c, pcm, rate) {
+  // Faster than real time, but never more than ~1 s of audio waiting in the socket.
+  const n = Math.round(rate * CHUNK_S);
+  for (let i = 0; i < pcm.length; i += n) {
+    while (c.bufferedAmount > rate * 4) await new Promise((r) => setTimeout(r, 10));
+    c.send(pcm.subarray(i, i + n));
+  }
+  return c.end();
+}
+
+function mono(buffer) {
+  const out = new Float32Array(buffer.length);
+  for (let ch = 0; ch < buffer.numberOfChannels; ch++) {
+    const data = buffer.getChannelData(ch);
+    for (let i = 0; i < out.length; i++) out[i] += data[i] / buffer.numberOfChannels;
+  }
+  return out;
+}
+
+let mic = null;
+async function startMic() {
+  stopAll();
+  const ctx = context();
+  const stream = await navigator.mediaDevices.getUserMedia({
+    audio: { echoCancellation: true, noiseSuppression: false, autoGainControl: true },
+  });
+  await ctx.audioWorklet.addModule("./capture-worklet.js");
+  const c = await session(ctx.sampleRate);
+  c.onframe = (f) => {
+    applyWeights(f.weights);
+    noteFrame(f);
+  };
+  const src = ctx.createMediaStreamSource(stream);
+  const node = new AudioWorkletNode(ctx, "avalips-capture");
+  const mute = ctx.createGain();
+  mute.gain.value = 0; // keeps the worklet pulled by the graph without echoing the voice
+  node.port.onmessage = (ev) => c.ws.readyState === 1 && c.send(ev.data);
+  src.connect(node).connect(mute).connect(ctx.destination);
+  mic = { stream, src, node };
+  state.mode = "mic";
+  $("mic").textContent = "Stop microphone";
+  status(`microphone at ${ctx.sampleRate} Hz`);
+}
+
+function stopAll() {
+  if (mic) {
+    mic.stream.getTracks().forEach((t) => t.stop());
+    mic.src.disconnect();
+    mic.node.disconnect();
+    mic = null;
+    $("mic").textContent = "Microphone";
+  }
+  if (playback) {
+    try { playback.source.stop(); } catch { /* already stopped */ }
+    playback = null;
+  }
+  state.mode = "idle";
+  applyWeights(new Float32Array(state.shapes.length));
+}
+
+// File playback: the weights for the audio being heard now, interpolated between frames.
+function filePlaybackWeights() {
+  const ctx = audioCtx;
+  const t = ctx.currentTime - (ctx.outputLatency || 0) - playback.t0;
+  const K = state.shapes.length;
+  if (t < 0 || t > playback.duration) return new Float32Array(K);
+  const f = t * client.fps;
+  const i = Math.floor(f);
+  let a = playback.timeline[i];
+  let b = playback.timeline[i + 1] || a;
+  if (!a) {
+    // not arrived yet: hold the newest frame we have
+    for (let j = Math.min(i, playback.timeline.length - 1); j >= 0 && !a; j--) a = playback.timeline[j];
+    if (!a) return new Float32Array(K);
+    b = a;
+  }
+  const u = f - i, out = new Float32Array(K);
+  for (let k = 0; k < K; k++) out[k] = a[k] * (1 - u) + b[k] * u;
+  return out;
+}
+
+// ------------------------------------------------------------------ UI and loop
+
+$("mic").onclick = () => (mic ? stopAll() : startMic().catch((e) => status(`microphone: ${e.message}`)));
+$("audio-file").onchange = (e) => e.target.files[0] && handleFile(e.target.files[0]);
+$("glb-file").onchange = (e) => e.target.files[0] && handleFile(e.target.files[0]);
+
+async function handleFile(file) {
+  try {
+    if (/\.glb$/i.test(file.name)) await loadAvatar(await file.arrayBuffer(), file.name);
+    else await playFile(file);
+  } catch (e) {
+    status(`${file.name}: ${e.message}`);
+    throw e;
+  }
+}
+
+let dragDepth = 0;
+window.addEventListener("dragenter", (e) => { e.preventDefault(); dragDepth++; document.body.classList.add("dragging"); });
+window.addEventListener("dragleave", () => { if (--dragDepth <= 0) document.body.classList.remove("dragging"); });
+window.addEventListener("dragover", (e) => e.preventDefault());
+window.addEventListener("drop", (e) => {
+  e.preventDefault();
+  dragDepth = 0;
+  document.body.classList.remove("dragging");
+  for (const file of e.dataTransfer.files) handleFile(file);
+});
+
+function tick() {
+  if (state.mode === "file" && playback) {
+    applyWeights(filePlaybackWeights());
+    if (audioCtx) {
+      const t = audioCtx.currentTime - playback.t0;
+      state.history.push({ t, weights: meshWeights() });
+    }
+  }
+  updatePanel();
+  controls.update();
+  renderer.render(scene, camera);
+  requestAnimationFrame(tick);
+}
+
+// What the mesh itself shows for each server shape (the first mesh that carries it).
+function meshWeights() {
+  return state.shapes.map((name) => {
+    const hit = (state.bindings.get(name) || [])[0];
+    return hit ? hit[0].morphTargetInfluences[hit[1]] : null;
+  });
+}
+
+// A handle for tests and the console.
+window.avalipsViewer = { state, handleFile, loadAvatar, meshWeights, playFile, stopAll };
+
+async function init() {
+  const avatarUrl = "./avatar.glb" + (token ? `?token=${encodeURIComponent(token)}` : "");
+  try {
+    // Shapes first: the bars and bindings need the server's names.
+    const c = await session(16000);
+    c.close();
+    client = c;
+    await loadAvatar(avatarUrl, "default avatar");
+    status("ready: drop an audio file, or press Microphone");
+  } catch (e) {
+    status(`could not load the avatar (${e.message}); drop a .glb`);
+  }
+  window.avalipsViewer.ready = true;
+  requestAnimationFrame(tick);
+}
+init();
