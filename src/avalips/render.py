@@ -24,6 +24,8 @@ from avalips.errors import AvalipsError, require
 from avalips.timebase import FPS
 
 SKIN = (0.80, 0.58, 0.47)  # linear RGB of a mesh that carries no colour of its own
+TEETH = (0.90, 0.87, 0.80)
+EYE = (0.85, 0.85, 0.85)
 BACKGROUND = (0.20, 0.21, 0.23)
 KEY_LIGHT = (-0.45, 0.55, 0.70)  # towards the light: upper left, in front
 FILL_LIGHT = (0.60, -0.10, 0.80)  # lower right, in front, weaker
@@ -126,11 +128,10 @@ def frame_camera(avatar, margin: float = 1.7) -> Camera:
 
 
 def landmark_mesh_index(avatar) -> int:
-    """The mesh that carries (or should carry) the landmarks: the avatar's own choice, else the
-    mesh with the most vertices."""
-    chosen = getattr(avatar, "landmark_mesh", None)
-    if chosen is not None and 0 <= int(chosen) < len(avatar.meshes):
-        return int(chosen)
+    """The mesh that carries (or should carry) the landmarks: the avatar's own choice when it
+    is annotated, else the mesh with the most vertices (the head, not an eye)."""
+    if getattr(avatar, "landmark_indices", None) is not None:
+        return int(avatar.landmark_mesh)
     return int(np.argmax([len(m.positions) for m in avatar.meshes]))
 
 
@@ -149,15 +150,22 @@ def _vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def _mesh_colors(mesh) -> np.ndarray:
     """``[V, 3]`` float32 linear RGB: the mesh's vertex colours, else its material colour
-    (``color``), else skin."""
+    (``color``). Pure white is glTF's "untinted texture" default and textures are not drawn, so
+    such a mesh gets a colour by its name instead (teeth, eyes, else skin)."""
     n = len(mesh.positions)
     colors = getattr(mesh, "colors", None)
     if colors is not None:
         c = np.asarray(colors, dtype=np.float32)
         if c.ndim == 2 and c.shape[0] == n and c.shape[1] in (3, 4):
             return np.ascontiguousarray(c[:, :3])
-    c = np.asarray(getattr(mesh, "color", None) or SKIN, dtype=np.float32).reshape(-1)
-    return np.tile(c[:3], (n, 1))
+    c = np.asarray(getattr(mesh, "color", None) or (1.0, 1.0, 1.0), dtype=np.float32)[:3]
+    if np.all(c == 1.0):
+        name = str(getattr(mesh, "name", "")).lower()
+        c = np.asarray(
+            TEETH if "teeth" in name or "tooth" in name else EYE if "eye" in name else SKIN,
+            dtype=np.float32,
+        )
+    return np.tile(c, (n, 1))
 
 
 class _MeshBuffers:
