@@ -227,7 +227,8 @@ def cli_visemes(args) -> int:
         for name in viseme_map_names():
             m = load_viseme_map(name)
             default = "  (default)" if name == DEFAULT_MAP else ""
-            print(f"{name:16s} {m.n_classes:2d} classes{default}  {m.source.split(':')[0]}")
+            cite = m.source if len(m.source) <= 70 else m.source[:69] + "…"
+            print(f"{name:16s} {m.n_classes:2d} classes{default}  {cite}")
         return 0
     if args.visemes_command == "show":
         m = load_viseme_map(args.name)
