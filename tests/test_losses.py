@@ -1,0 +1,148 @@
+"""The losses of DESIGN step 8 against values worked out by hand."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+torch = pytest.importorskip("torch")
+from avalips.losses import (  # noqa: E402
+    ProjectionLayer,
+    g,
+    land_loss,
+    phone_loss,
+    reg_loss,
+    total_loss,
+)
+
+NAN = float("nan")
+
+
+def _projection() -> torch.Tensor:
+    """P [3, 68, 2]: all points at the origin except landmark 0, which sits at
+    (1, 1) in P_0, (4, 1) in P_1 and (1, 5) in P_2; so P_1 − P_0 = (3, 0), P_2 − P_0 = (0, 4)."""
+    P = torch.zeros(3, 68, 2, dtype=torch.float64)
+    P[0, 0] = torch.tensor([1.0, 1.0])
+    P[1, 0] = torch.tensor([4.0, 1.0])
+    P[2, 0] = torch.tensor([1.0, 5.0])
+    return P
+
+
+def _target(points0: list[tuple[float, float]]) -> torch.Tensor:
+    """[T, 68, 2]: the origin everywhere except landmark 0 at the given points."""
+    t = torch.zeros(len(points0), 68, 2, dtype=torch.float64)
+    for i, p in enumerate(points0):
+        t[i, 0] = torch.tensor(p)
+    return t
+
+
+def _batch():
+    """Two utterances of 3 frames, C = 3.
+
+    Utterance 0: frame 0 alpha (.5, .25, .25) → g point 0 = (1,1) + .25(3,0) + .25(0,4) =
+    (1.75, 2); target (1, 1): distance √(.75² + 1²) = 1.25. Frame 1 alpha (0, 1, 0) → (4, 1),
+    target (1, 1): distance 3. Frame 2 has no face (NaN target, invalid).
+    Utterance 1: frame 0 alpha (0, 0, 1) → (1, 5), target (1, 1): distance 4; frame 1 invalid;
+    frame 2 is padding.
+    """
+    alpha = torch.tensor(
+        [
+            [[0.5, 0.25, 0.25], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]],
+            [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+        ],
+        dtype=torch.float64,
+    )
+    target = torch.stack([_target([(1, 1), (1, 1), (NAN, NAN)]), _target([(1, 1)] * 3)])
+    target[0, 2] = NAN
+    valid = torch.tensor([[True, True, False], [True, False, False]])
+    return alpha, target, valid
+
+
+def test_g_is_the_blend_of_projections():
+    P = _projection()
+    out = g(torch.tensor([0.5, 0.25, 0.25], dtype=torch.float64), P)
+    assert out.shape == (68, 2)
+    torch.testing.assert_close(out[0], torch.tensor([1.75, 2.0], dtype=torch.float64))
+    assert torch.all(out[1:] == 0)
+    layer = ProjectionLayer(P)
+    assert list(layer.parameters()) == []  # fixed weights, not trained
+    alpha = torch.softmax(torch.randn(2, 5, 3), -1)
+    torch.testing.assert_close(layer(alpha), g(alpha, P.float()))
+
+
+def test_land_loss_per_utterance_then_batch():
+    alpha, target, valid = _batch()
+    P = _projection()
+    # Utterance 0: (1.25 + 3) / 2 = 2.125; utterance 1: 4 / 1 = 4; batch: (2.125 + 4) / 2.
+    # (Pooling all valid frames instead would give (1.25 + 3 + 4) / 3 = 2.75.)
+    got = land_loss(alpha, target, valid, P)
+    assert got.item() == pytest.approx(3.0625, abs=1e-12)
+
+
+def test_land_loss_skips_utterances_without_valid_frames():
+    alpha, target, valid = _batch()
+    valid = valid.clone()
+    valid[1] = False
+    assert land_loss(alpha, target, valid, _projection()).item() == pytest.approx(2.125)
+    none = torch.zeros_like(valid)
+    assert land_loss(alpha, target, none, _projection()).item() == 0.0
+
+
+def test_land_loss_gradient_ignores_nan_targets():
+    alpha, target, valid = _batch()
+    logits = torch.log(alpha.clamp_min(1e-3)).requires_grad_(True)
+    land_loss(torch.softmax(logits, -1), target, valid, _projection()).backward()
+    assert torch.all(torch.isfinite(logits.grad))
+    assert torch.all(logits.grad[0, 2] == 0)  # an invalid frame gets no gradient
+
+
+def _phone_batch():
+    """Utterance 0: two real frames, p = (.5, .25, .25) with class 0 and (.1, .8, .1) with
+    class 1. Utterance 1: one real frame p = (.2, .2, .6) with class 2, then padding (its class
+    is garbage and must not be looked up)."""
+    p = torch.tensor(
+        [[[0.5, 0.25, 0.25], [0.1, 0.8, 0.1]], [[0.2, 0.2, 0.6], [0.3, 0.3, 0.4]]],
+        dtype=torch.float64,
+    )
+    classes = torch.tensor([[0, 1], [2, -100]])
+    mask = torch.tensor([[True, True], [True, False]])
+    alpha = torch.tensor(
+        [[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], [[0.0, 0.0, 1.0], [0.5, 0.5, 0.0]]],
+        dtype=torch.float64,
+    )
+    return alpha, p.log(), classes, mask
+
+
+def test_phone_loss():
+    _, logp, classes, mask = _phone_batch()
+    # Utterance 0: −(ln .5 + ln .8) / 2; utterance 1: −ln .6; then their mean.
+    want = (-(math.log(0.5) + math.log(0.8)) / 2 - math.log(0.6)) / 2
+    assert phone_loss(logp, classes, mask).item() == pytest.approx(want, abs=1e-12)
+
+
+def test_reg_loss():
+    alpha, logp, _, mask = _phone_batch()
+    # Σ_k α_k (1 − p_k): frame (1,0,0)·p(.5,..) → .5; (0,1,0)·p(.1,.8,.1) → .2; utterance 0
+    # mean .35. Utterance 1: (0,0,1)·p(.2,.2,.6) → .4 (the padding frame is left out).
+    assert reg_loss(alpha, logp, mask).item() == pytest.approx((0.35 + 0.4) / 2, abs=1e-12)
+
+
+def test_total_loss_weights_the_parts():
+    alpha, target, valid = _batch()
+    P = _projection()
+    _, logp, _, _ = _phone_batch()
+    logp = torch.cat([logp, logp[:, :1]], dim=1)  # 3 frames, like alpha
+    classes = torch.tensor([[0, 1, 1], [2, 0, 0]])
+    mask = torch.tensor([[True, True, True], [True, True, False]])
+    land = land_loss(alpha, target, valid, P)
+    ph = phone_loss(logp, classes, mask)
+    reg = reg_loss(alpha, logp, mask)
+    total, parts = total_loss(alpha, logp, target, valid, classes, mask, P, lambda1=0.5, lambda2=2)
+    assert total.item() == pytest.approx(land.item() + 0.5 * ph.item() + 2 * reg.item())
+    assert set(parts) == {"land", "phone", "reg", "total"}
+    assert parts["land"].item() == pytest.approx(3.0625)
+    # Without the phoneme head the loss is L_land alone.
+    total, parts = total_loss(alpha, None, target, valid, classes, mask, P)
+    assert total.item() == pytest.approx(3.0625)
+    assert set(parts) == {"land", "total"}
