@@ -149,6 +149,10 @@ FAULTS = {
     ),
     "std_zero": (dict(config=_set("feature_std", [0.0] * 65)), r"feature_std must be positive"),
     "std_nan": (dict(config=_set("feature_std", [float("nan")] * 65)), r"feature_std holds NaN"),
+    "viseme_map": (
+        dict(config=lambda d: d["viseme_map"].pop("classes")),
+        r"config\.json: viseme map: ",
+    ),
     "classes": (
         dict(config=lambda d: d["model"].__setitem__("n_classes", 13)),
         r"viseme map has 15 classes, the model 13",

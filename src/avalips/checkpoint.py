@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from avalips.errors import AvalipsError
+from avalips.phonemes import DEFAULT_MAP, VisemeMap, load_viseme_map
 from avalips.timebase import LOOKAHEAD_MS
 
 FORMAT = "avalips.model"
@@ -143,7 +144,7 @@ class Checkpoint:
 
     path: Path | None
     config: ModelConfig
-    viseme_map: Any  # phonemes.VisemeMap
+    viseme_map: VisemeMap
     feature_mean: np.ndarray
     feature_std: np.ndarray
     tensors: dict[str, np.ndarray]
@@ -157,25 +158,8 @@ class Checkpoint:
         return {"name": self.name, "sha256": self.sha256}
 
 
-def _viseme_map_from_dict(d: dict[str, Any], where: str) -> Any:
-    try:
-        from avalips.phonemes import VisemeMap
-    except ModuleNotFoundError:  # TEMPORARY until avalips.phonemes lands: keep the dict
-        if not isinstance(d.get("classes"), list):
-            raise AvalipsError(f"{where}: viseme map has no 'classes' list") from None
-        return dict(d)
-    try:
-        return VisemeMap.from_dict(d)
-    except AvalipsError as exc:
-        raise AvalipsError(f"{where}: viseme map: {exc}") from None
-
-
-def _viseme_map_to_dict(vm: Any) -> dict[str, Any]:
-    return vm.to_dict() if hasattr(vm, "to_dict") else dict(vm)
-
-
-def _n_viseme_classes(vm: Any) -> int:
-    return vm.n_classes if hasattr(vm, "n_classes") else len(vm["classes"])
+def _viseme_map_to_dict(vm: VisemeMap | dict[str, Any]) -> dict[str, Any]:
+    return vm.to_dict() if isinstance(vm, VisemeMap) else VisemeMap.from_dict(vm).to_dict()
 
 
 def _check_vector(name: str, value: Any, n: int, where: str) -> np.ndarray:
@@ -242,11 +226,10 @@ def _parse_config(cfg_json: Any, where: str) -> dict[str, Any]:
     vm_dict = cfg_json["viseme_map"]
     if not isinstance(vm_dict, dict):
         raise AvalipsError(f"{where}: viseme_map must be a JSON object")
-    viseme_map = _viseme_map_from_dict(vm_dict, where)
-    if _n_viseme_classes(viseme_map) != cfg.n_classes:
+    viseme_map = VisemeMap.from_dict(vm_dict, origin=f"{where}: viseme map")
+    if viseme_map.n_classes != cfg.n_classes:
         raise AvalipsError(
-            f"{where}: viseme map has {_n_viseme_classes(viseme_map)} classes, "
-            f"the model {cfg.n_classes}"
+            f"{where}: viseme map has {viseme_map.n_classes} classes, the model {cfg.n_classes}"
         )
     mean = _check_vector("feature_mean", cfg_json["feature_mean"], cfg.n_features, where)
     std = _check_vector("feature_std", cfg_json["feature_std"], cfg.n_features, where)
@@ -288,7 +271,7 @@ def _build(
 
 def _config_json(
     config: ModelConfig,
-    viseme_map: Any,
+    viseme_map: VisemeMap | dict[str, Any],
     feature_mean: np.ndarray,
     feature_std: np.ndarray,
     avatar: dict[str, Any] | None,
@@ -317,7 +300,7 @@ def save_checkpoint(
     config: ModelConfig,
     tensors: dict[str, np.ndarray],
     *,
-    viseme_map: Any,
+    viseme_map: VisemeMap | dict[str, Any],
     feature_mean: np.ndarray,
     feature_std: np.ndarray,
     avatar: dict[str, Any] | None = None,
@@ -382,15 +365,6 @@ def _load_folder(folder: Path, name: str) -> Checkpoint:
     return _build(folder, name, cfg_json, blob, str(cfg_path), str(weights_path))
 
 
-def _oculus15() -> Any:
-    try:
-        from avalips.phonemes import load_viseme_map
-    except ModuleNotFoundError:  # TEMPORARY until avalips.phonemes lands
-        classes = "sil PP FF TH DD kk CH SS nn RR aa E I O U".split()
-        return {"name": "oculus15", "classes": classes}
-    return load_viseme_map("oculus15")
-
-
 _TINY: Checkpoint | None = None
 _warned_default = False
 
@@ -423,7 +397,7 @@ def tiny_random() -> Checkpoint:
         mean = np.concatenate([np.zeros(13), np.full(26, -5.0), np.geomspace(110, 11000, 26)])
         std = np.concatenate([np.full(13, 15.0), np.full(26, 2.0), np.full(26, 50.0)])
         cfg_json = _config_json(
-            cfg, _oculus15(), mean, std, {}, {"note": "random weights, untrained"}
+            cfg, load_viseme_map(DEFAULT_MAP), mean, std, {}, {"note": "random weights, untrained"}
         )
         _TINY = _build(
             None, "tiny-random", cfg_json, _weights_bytes(tensors), "tiny-random", "tiny-random"
