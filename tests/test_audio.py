@@ -304,3 +304,42 @@ def test_check_samples():
         audio.check_samples(np.zeros(HOP - 1), "mic", min_samples=HOP)
     with pytest.raises(AvalipsError, match="sample rate"):
         audio.resample(np.zeros(10), 0)
+
+
+def _write_m4a(path, x, sr):
+    import av
+
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("aac", rate=sr, layout="stereo")
+        frame = av.AudioFrame.from_ndarray(
+            np.ascontiguousarray(x.T), format="fltp", layout="stereo"
+        )
+        frame.sample_rate = sr
+        for packet in s.encode(frame):
+            c.mux(packet)
+        for packet in s.encode(None):
+            c.mux(packet)
+
+
+@pytest.mark.parametrize("fmt", ["flac", "ogg", "mp3", "m4a"])
+def test_compressed_stereo_44k_files_load_as_the_mean_tone(tmp_path, fmt):
+    sr, n = 44_100, 44_100
+    t = np.arange(n) / sr
+    left = 0.5 * np.sin(2 * np.pi * 300 * t)
+    right = 0.3 * np.sin(2 * np.pi * 300 * t)  # in phase: the mean is 0.4 sin
+    x = np.stack([left, right], axis=1).astype(np.float32)
+    path = tmp_path / f"tone.{fmt}"
+    if fmt == "m4a":
+        _write_m4a(path, x, sr)  # AAC: soundfile cannot, PyAV reads it
+    else:
+        soundfile.write(str(path), x, sr)
+    y = load_audio(path)
+    # lossy codecs pad and delay a little: length within 50 ms, the tone found by correlation
+    assert abs(len(y) - n * SAMPLE_RATE // sr) < 0.05 * SAMPLE_RATE
+    mid = y[len(y) // 4 : 3 * len(y) // 4]
+    tt = np.arange(len(y)) / SAMPLE_RATE
+    ref = np.stack([np.sin(2 * np.pi * 300 * tt), np.cos(2 * np.pi * 300 * tt)], 1)
+    ref = ref[len(y) // 4 : 3 * len(y) // 4]
+    coef, *_ = np.linalg.lstsq(ref, mid, rcond=None)
+    assert np.hypot(*coef) == pytest.approx(0.4, rel=0.03)
+    assert np.abs(mid - ref @ coef).max() < 0.05  # codec noise; (L+R)/√2 would be 0.57
