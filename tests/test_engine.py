@@ -1,0 +1,194 @@
+"""The numpy engine gives the torch model's numbers (≤ 1e-5) and needs no torch."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from avalips.audio import FeatureStream, features, load_audio
+from avalips.checkpoint import ModelConfig, load_checkpoint, save_checkpoint, tiny_random
+from avalips.engine import Engine
+from avalips.errors import AvalipsError
+from avalips.phonemes import load_viseme_map
+
+torch = pytest.importorskip("torch")
+from avalips.model import AvalipsNet  # noqa: E402
+
+TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def speech(speech_dir):
+    """arctic_a0009 at 25 kHz and its raw features [T, 65]."""
+    x = load_audio(speech_dir / "arctic_a0009.wav")
+    return x, features(x)
+
+
+def _random_net(cfg: ModelConfig, seed: int = 0) -> AvalipsNet:
+    """A random net with batch-norm statistics far from the identity, in eval mode, with
+    weights scaled up so that alpha moves with the audio."""
+    torch.manual_seed(seed)
+    net = AvalipsNet(cfg)
+    with torch.no_grad():
+        for bn in net.bn:
+            bn.running_mean.uniform_(-0.5, 0.5)
+            bn.running_var.uniform_(0.2, 2.0)
+            bn.weight.uniform_(-1.5, 1.5)  # negative scales too: folding must keep the sign
+            bn.bias.uniform_(-0.3, 0.3)
+        net.lstm.weight_ih_l0.mul_(3.0)
+        net.alpha_head.weight.mul_(8.0)
+        if net.phone_head is not None:
+            net.phone_head.weight.mul_(8.0)
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def design(tmp_path_factory, speech):
+    """A DESIGN-size random model saved from torch, normalised by the clip's own statistics."""
+    net = _random_net(ModelConfig())
+    feats = speech[1]
+    path = tmp_path_factory.mktemp("ckpt") / "design"
+    ckpt = save_checkpoint(
+        path,
+        net.cfg,
+        net.state_tensors(),
+        viseme_map=tiny_random().viseme_map,
+        feature_mean=feats.mean(0),
+        feature_std=feats.std(0) + 1e-3,
+    )
+    return net, ckpt
+
+
+def _torch_alpha(net, ckpt, raw):
+    x = torch.from_numpy((raw - ckpt.feature_mean) / ckpt.feature_std).float()
+    with torch.no_grad():
+        alpha, logp = net(x[None])
+    return alpha[0].numpy(), (None if logp is None else logp[0].exp().numpy())
+
+
+def test_offline_equals_torch_on_real_speech(design, speech):
+    net, ckpt = design
+    raw = speech[1]
+    want, want_p = _torch_alpha(net, ckpt, raw)
+    assert want.std(axis=0).max() > 0.02  # alpha moves with the speech: not a trivial match
+    engine = Engine(ckpt)
+    got = engine.run(raw)
+    assert got.dtype == np.float32 and got.shape == want.shape
+    assert np.abs(got - want).max() <= TOL
+    assert np.abs(engine.phone_probs(raw) - want_p).max() <= TOL
+
+
+def test_streaming_equals_torch_in_random_chunks(design, speech):
+    """Audio pushed in random chunk sizes → FeatureStream → Engine.step, frame by frame."""
+    net, ckpt = design
+    x, raw = speech
+    want, _ = _torch_alpha(net, ckpt, raw)
+    engine = Engine(ckpt)
+    rng = np.random.default_rng(5)
+    fs, state, got, i = FeatureStream(), engine.init_state(1), [], 0
+    while i < len(x):
+        n = int(rng.integers(1, 4000))
+        for row in fs.push(x[i : i + n]):
+            alpha, state = engine.step(row[None], state)
+            got.append(alpha[0])
+        i += n
+    for row in fs.flush():
+        alpha, state = engine.step(row[None], state)
+        got.append(alpha[0])
+    assert np.abs(np.array(got) - want).max() <= TOL
+
+
+def test_batched_streams_and_state(design, speech):
+    """Two streams in one batch (the clip forwards and backwards) equal two separate runs;
+    the state is a tuple laid out as the torch model's and step does not modify it."""
+    net, ckpt = design
+    raw = speech[1]
+    engine = Engine(ckpt)
+    both = np.stack([raw, raw[::-1]], axis=1)  # [T, 2, 65]
+    state = engine.init_state(2)
+    assert [s.shape for s in state] == [tuple(t.shape) for t in net.init_state(2)]
+    out = []
+    for frame in both:
+        before = [s.copy() for s in state]
+        alpha, new_state = engine.step(frame, state)
+        assert all(np.array_equal(b, s) for b, s in zip(before, state, strict=True))
+        state = new_state
+        out.append(alpha)
+    out = np.array(out)
+    assert np.abs(out[:, 0] - engine.run(raw)).max() <= TOL
+    assert np.abs(out[:, 1] - engine.run(raw[::-1].copy())).max() <= TOL
+
+
+def test_smaller_config_without_phoneme_head(tmp_path, speech):
+    vm = load_viseme_map("neti13")
+    cfg = ModelConfig(conv_layers=2, kernel_size=5, channels=32, lstm_hidden=24,
+                      n_classes=vm.n_classes, phoneme_head=False)  # fmt: skip
+    net = _random_net(cfg, seed=3)
+    ckpt = save_checkpoint(
+        tmp_path / "m",
+        cfg,
+        net.state_tensors(),
+        viseme_map=vm,
+        feature_mean=speech[1].mean(0),
+        feature_std=speech[1].std(0) + 1e-3,
+    )
+    engine = Engine(ckpt)
+    want, _ = _torch_alpha(net, ckpt, speech[1])
+    assert np.abs(engine.run(speech[1]) - want).max() <= TOL
+    with pytest.raises(AvalipsError, match="no phoneme head"):
+        engine.phone_probs(speech[1])
+
+
+def test_tiny_random_runs_and_rejects_bad_shapes(speech):
+    engine = Engine("tiny-random")
+    alpha = engine.run(speech[1])
+    assert alpha.shape == (len(speech[1]), 15)
+    np.testing.assert_allclose(alpha.sum(1), 1.0, atol=1e-6)
+    assert alpha.std(axis=0).max() > 0.01  # tiny-random's output follows the audio
+    with pytest.raises(AvalipsError, match=r"expected \[T, 65\]"):
+        engine.run(speech[1][:, :64])
+    with pytest.raises(AvalipsError, match=r"expected \[B, 65\]"):
+        engine.step(speech[1][0], engine.init_state())
+    assert engine.run(np.zeros((0, 65), np.float32)).shape == (0, 15)
+
+
+def test_loads_without_torch(design, speech, tmp_path):
+    """A checkpoint saved from torch loads and runs where torch cannot be imported."""
+    net, ckpt = design
+    raw = speech[1][:40]
+    want, _ = _torch_alpha(net, ckpt, raw)
+    np.save(tmp_path / "raw.npy", raw)
+    np.save(tmp_path / "want.npy", want)
+    code = textwrap.dedent(
+        f"""
+        import sys
+        sys.modules["torch"] = None  # any "import torch" now raises ImportError
+        import numpy as np
+        from avalips.engine import Engine
+        raw = np.load({str(tmp_path / "raw.npy")!r})
+        want = np.load({str(tmp_path / "want.npy")!r})
+        engine = Engine({str(ckpt.path)!r})
+        diff = np.abs(engine.run(raw) - want).max()
+        state, out = engine.init_state(), []
+        for row in raw:
+            a, state = engine.step(row[None], state)
+            out.append(a[0])
+        diff = max(diff, np.abs(np.array(out) - want).max())
+        print(diff, "torch" in sys.modules and sys.modules["torch"] is not None)
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    diff, torch_loaded = out.stdout.split()
+    assert float(diff) <= TOL
+    assert torch_loaded == "False"
+
+
+def test_engine_accepts_names_and_folders(design):
+    _, ckpt = design
+    assert Engine(ckpt.path).ckpt.sha256 == ckpt.sha256
+    assert Engine("tiny-random").ckpt is load_checkpoint("tiny-random")
