@@ -86,7 +86,7 @@ def arkit_name(ict: str) -> str:
     return ict
 
 
-def build(shared: Path) -> None:
+def build(shared: Path, out: Path = OUT) -> None:
     ict = shared / "assets" / "ict-facekit"
     data = np.load(ict / "ict_face.npz", allow_pickle=False)
     indices = json.loads((ict / "vertex_indices.json").read_text())
@@ -139,22 +139,22 @@ def build(shared: Path) -> None:
             )
         )
     face_landmarks = remap_landmarks(landmark_verts, PARTS["face"][0])
-    OUT.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     write_glb(
-        OUT / "default.glb",
+        out / "default.glb",
         meshes,
         landmarks={"landmarks": face_landmarks.tolist(), "rigid": rigid, "mesh": "face"},
         generator="avalips tools/build_default_avatar.py from ICT-FaceKit (MIT)",
         extras={"license": "MIT, ICT-FaceKit (c) 2020 USC Institute for Creative Technologies"},
     )
-    (OUT / "oculus15_from_arkit.json").write_text(json.dumps(recipe_doc, indent=1) + "\n")
+    (out / "oculus15_from_arkit.json").write_text(json.dumps(recipe_doc, indent=1) + "\n")
     notice = (ict / "LICENSE").read_text()
-    (OUT / "LICENSE-ICT-FaceKit.txt").write_text(
+    (out / "LICENSE-ICT-FaceKit.txt").write_text(
         "default.glb is built from ICT-FaceKit (https://github.com/ICT-VGL/ICT-FaceKit) by\n"
         "tools/build_default_avatar.py. Its licence:\n\n" + notice
     )
-    size = (OUT / "default.glb").stat().st_size
-    print(f"wrote {OUT / 'default.glb'}: {size / 1e6:.2f} MB, {len(meshes)} meshes, "
+    size = (out / "default.glb").stat().st_size
+    print(f"wrote {out / 'default.glb'}: {size / 1e6:.2f} MB, {len(meshes)} meshes, "
           f"{len(meshes[0].targets)} morph targets")  # fmt: skip
 
 
@@ -210,7 +210,9 @@ def _eye_colors(positions: np.ndarray) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--shared", type=Path, default=ROOT.parent / "shared")
-    build(ap.parse_args().shared)
+    ap.add_argument("--out", type=Path, default=OUT, help="output folder (default: the package)")
+    args = ap.parse_args()
+    build(args.shared, args.out)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ numpy only: no renderer, no torch.
 
 from avalips.avatar.core import (
     N_LANDMARKS,
+    OCULUS_CLASSES,
     RIGID_LANDMARKS,
     SILENCE_TARGET,
     Avatar,
@@ -32,6 +33,7 @@ __all__ = [
     "DEFAULT_RECIPE",
     "Mesh",
     "N_LANDMARKS",
+    "OCULUS_CLASSES",
     "RIGID_LANDMARKS",
     "Recipe",
     "SILENCE_TARGET",

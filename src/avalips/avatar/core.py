@@ -19,6 +19,23 @@ N_LANDMARKS = 68
 # ICT-FaceKit's nine rigid landmarks (0-based iBUG numbers), the default of DESIGN step 6.
 RIGID_LANDMARKS = (0, 16, 28, 31, 35, 36, 39, 42, 45)
 SILENCE_TARGET = "viseme_sil"
+OCULUS_CLASSES = (
+    "sil",
+    "PP",
+    "FF",
+    "TH",
+    "DD",
+    "kk",
+    "CH",
+    "SS",
+    "nn",
+    "RR",
+    "aa",
+    "E",
+    "I",
+    "O",
+    "U",
+)
 # VRM's vowel expressions (0.x "A I U E O", 1.0 "aa ih ou ee oh") as Oculus vowel visemes.
 VRM_VOWELS = {
     "aa": ("A", "aa"),
@@ -195,12 +212,14 @@ def _find_target(names: Sequence[str], wanted: str) -> str | None:
 
 
 def _class_target(names: Sequence[str], cls: str, viseme_map) -> str | None:
-    # A map may name its class's target explicitly; else the Oculus `viseme_<class>`, the
-    # class name itself, or the VRM vowel expressions.
-    explicit = getattr(viseme_map, "shapes", None) or {}
-    candidates = [explicit[cls]] if cls in explicit else []
-    candidates += [f"viseme_{cls}", cls, *VRM_VOWELS.get(cls, ())]
-    for c in candidates:
+    # A target named exactly as the class realises it. For maps whose classes are Oculus
+    # visemes, so does `viseme_<class>` (any case) or a VRM vowel; a class of another map
+    # that happens to share a letter with an Oculus viseme (Jeffers-Barley's "E") does not.
+    if cls in names:
+        return cls
+    if not set(viseme_map.classes) <= set(OCULUS_CLASSES):
+        return None
+    for c in (f"viseme_{cls}", *VRM_VOWELS.get(cls, ())):
         found = _find_target(names, c)
         if found is not None:
             return found
