@@ -290,8 +290,8 @@ def evaluate(
     ckpt, folder = resolve_model(model)
     vmap = _vmap(ckpt)
     av = _avatar(avatar)
-    P = np.asarray(projection_for(av, vmap), np.float64)
     tr = ckpt.training or {}
+    P = np.asarray(projection_for(av, vmap, tr.get("viseme_shapes")), np.float64)
     if prepared is None:
         prepared = tr.get("prepared")
         if not prepared:

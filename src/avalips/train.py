@@ -235,6 +235,13 @@ def record_meta(record) -> dict:
     return meta if isinstance(meta, dict) else {}
 
 
+def rest_mask_of(u: Utterance) -> np.ndarray:
+    """The rest frames (step 6) of an utterance, from its viseme classes (0 = silence)."""
+    from avalips.targets import rest_mask
+
+    return rest_mask(np.where(u.classes == 0, 0, 1), u.valid)
+
+
 def _record_source(record, kind: str = "audio") -> str | None:
     """The path of a record's source audio (or ``kind="video"``), where the store names it."""
     src = record_meta(record).get("source")
@@ -393,7 +400,8 @@ def train(
     # --- everything that can refuse happens before the first step
     vmap = _viseme_map(viseme_set)
     av = _avatar(avatar)
-    P = np.asarray(projection_for(av, vmap), np.float64)
+    shapes = map_shapes(viseme_set)
+    P = np.asarray(projection_for(av, vmap, shapes), np.float64)
     store = store or _open_store(prepared)
     check_store(store, prepared, av)
     utts, norms = load_utterances(store, vmap, P[0], cfg)
@@ -459,8 +467,11 @@ def train(
     if any((cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)):
         from avalips.augment import Augmenter
 
-        augmenter = Augmenter(cfg, run_dir / "augment_cache" if rank == 0 else None)
+        rest = [u.targets[rest_mask_of(u) & u.valid] for u in train_u]
+        rest_target = np.concatenate(rest).mean(axis=0) if sum(map(len, rest)) else P[0]
+        augmenter = Augmenter(cfg, run_dir / "augment_cache", rest_target=rest_target)
         augmenter.prepare(train_u, progress=progress and rank == 0)
+        train_u = train_u + augmenter.extra
 
     start_epoch, best, best_epoch = 0, math.inf, -1
     if resume:
@@ -490,6 +501,7 @@ def train(
         "speakers": sorted(norms),
         "speaker_norms": {s: n.to_dict() for s, n in norms.items()},
         "config": cfg.to_dict(),
+        "viseme_shapes": shapes,
     }
 
     for epoch in range(start_epoch, cfg.epochs):
@@ -634,22 +646,22 @@ def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device) -> dict:
 # ---------------------------------------------------------------- helpers
 
 
-def projection_for(avatar, vmap) -> np.ndarray:
-    """``P [N+1, 68, 2]`` of the avatar for the map: its own viseme shapes, or, for a derived map
-    carrying per-class shape recipes, the recipes' mixes of the avatar's ARKit-style shapes."""
-    recipes = getattr(vmap, "shapes", None) or _map_recipes(vmap)
-    if recipes and avatar.missing_shapes(vmap):
+def projection_for(avatar, vmap, shapes: dict | None = None) -> np.ndarray:
+    """``P [N+1, 68, 2]`` of the avatar for the map: its own viseme shapes, or, for a derived
+    map carrying per-class ``shapes`` (ARKit mixes), those mixes of the avatar's shapes."""
+    if shapes and avatar.missing_shapes(vmap):
         from avalips.derive import recipe_projection
 
-        return recipe_projection(avatar, vmap, recipes)
+        return recipe_projection(avatar, vmap, shapes)
     return avatar.projection(vmap)
 
 
-def _map_recipes(vmap) -> dict | None:
-    src = getattr(vmap, "source", None)
-    if src and str(src).endswith(".json") and Path(src).exists():
+def map_shapes(name_or_path) -> dict | None:
+    """The per-class ARKit mixes of a derived map file (``"shapes"``), if it has them."""
+    p = Path(str(name_or_path))
+    if p.suffix == ".json" and p.is_file():
         try:
-            return json.loads(Path(src).read_text()).get("shapes")
+            return json.loads(p.read_text()).get("shapes")
         except ValueError:
             return None
     return None

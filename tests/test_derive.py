@@ -1,0 +1,104 @@
+"""The data-driven viseme map: phonemes with identical mouth shapes merge; class shapes are
+recovered as the ARKit mixes that made them."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from avalips import derive as D
+from avalips.phonemes import PHONES, load_viseme_map
+
+GROUPS = {  # phones that share one mouth shape, and the ARKit mix that makes it
+    ("B", "M", "P"): {"mouthPressLeft": 0.6, "mouthPressRight": 0.6},
+    ("F", "V"): {"mouthRollLower": 0.8},
+    ("AA", "AE"): {"jawOpen": 0.5},
+    ("UW", "OW"): {"mouthPucker": 0.7, "mouthFunnel": 0.3},
+}
+
+
+def _records(P0, basis_of, rng, n_utt=12):
+    recs = []
+    seq = [p for g in GROUPS for p in g]
+    for u in range(n_utt):
+        frames, phones = [], []
+        for _ in range(6):
+            frames.append(P0)
+            phones.append(0)
+        for p in rng.permutation(seq):
+            group = next(g for g in GROUPS if p in g)
+            shape = P0 + basis_of(GROUPS[group])
+            for _ in range(4):
+                frames.append(shape + rng.normal(0, 2e-5, P0.shape))
+                phones.append(PHONES.index(p))
+        for _ in range(6):
+            frames.append(P0)
+            phones.append(0)
+        px = (np.array(frames) * 2000 + [180, 140]) * [1.0, -1.0]
+        recs.append(
+            SimpleNamespace(
+                id=f"u{u}",
+                speaker="s1",
+                landmarks=px,
+                valid=np.ones(len(px), bool),
+                phones=np.array(phones, np.int16),
+            )
+        )
+    return recs
+
+
+def test_nnls_matches_scipy():
+    scipy_opt = pytest.importorskip("scipy.optimize")
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        A = rng.normal(size=(40, 12))
+        b = rng.normal(size=40)
+        ref, _ = scipy_opt.nnls(A, b)
+        np.testing.assert_allclose(D.nnls(A, b), ref, atol=1e-8)
+
+
+def test_derive_merges_identical_shapes_and_recovers_their_mixes(tmp_path):
+    from avalips.avatar import load_avatar
+
+    av = load_avatar("default")
+    names, basis = D._arkit_basis(av)
+    P0 = D.neutral_projection(av)
+
+    def basis_of(mix):
+        return sum(w * basis[names.index(n)] for n, w in mix.items())
+
+    store = SimpleNamespace(records=_records(P0, basis_of, np.random.default_rng(1)))
+    out = tmp_path / "map.json"
+    d = D.derive("synthetic", out, n_classes=5, avatar=av, store=store)
+    vmap = load_viseme_map(out)
+    assert vmap.n_classes == 5 and vmap.classes[0] == "sil"
+    for group in GROUPS:
+        assert len({vmap.class_of(p) for p in group}) == 1, group
+    assert len({vmap.class_of(g[0]) for g in GROUPS}) == 4
+    # vowels and consonants never share a class, and every phone has one
+    assert {vmap.classes[vmap.class_of("AA")][0], vmap.classes[vmap.class_of("B")][0]} == {"V", "C"}
+    assert vmap.class_of("AH") != 0 and vmap.class_of("Z") != 0
+    # each class's fitted mix reproduces its mean aligned lip shape, with the shapes that made it
+    # dominant (alignment on the rigid points removes what a shape does to them, so the weights
+    # are not exactly the generating ones)
+    resid = d["derivation"]["shape_fit_residual_pct"]
+    for group, mix in GROUPS.items():
+        cls = vmap.classes[vmap.class_of(group[0])]
+        assert resid[cls] < 3.0
+        got = d["shapes"][cls]
+        top = sorted(got, key=got.get, reverse=True)[: len(mix)]
+        assert set(top) == set(mix), (cls, got)
+    assert json.loads(out.read_text())["derivation"]["frames_per_phone"]["B"] == 12 * 4
+
+
+def test_refuses_too_many_classes():
+    from avalips.errors import AvalipsError
+
+    rng = np.random.default_rng(2)
+    P0 = rng.normal(0, 0.03, (68, 2))
+    recs = _records(P0, lambda mix: rng.normal(0, 1e-3, (68, 2)), rng, n_utt=4)
+    with pytest.raises(AvalipsError, match="cannot make 20 classes"):
+        D.derive_map(recs, P0, 20)
