@@ -15,13 +15,14 @@ pocketsphinx's bundled en-us model and CMU dictionary:
   speech may not begin more than ``EDGE_TOLERANCE_S`` before the corpus's first word nor end
   that much after its last (pocketsphinx stretches the first phone over breath and lip
   noise in the leading silence by up to 240 ms on GRID s1; such edges are moved to the
-  corpus's). Check: every word start and the last word's end must then lie within
-  ``CHECK_TOLERANCE_S`` of the corpus's (on GRID s1 sound alignments differ from GRID's own,
-  itself automatic, by up to ~150 ms at inner boundaries, median 20 ms; failures are off by
-  far more). On failure (or an alignment error) it retries with a wider beam, and then
-  falls back to distributing each word's dictionary phones evenly inside the corpus's word
-  interval, so the utterance is not lost. ``Alignment.method`` says which of
-  ``pocketsphinx``, ``pocketsphinx-wide`` and ``word-timings`` produced it.
+  corpus's; the other way round GRID is the one that errs, see :func:`_check_words`).
+  Check: every inner word start must then lie within ``CHECK_TOLERANCE_S`` of the
+  corpus's (on GRID s1 sound alignments differ from GRID's own, itself automatic, by up to
+  ~150 ms at inner boundaries, median 20 ms; failures are off by far more). On failure (or
+  an alignment error) it retries with a wider beam, and then falls back to distributing
+  each word's dictionary phones evenly inside the corpus's word interval, so the utterance
+  is not lost. ``Alignment.method`` says which of ``pocketsphinx``, ``pocketsphinx-wide``
+  and ``word-timings`` produced it.
 - a transcript that does not match the audio: the first pass fails to reach the end of the
   text at the normal beam and, at the wide beam, the acoustic score per 10 ms frame falls below
   ``MISMATCH_SCORE``; that raises :class:`TranscriptMismatch` instead of aligning garbage.
@@ -325,13 +326,14 @@ def _clamp_edges(
 
 
 def _check_words(result: list[Interval], corpus_words: Sequence) -> tuple[bool, float]:
-    """Whether each corpus word start (and the last end) has a forced-alignment word start
-    within tolerance; the largest deviation in seconds."""
+    """Whether every inner word start (words 2…n) lies within CHECK_TOLERANCE_S of the
+    corpus's; the largest deviation in seconds. The outer edges are not checked: GRID's own
+    first word sometimes starts far too early (``lay`` at 0.16 s in lbaq5s, where the audio
+    is silent until 0.63 s), and :func:`_clamp_edges` has already bounded ours."""
     if len(result) != len(corpus_words):
         return False, float("inf")
-    dev = [abs(a.start - b.start) for a, b in zip(result, corpus_words, strict=True)]
-    dev.append(abs(result[-1].end - corpus_words[-1].end))
-    worst = max(dev)
+    dev = [abs(a.start - b.start) for a, b in zip(result[1:], corpus_words[1:], strict=True)]
+    worst = max(dev, default=0.0)
     return worst <= CHECK_TOLERANCE_S, worst
 
 
@@ -571,7 +573,7 @@ class _FileAligner:
         if source is None:
             raise AvalipsError(f"the {self.name} aligner needs the utterance's file")
         for suffix in self.suffixes:
-            path = Path(source).with_suffix(suffix)
+            path = Path(source).parent / (Path(source).stem + suffix)
             if path.is_file():
                 al = type(self).reader(path)
                 al.phones = _tidy(al.phones, len(audio) / SAMPLE_RATE)

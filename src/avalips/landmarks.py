@@ -4,7 +4,8 @@ Every frame is decoded (PyAV); the face is detected with dlib's HOG detector (up
 on every ``DETECT_EVERY``-th frame and its box is reused in between (GRID heads barely move:
 within 0.07 px mean of detecting every frame, at ~5× the speed). The 68-point predictor is
 fitted on every frame. When the fit drifts from the box (its points' bounding box moves or
-changes size too much), the face is detected again on that frame. A detection that finds no
+changes size too much), or the picture inside the box changes as it does at a cut, the face
+is detected again on that frame. A detection that finds no
 face makes the frame invalid, and the frames after it too until a detection succeeds (tried
 on every frame while lost), so no stale box is carried across a cut or a grey, corrupt start.
 """
@@ -27,6 +28,8 @@ UPSAMPLE = 0  # dlib HOG upsampling: 0 finds every GRID face at ~10 ms, 1 costs 
 MAX_CENTER_DRIFT = 0.25  # of the box width: the fit's centre may move this far from the box's
 MAX_SIZE_RATIO = 1.6  # the fit's size may differ from the box's by this factor either way
 MIN_VALID_FRACTION = 0.5  # an utterance with fewer valid frames is skipped
+CUT_THRESHOLD = 20.0  # mean |grey change| inside the box since its detection that means a cut:
+# a speaking GRID face stays under ~11 within 10 frames, a cut to grey or another shot is ~35
 
 _models: dict[str, object] = {}
 
@@ -152,16 +155,18 @@ def track_video(path: str | Path, *, detect_every: int = DETECT_EVERY) -> Landma
     """
     detector, predictor, _ = _dlib_models()
     pts_all, boxes, valid = [], [], []
-    box, since = None, 0
+    box, since, ref = None, 0, None
     detections = redetections = 0
     size = (0, 0)
     for _, gray in iter_gray_frames(path):
         size = (gray.shape[1], gray.shape[0])
         detected_now = False
-        if box is None or since >= detect_every:
+        if box is None or since >= detect_every or _cut(gray, box, ref):
+            redetections += box is not None and since < detect_every
             box = _largest(detector(gray, UPSAMPLE))
             detections += 1
             detected_now, since = True, 0
+            ref = _crop(gray, box) if box is not None else None
         pts = None
         if box is not None:
             pts = _fit(predictor, gray, box)
@@ -170,6 +175,7 @@ def track_video(path: str | Path, *, detect_every: int = DETECT_EVERY) -> Landma
                 detections += 1
                 redetections += 1
                 since = 0
+                ref = _crop(gray, box) if box is not None else None
                 pts = _fit(predictor, gray, box) if box is not None else None
             if pts is not None and _drifted(pts, box):
                 pts = None
@@ -199,6 +205,21 @@ def track_video(path: str | Path, *, detect_every: int = DETECT_EVERY) -> Landma
         detections=detections,
         redetections=redetections,
     )
+
+
+def _crop(gray: np.ndarray, box) -> np.ndarray:
+    """Every 4th pixel of the box's picture, float32 (the cut detector's reference)."""
+    top, left = max(box.top(), 0), max(box.left(), 0)
+    return gray[top : max(box.bottom(), top + 1) : 4, left : max(box.right(), left + 1) : 4].astype(
+        np.float32
+    )
+
+
+def _cut(gray: np.ndarray, box, ref: np.ndarray | None) -> bool:
+    if box is None or ref is None:
+        return False
+    cur = _crop(gray, box)
+    return cur.shape == ref.shape and float(np.abs(cur - ref).mean()) > CUT_THRESHOLD
 
 
 def _fit(predictor, gray: np.ndarray, box) -> np.ndarray:
