@@ -182,10 +182,10 @@ def test_talkinghead_avatar(assets_dir, tmp_path):
 
 
 def _write_obj(path: Path, positions: np.ndarray, faces: np.ndarray | None = None) -> None:
-    lines = [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in positions]
+    text = ("v %.7f %.7f %.7f\n" * len(positions)) % tuple(np.ravel(positions))
     if faces is not None:
-        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
-    path.write_text("\n".join(lines) + "\n")
+        text += ("f %d %d %d\n" * len(faces)) % tuple(np.ravel(faces) + 1)
+    path.write_text(text)
 
 
 def _ict_obj_folder(folder: Path, assets: Path, identity: int | None, weight: float = 1.0):
@@ -204,10 +204,11 @@ def _ict_obj_folder(folder: Path, assets: Path, identity: int | None, weight: fl
     _write_obj(folder / "neutral.obj", neutral * 0.01, tri)
     used = {s for mix in load_recipe().visemes.values() for s in mix}
     names = list(data["expression_names"])
+    deltas = data["expression_deltas"]  # each NpzFile lookup decompresses the array again
     for shape in sorted(used):
         ict = shape.replace("Left", "_L").replace("Right", "_R")
         if ict in names:
-            d = data["expression_deltas"][names.index(ict), :v].astype(np.float64)
+            d = deltas[names.index(ict), :v].astype(np.float64)
             _write_obj(folder / f"{ict}.obj", (neutral + d) * 0.01)
     (folder / "landmarks.json").write_text(json.dumps({"landmarks": idx["idx_to_landmark_verts"]}))
 

@@ -24,6 +24,11 @@ def read_obj(path: Path, *, faces: bool = True) -> tuple[np.ndarray, np.ndarray 
         lines = path.read_text(errors="replace").splitlines()
     except OSError as exc:
         raise AvalipsError(f"{path}: cannot read ({exc.strerror})") from None
+    if not faces:
+        fast = _vertices_only(lines)
+        if fast is not None:
+            lines = []
+            verts = fast
     for lineno, line in enumerate(lines, 1):
         parts = line.split()
         if not parts:
@@ -44,7 +49,7 @@ def read_obj(path: Path, *, faces: bool = True) -> tuple[np.ndarray, np.ndarray 
             raise AvalipsError(
                 f"{path}: line {lineno}: cannot parse '{line.strip()}' ({exc})"
             ) from None
-    if not verts:
+    if not len(verts):
         raise AvalipsError(f"{path}: no vertices")
     pos = np.array(verts, dtype=np.float64)
     bad = ~np.isfinite(pos).all(1)
@@ -56,6 +61,16 @@ def read_obj(path: Path, *, faces: bool = True) -> tuple[np.ndarray, np.ndarray 
     if f.size and (f.min() < 0 or f.max() >= len(pos)):
         raise AvalipsError(f"{path}: a face refers to a vertex outside 1..{len(pos)}")
     return pos, f.astype(np.int32)
+
+
+def _vertices_only(lines: list[str]) -> np.ndarray | None:
+    """[V, 3] from the `v x y z` lines in one numpy parse; None if any is not that simple."""
+    rows = [line[2:] for line in lines if line.startswith("v ")]
+    try:
+        values = np.array(" ".join(rows).split(), dtype=np.float64)
+    except ValueError:
+        return None
+    return values.reshape(-1, 3) if values.size == 3 * len(rows) else None
 
 
 def read_obj_folder(folder: Path) -> Mesh:
