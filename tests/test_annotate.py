@@ -156,7 +156,7 @@ def test_cli_inspect_default(tmp_path, capsys):
     from PIL import Image
 
     w, h = Image.open(out).size
-    assert w == 5 * 384 and h > 3 * 384  # 15 tiles: neutral + 14 visemes, 5 columns
+    assert w == 5 * 320 and h > 3 * 320  # 15 tiles: neutral + 14 visemes, 5 columns
 
 
 def test_cli_inspect_third_party(tmp_path, assets_dir, capsys):

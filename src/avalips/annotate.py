@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from avalips.errors import AvalipsError, require
-from avalips.render import Renderer, contact_sheet, landmark_mesh_index, save_png
+from avalips.render import Renderer, contact_sheet, frame_camera, landmark_mesh_index, save_png
 
 ANNOTATION_SIZE = 1024  # render size for dlib: the face fills ~600 px, well above its 80 px window
 RIGID_LANDMARKS = (0, 16, 28, 31, 35, 36, 39, 42, 45)  # ICT-FaceKit's nine, DESIGN step 6
@@ -29,6 +29,7 @@ DEPTH_TOLERANCE_PX = 2.0
 UPPER_LIP = (49, 50, 51, 52, 53, 61, 62, 63)
 LOWER_LIP = (55, 56, 57, 58, 59, 65, 66, 67)
 OPEN_TARGETS = ("viseme_aa", "jawOpen", "viseme_O")
+GRID_MARGIN = 1.25  # viseme grid: the landmark box times this, tighter than a video's framing
 
 
 def neutral_weights(avatar) -> dict[str, float]:
@@ -163,15 +164,19 @@ def supported_viseme_sets(avatar) -> dict[str, list[str]]:
     return {n: avatar.missing_shapes(load_viseme_map(n)) for n in viseme_map_names()}
 
 
-def viseme_grid(avatar, viseme_set: str = "oculus15", *, size: int = 384) -> np.ndarray:
+def viseme_grid(avatar, viseme_set: str = "oculus15", *, size: int = 320) -> np.ndarray:
     """A labelled PNG-ready grid ``[H, W, 3]`` uint8: the neutral face, then each viseme class
-    of ``viseme_set`` at weight 1 (the others 0)."""
+    of ``viseme_set`` at weight 1 (the others 0), framed closer than a video so the mouth
+    shows."""
     from avalips.phonemes import load_viseme_map
 
     vm = load_viseme_map(viseme_set)
     shapes = avatar.viseme_shape_names(vm)
     frames, labels = [], []
-    with Renderer(avatar, size=size, samples=4) as renderer:
+    camera = (
+        frame_camera(avatar, margin=GRID_MARGIN) if avatar.landmark_indices is not None else None
+    )
+    with Renderer(avatar, size=size, samples=4, camera=camera) as renderer:
         frames.append(renderer.render(neutral_weights(avatar)))
         labels.append(f"{vm.classes[0]} (neutral)")
         for cls, shape in zip(vm.classes[1:], shapes, strict=True):
@@ -188,7 +193,7 @@ def _inspect(args) -> int:
     avatar = load_avatar(args.avatar)
     print(f"avatar {avatar.name}" + (f" ({avatar.source})" if avatar.source else ""))
     for i, m in enumerate(avatar.meshes):
-        mark = "  [landmarks]" if i == avatar.landmark_mesh else ""
+        mark = "  [landmarks]" if i == landmark_mesh_index(avatar) else ""
         print(
             f"  mesh {i} {m.name}: {len(m.positions)} vertices, {len(m.faces)} triangles, "
             f"{len(m.targets)} morph targets{mark}"

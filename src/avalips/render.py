@@ -192,6 +192,7 @@ class _MeshBuffers:
         self.normal_deltas = np.asarray(normal_deltas, dtype=np.float32).reshape(self.deltas.shape)
         self.positions = self.base.copy()
         self.normals = self.base_normals.copy()
+        self._last: np.ndarray | None = None
         self.vbo_pos = ctx.buffer(self.positions.tobytes(), dynamic=True)
         self.vbo_normal = ctx.buffer(self.normals.tobytes(), dynamic=True)
         self.vbo_color = ctx.buffer(_mesh_colors(mesh).astype(np.float32).tobytes())
@@ -209,7 +210,10 @@ class _MeshBuffers:
 
     def blend(self, weights: np.ndarray) -> None:
         """Set positions and normals for the global weight vector ``weights [K]``."""
-        w = weights[self.columns] if len(self.columns) else np.zeros(0, np.float32)
+        w = weights[self.columns]
+        if self._last is not None and np.array_equal(w, self._last):
+            return  # unchanged (eyes under visemes, silent stretches): no blend, no upload
+        self._last = w.copy()
         self.positions[:] = self.base
         self.normals[:] = self.base_normals
         # Elementwise accumulation over the active targets only: no BLAS threads to fight
