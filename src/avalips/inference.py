@@ -576,13 +576,15 @@ class Streamer:
         chunk = _check_chunk(chunk)
         if self._stream.flushed:
             raise AvalipsError("Streamer.push after flush(): call reset() to start a new stream")
-        return self._emit(*self._stream.analyse(chunk))
+        t0 = time.perf_counter()
+        return self._emit(*self._stream.analyse(chunk), t0)
 
     def flush(self) -> list[Frame]:
         """End of stream: the remaining frames (the last windows padded with silence)."""
         if self._stream.flushed:
             return []
-        return self._emit(*self._stream.analyse_end())
+        t0 = time.perf_counter()
+        return self._emit(*self._stream.analyse_end(), t0)
 
     def reset(self) -> None:
         """Forget everything: the next push starts a new stream at frame 0."""
@@ -591,16 +593,17 @@ class Streamer:
     @property
     def latency(self) -> Latency:
         """Lookahead (130 ms), buffering (the resampler's worst hold-back so far) and the
-        median measured compute per frame of recent pushes."""
+        median measured compute per frame (resampling, features, network, post-processing)
+        of recent pushes."""
         compute = float(np.median(self._compute)) * 1000 if self._compute else 0.0
         return Latency(LOOKAHEAD_MS, self._stream.held_ms, compute)
 
-    def _emit(self, feats: np.ndarray, rms: np.ndarray) -> list[Frame]:
+    def _emit(self, feats: np.ndarray, rms: np.ndarray, t0: float) -> list[Frame]:
         if len(feats) == 0:
             return []
         first = self._stream.frames
-        t0 = time.perf_counter()
         w = self._stream.run(feats, rms)
+        # compute per frame: resampling, features, network and post-processing of this push
         self._compute.append((time.perf_counter() - t0) / len(w))
         return [Frame(first + i, frame_time(first + i), w[i]) for i in range(len(w))]
 
