@@ -64,6 +64,7 @@ def _quad(z: float, half: float):
     return p, [[0, 1, 2], [0, 2, 3]]
 
 
+@pytest.mark.slow
 def test_annotation_lands_near_ict_ground_truth(avatar, annotation):
     """Known answer: ICT-FaceKit's own 68 landmark vertices (carried by the default avatar).
 
@@ -136,6 +137,7 @@ def test_write_landmarks_json(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["face.landmarks.json"]
 
 
+@pytest.mark.slow
 def test_cli_annotate_writes_json_and_png(tmp_path, capsys):
     out = tmp_path / "default.landmarks.json"
     args = SimpleNamespace(avatar_command="annotate", avatar="default", output=str(out), png=None)

@@ -253,3 +253,17 @@ def test_cli_render_refuses_bad_inputs(tmp_path):
     with pytest.raises(AvalipsError, match="AUDIO"):
         cli_render(_args(output=str(tmp_path / "o.mp4")))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.json", "bad.json"]
+
+
+@pytest.mark.slow
+def test_cli_render_audio_runs_the_model(tmp_path, speech_dir):
+    """`avalips render AUDIO`: one video frame per audio frame (DESIGN step 1), audio muxed."""
+    from avalips.audio import load_audio
+    from avalips.timebase import n_frames
+
+    wav = speech_dir / "arctic_a0009.wav"
+    expected = n_frames(len(load_audio(wav)))
+    out = tmp_path / "speech.mp4"
+    assert cli_render(_args(audio=str(wav), output=str(out), model="tiny-random")) == 0
+    frames, rate, audio = _decode(out)
+    assert len(frames) == expected and rate == 25 and audio == [("aac", 48_000)]
