@@ -105,18 +105,29 @@ class Engine:
         h_n = self._hidden
         gates_x = y @ self._w_ih
         gates_x += self._b_lstm
-        out = np.empty((n_t, h_n), np.float32)
-        h = np.zeros(h_n, np.float32)
+        # The recurrence runs once per frame: fixed buffers and views, every op in place,
+        # because at this size Python's per-call overhead is a good part of the cost.
+        out = np.zeros((n_t + 1, h_n), np.float32)  # row 0 is h before the first frame
         c = np.zeros(h_n, np.float32)
+        tc = np.empty(h_n, np.float32)
+        ig = np.empty(h_n, np.float32)
+        gates = np.empty(4 * h_n, np.float32)
+        sig, i, f, o, g = (gates[: 3 * h_n], gates[:h_n], gates[h_n : 2 * h_n],
+                           gates[2 * h_n : 3 * h_n], gates[3 * h_n :])  # fmt: skip
         w_hh = self._w_hh
-        tanh = np.tanh
+        dot, add, tanh, mul = np.dot, np.add, np.tanh, np.multiply
         for t in range(n_t):
-            gates = tanh(gates_x[t] + h @ w_hh)
-            sig = gates[: 3 * h_n] * 0.5 + 0.5
-            c = sig[h_n : 2 * h_n] * c + sig[:h_n] * gates[3 * h_n :]
-            h = sig[2 * h_n :] * tanh(c)
-            out[t] = h
-        return out
+            dot(out[t], w_hh, out=gates)
+            add(gates, gates_x[t], out=gates)
+            tanh(gates, out=gates)
+            mul(sig, 0.5, out=sig)
+            add(sig, 0.5, out=sig)
+            mul(c, f, out=c)
+            mul(i, g, out=ig)
+            add(c, ig, out=c)
+            tanh(c, out=tc)
+            mul(o, tc, out=out[t + 1])
+        return out[1:]
 
     def run(self, raw_features: np.ndarray) -> np.ndarray:
         """raw_features [T, n_features] (unnormalised) → alpha [T, C] on the simplex."""
