@@ -80,6 +80,10 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avatar", default="default")
     p.add_argument("--split", default="test")
     p.add_argument("--report", metavar="DIR", help="write the markdown report, plots and video")
+    p.add_argument("--compare", action="append", default=[], metavar="MODEL",
+                   help="also evaluate this model (e.g. the one without phoneme regularisation)")
+    p.add_argument("--no-perturb", action="store_true", help="skip the perturbed playback")
+    p.add_argument("--no-video", action="store_true", help="no side-by-side video in the report")
 
 
 def _add_visemes(p: argparse.ArgumentParser) -> None:

@@ -131,6 +131,7 @@ class EvalItem:
     classes: np.ndarray  # [T]
     rms: np.ndarray  # [T]
     source: str | None
+    video: str | None = None
     landmarks_px: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
 
@@ -170,6 +171,7 @@ def _items(store, ckpt_or_training: dict, vmap, P, normalisation, align, limit=0
             classes=vmap.phone_ids_to_classes(np.asarray(r.phones)).astype(np.int64),
             rms=loudness(feats),
             source=_record_source(r),
+            video=_record_source(r, "video"),
             landmarks_px=np.asarray(r.landmarks),
         )
     return items, norms
@@ -353,7 +355,7 @@ def evaluate(
         models.append((cc, cf, "compare"))
     logs = {}
     nets = []
-    for mk, mf, kind in models:
+    for mk, mf, _kind in models:
         net = _load_net(mk)
         nets.append(net)
         preds, correct, total = {}, 0, 0
@@ -550,11 +552,189 @@ def cli_eval(args) -> int:
     for k, v in result["perturbed"].items():
         print(f"model on {k}: {v:.3f} % IOD")
     if args.report:
-        from avalips.report import write_report
-
-        path = write_report(result, args.report)
+        path = write_report(result, args.report, video=not getattr(args, "no_video", False))
         print(f"report: {path}")
     return 0
+
+
+# ---------------------------------------------------------------- the report
+
+
+def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) -> Path:
+    """``folder/report.md`` (the table, latency, perturbed playback), ``fig5_1_training.png``
+    (landmark loss per epoch, train and validation, per model), ``per_utterance.png`` and
+    ``side_by_side.mp4`` (real frame with its landmarks | the avatar from the prediction)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    figs = []
+    if _plot_curves(result, folder / "fig5_1_training.png"):
+        figs.append(("Training curves (the seed's figure 5.1)", "fig5_1_training.png"))
+    _plot_per_utterance(result, folder / "per_utterance.png")
+    figs.append(("Lip error per test utterance", "per_utterance.png"))
+    vid = None
+    if video:
+        try:
+            vid = side_by_side_video(result, folder / "side_by_side.mp4", n=n_video)
+        except AvalipsError as exc:
+            print(f"side-by-side video skipped: {exc}")
+    ck = result["ckpt"]
+    tr = ck.training or {}
+    lat = result["latency"]
+    lines = [
+        f"# Evaluation: {ck.name} on the {result['split']} split",
+        "",
+        f"Prepared store: `{result['prepared']}`; {len(result['ids'])} {result['split']} utterances "
+        f"({sum(int(result['items'][i].valid.sum()) for i in result['ids'])} valid frames); avatar "
+        f"`{result['avatar'].name}`; viseme set `{result['vmap'].name}`; targets: alignment on "
+        f"{tr.get('align', 'rigid')} landmarks, `{tr.get('normalisation', 'rest')}` normalisation.",
+        "",
+        "Lip error: mean over valid frames of the mean distance of the 20 mouth landmarks, in % of "
+        "the inter-ocular distance (DESIGN step 10). Seed's form: the norm of the stacked mouth "
+        "differences over the same distance. Gap closed: (still − method) / (still − floor).",
+        "",
+        table(result),
+        "",
+        f"Latency: {lat['lookahead_ms']} ms lookahead + {lat['compute_ms']:.2f} ms measured compute "
+        f"per frame (streaming step, batch 1) = {lat['total_ms']:.1f} ms.",
+        "",
+    ]
+    if result["perturbed"]:
+        model = next(m for m in result["methods"] if m.kind == "model")
+        lines += [
+            "The model on the same utterances played back perturbed (features recomputed):",
+            "",
+            "| playback | lip error (% IOD) |",
+            "|---|---|",
+            f"| as recorded | {model.overall():.3f} |",
+        ]
+        lines += [f"| {k} | {v:.3f} |" for k, v in result["perturbed"].items()]
+        lines.append("")
+    for title, f in figs:
+        lines += [f"## {title}", "", f"![{title}]({f})", ""]
+    if vid:
+        lines += ["## Side by side", "", f"[{vid.name}]({vid.name}): " + _video_note(n_video), ""]
+    path = folder / "report.md"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines))
+    tmp.replace(path)
+    return path
+
+
+def _video_note(n: int) -> str:
+    return (
+        f"{n} test utterances; left, the GRID frame with its dlib landmarks; right, the avatar "
+        "rendered from the model's viseme weights."
+    )
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _plot_curves(result: dict, path: Path) -> bool:
+    logs = {k: v for k, v in result["logs"].items() if v}
+    if not logs:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for (label, rows), color in zip(logs.items(), ("C0", "C1", "C2", "C3")):
+        ep = [r["epoch"] for r in rows]
+        short = label.replace("model ", "")
+        ax.plot(ep, [r["train_land"] for r in rows], color=color, ls="--", label=f"{short}: train")
+        ax.plot(ep, [r["val_land"] for r in rows], color=color, label=f"{short}: validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("landmark loss L_land (avatar units)")
+    ax.set_title("Landmark loss per epoch")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _plot_per_utterance(result: dict, path: Path) -> None:
+    plt = _plt()
+    methods = result["methods"]
+    model = next(m for m in methods if m.kind == "model")
+    per = model.per_utterance()
+    order = sorted(per, key=per.get)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for m in methods:
+        pu = m.per_utterance()
+        style = "-" if m.kind != "baseline" else ":"
+        ax.plot([pu[i] for i in order], style, label=m.name, lw=1.2)
+    ax.set_xlabel(f"test utterance (sorted by the error of {model.name})")
+    ax.set_ylabel("lip error (% IOD)")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _draw_points(img: np.ndarray, pts: np.ndarray, color=(0, 255, 0)) -> None:
+    h, w = img.shape[:2]
+    for x, y in np.nan_to_num(pts, nan=-10):
+        xi, yi = int(round(x)), int(round(y))
+        if 1 <= xi < w - 1 and 1 <= yi < h - 1:
+            img[yi - 1 : yi + 2, xi - 1 : xi + 2] = color
+
+
+def side_by_side_video(result: dict, path: Path, n: int = 3) -> Path:
+    """A few test utterances: the video frame with its landmarks | the avatar from the model."""
+    from avalips.render import Renderer, write_video
+
+    av = require_av()
+    items, ids = result["items"], result["ids"]
+    ckpt = result["ckpt"]
+    net = _load_net(ckpt)
+    vmap = result["vmap"]
+    avatar = result["avatar"]
+    names = avatar.viseme_shape_names(vmap)
+    sil = avatar.silence_target
+    chosen = ids[:: max(1, len(ids) // n)][:n]
+    frames, audio = [], []
+    from avalips.audio import load_audio
+    from avalips.render import AUDIO_RATE
+
+    with Renderer(avatar, size=288) as r:
+        for uid in chosen:
+            it = items[uid]
+            video_path = it.video or it.source
+            if not video_path:
+                raise AvalipsError(f"utterance {uid}: the record names no source video")
+            alpha, _ = model_alpha(net, ckpt, it.features)
+            with av.open(str(video_path)) as c:
+                imgs = [f.to_ndarray(format="rgb24").copy() for f in c.decode(video=0)]
+            audio.append(load_audio(video_path, sample_rate=AUDIO_RATE)[: len(alpha) * AUDIO_RATE // 25])
+            for t in range(len(alpha)):
+                left = imgs[min(t, len(imgs) - 1)]
+                if it.landmarks_px is not None and it.valid[t]:
+                    _draw_points(left, it.landmarks_px[t])
+                weights = {nm: float(a) for nm, a in zip(names, alpha[t, 1:])}
+                if sil:
+                    weights[sil] = float(alpha[t, 0])
+                right = r.render(weights)
+                h = min(left.shape[0], right.shape[0])
+                frame = np.concatenate([left[:h], right[:h]], axis=1)
+                if frame.shape[1] % 2:
+                    frame = frame[:, :-1]
+                frames.append(frame)
+            pad = len(alpha) * AUDIO_RATE // 25 - len(audio[-1])
+            if pad > 0:
+                audio[-1] = np.pad(audio[-1], (0, pad))
+    write_video(path, frames, audio=np.concatenate(audio), crf=30)
+    return path
+
+
+def require_av():
+    from avalips.errors import require
+
+    return require("av", "render")
 
 
 def _bundled_compare(model) -> list:

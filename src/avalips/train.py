@@ -21,6 +21,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -385,6 +386,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     store=None,
+    bar: bool | None = None,
 ) -> Path:
     """Train a model; returns the path of the best checkpoint folder (``run_dir/best``)."""
     torch = require("torch", "train")
@@ -512,10 +514,10 @@ def train(
         batches = batches[rank::world]
         sums = {"loss": 0.0, "land": 0.0, "phone": 0.0, "reg": 0.0}
         frames = 0
-        bar = tqdm(
-            batches, desc=f"epoch {epoch}", leave=False, disable=not (progress and rank == 0)
+        pbar = tqdm(
+            batches, desc=f"epoch {epoch}", leave=False, disable=not ((progress if bar is None else bar) and rank == 0)
         )
-        for b, idx in enumerate(bar):
+        for b, idx in enumerate(pbar):
             items = [train_u[i] for i in idx]
             if augmenter is not None:
                 items = [augmenter.pick(u, rng) for u in items]
@@ -539,7 +541,7 @@ def train(
                 if k in parts:
                     sums[k] += float(parts[k]) * len(items)
             frames += int(mask.sum())
-            bar.set_postfix(land=f"{float(parts.get('land', loss)):.4f}")
+            pbar.set_postfix(land=f"{float(parts.get('land', loss)):.4f}")
         n_train = sum(len(batches[i]) for i in range(len(batches)))
         val = evaluate_split(net, val_u, mean, std, Pt, lam, cfg.batch_size, device)
         sched.step(val["land"])
@@ -781,6 +783,7 @@ def cli_train(args) -> int:
         viseme_set=args.viseme_set,
         resume=args.resume,
         progress=True,
+        bar=sys.stderr.isatty(),
     )
     if _dist()[0] == 0:
         print(f"best checkpoint: {best}")
