@@ -123,6 +123,27 @@ def test_batched_streams_and_state(design, speech):
     assert np.abs(out[:, 1] - engine.run(raw[::-1].copy())).max() <= TOL
 
 
+def test_run_stream_in_chunks_equals_run(design, speech):
+    """Offline audio taken in chunks: run_stream carries the state across them."""
+    _, ckpt = design
+    raw = speech[1]
+    engine = Engine(ckpt)
+    state, parts, i = engine.init_state(1), [], 0
+    for n in (1, 7, 0, 30, 2, 100):
+        alpha, state = engine.run_stream(raw[i : i + n], state)
+        parts.append(alpha)
+        i += n
+    assert i >= len(raw)
+    assert np.abs(np.concatenate(parts) - engine.run(raw)).max() <= TOL
+    # and its state is step's: one more frame from either gives the same alpha
+    a_run, _ = engine.step(raw[:1], state)
+    s2 = engine.init_state(1)
+    for row in raw:
+        _, s2 = engine.step(row[None], s2)
+    a_step, _ = engine.step(raw[:1], s2)
+    assert np.abs(a_run - a_step).max() <= TOL
+
+
 def test_smaller_config_without_phoneme_head(tmp_path, speech):
     vm = load_viseme_map("neti13")
     cfg = ModelConfig(conv_layers=2, kernel_size=5, channels=32, lstm_hidden=24,

@@ -41,8 +41,9 @@ def _fold_conv(t: dict[str, np.ndarray], layer: int) -> tuple[np.ndarray, np.nda
 class Engine:
     """The network of a checkpoint (a Checkpoint, a folder, or a name), run with numpy.
 
-    ``run(raw [T, 65]) -> alpha [T, C]`` offline; ``init_state(batch)`` and
-    ``step(raw [B, 65], state) -> (alpha [B, C], state)`` for streaming. Inputs are raw
+    ``run(raw [T, 65]) -> alpha [T, C]`` offline (``run_stream`` continues a state, for
+    audio taken in chunks); ``init_state(batch)`` and ``step(raw [B, 65], state) ->
+    (alpha [B, C], state)`` for streaming. Inputs are raw
     features (``audio.features``); the checkpoint's mean and std normalise them here.
     """
 
@@ -84,19 +85,23 @@ class Engine:
         raw = np.asarray(raw, dtype=np.float32)
         n = self.config.n_features
         if raw.ndim != ndim or raw.shape[-1] != n:
-            want = f"[T, {n}]" if name.endswith("run") else f"[B, {n}]"
+            want = f"[B, {n}]" if name.endswith("step") else f"[T, {n}]"
             raise AvalipsError(f"{name}: features of shape {list(raw.shape)}, expected {want}")
         return raw
 
-    def _lstm_outputs(self, raw: np.ndarray) -> np.ndarray:
-        """raw [T, F] → LSTM outputs [T, H] (from the zero state)."""
-        raw = self._check_raw(raw, 2, "Engine.run")
+    def _sequence(self, raw: np.ndarray, state: State, name: str) -> tuple[np.ndarray, State]:
+        """raw [T, F] of one stream, its state → (LSTM outputs [T, H], state after frame T-1)."""
+        raw = self._check_raw(raw, 2, name)
+        if state[-1].shape[0] != 1:
+            raise ValueError(f"{name} runs one stream; the state holds {state[-1].shape[0]}")
         n_t = raw.shape[0]
         y = (raw - self._mean) * self._inv_std
         k = self._k
-        for w, b in self._conv:
+        new_state = []
+        for (w, b), buf in zip(self._conv, state, strict=False):
             n_in = y.shape[1]
-            padded = np.concatenate([np.zeros((k - 1, n_in), np.float32), y])
+            padded = np.concatenate([buf[0], y])  # the last k-1 inputs, then these frames
+            new_state.append(padded[n_t:][None].copy())
             z = padded[0:n_t] @ w[0:n_in]
             for j in range(1, k):
                 z += padded[j : j + n_t] @ w[j * n_in : (j + 1) * n_in]
@@ -107,8 +112,9 @@ class Engine:
         gates_x += self._b_lstm
         # The recurrence runs once per frame: fixed buffers and views, every op in place,
         # because at this size Python's per-call overhead is a good part of the cost.
-        out = np.zeros((n_t + 1, h_n), np.float32)  # row 0 is h before the first frame
-        c = np.zeros(h_n, np.float32)
+        out = np.empty((n_t + 1, h_n), np.float32)  # row 0 is h before the first frame
+        out[0] = state[-2][0]
+        c = state[-1][0].copy()
         tc = np.empty(h_n, np.float32)
         ig = np.empty(h_n, np.float32)
         gates = np.empty(4 * h_n, np.float32)
@@ -127,18 +133,26 @@ class Engine:
             add(c, ig, out=c)
             tanh(c, out=tc)
             mul(o, tc, out=out[t + 1])
-        return out[1:]
+        new_state += [out[n_t][None].copy(), c[None]]
+        return out[1:], tuple(new_state)
 
     def run(self, raw_features: np.ndarray) -> np.ndarray:
         """raw_features [T, n_features] (unnormalised) → alpha [T, C] on the simplex."""
-        h = self._lstm_outputs(raw_features)
+        h, _ = self._sequence(raw_features, self.init_state(1), "Engine.run")
         return _softmax(h @ self._w_alpha + self._b_alpha)
+
+    def run_stream(self, raw_features: np.ndarray, state: State) -> tuple[np.ndarray, State]:
+        """Like ``run`` but continuing a one-stream ``state`` (batch 1): → (alpha [T, C],
+        the state after the last frame). Equal to ``step`` frame by frame, at ``run``'s speed:
+        for offline audio taken in chunks."""
+        h, state = self._sequence(raw_features, state, "Engine.run_stream")
+        return _softmax(h @ self._w_alpha + self._b_alpha), state
 
     def phone_probs(self, raw_features: np.ndarray) -> np.ndarray:
         """raw_features [T, n_features] → the phoneme head's probabilities p [T, C]."""
         if self._w_phone is None:
             raise AvalipsError(f"model {self.ckpt.name}: has no phoneme head")
-        h = self._lstm_outputs(raw_features)
+        h, _ = self._sequence(raw_features, self.init_state(1), "Engine.phone_probs")
         return _softmax(h @ self._w_phone + self._b_phone)
 
     # ---------------------------------------------------------------- streaming
