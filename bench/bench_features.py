@@ -2,7 +2,8 @@
 
 Times ``audio.features`` on the first 60 s of ../shared/data/speech/speech_long.flac (already
 decoded and resampled to 25 kHz), and ``FeatureStream`` fed 20 ms chunks (a live
-microphone's size) plus 0.5 s chunks. Prints one line per figure: seconds and real-time ratio.
+microphone's size) plus 0.5 s chunks. Prints one line per figure: the real-time ratio by
+CPU time and by the wall clock.
 
     python bench/bench_features.py [--repeat 5] [--seconds 60]
 """
@@ -27,13 +28,23 @@ SHARED = Path(os.environ.get("AVALIPS_SHARED", Path(__file__).resolve().parents[
 CLIP = SHARED / "data" / "speech" / "speech_long.flac"
 
 
-def _best(fn, repeat: int) -> float:
-    times = []
+def _best(fn, repeat: int) -> tuple[float, float]:
+    """Best wall-clock and best CPU time of ``repeat`` runs (CPU time is what one core
+    spends; on a shared machine the wall clock also counts waiting for the core)."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return min(wall), min(cpu)
+
+
+def _line(name: str, wall: float, cpu: float, dur: float, extra: str = "") -> str:
+    return (
+        f"{name}: {dur / cpu:.0f}x real time on CPU time ({cpu * 1000:.1f} ms),"
+        f" {dur / wall:.0f}x on the wall clock ({wall * 1000:.1f} ms){extra}"
+    )
 
 
 def _stream(x: np.ndarray, chunk: int) -> np.ndarray:
@@ -54,19 +65,17 @@ def main() -> None:
     offline = audio.features(x)  # warm-up: filter bank, FFT plans
     print(f"clip: {CLIP.name}, first {dur:.1f} s, {len(offline)} frames, 1 thread")
 
-    t = _best(lambda: audio.features(x), args.repeat)
-    print(f"features (offline): {t * 1000:.1f} ms, {dur / t:.0f}x real time (target >= 300x)")
+    wall, cpu = _best(lambda: audio.features(x), args.repeat)
+    print(_line("features (offline)", wall, cpu, dur, "; target >= 300x"))
     for chunk_ms in (20, 500):
         chunk = SAMPLE_RATE * chunk_ms // 1000
         streamed = _stream(x, chunk)
         assert np.allclose(streamed, offline, rtol=1e-6, atol=1e-6)
-        t = _best(lambda chunk=chunk: _stream(x, chunk), args.repeat)
-        print(
-            f"FeatureStream ({chunk_ms} ms chunks): {t * 1000:.1f} ms, {dur / t:.0f}x real time,"
-            f" {t / len(offline) * 1e6:.0f} us per frame"
-        )
-    t = _best(lambda: audio.frame_rms(x), args.repeat)
-    print(f"frame_rms: {t * 1000:.2f} ms, {dur / t:.0f}x real time")
+        wall, cpu = _best(lambda chunk=chunk: _stream(x, chunk), args.repeat)
+        per_frame = f"; {cpu / len(offline) * 1e6:.0f} us CPU per frame"
+        print(_line(f"FeatureStream ({chunk_ms} ms chunks)", wall, cpu, dur, per_frame))
+    wall, cpu = _best(lambda: audio.frame_rms(x), args.repeat)
+    print(_line("frame_rms", wall, cpu, dur))
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ CEPLIFTER = 22
 FEATURE_DIM = N_MFCC + 2 * N_FILT  # 65: MFCC, MFB, SSC in that order
 
 RESAMPLE_QUALITY = "HQ"  # soxr's high quality
-_BLOCK_FRAMES = 128  # frames per FFT batch: bounds memory (8192 x 128 complex) and stays in cache
+_BLOCK_FRAMES = 32  # frames per FFT batch: bounded memory, FFT input and output stay in cache
 _EPS = np.finfo(float).eps  # what python_speech_features puts in place of a zero energy
 _SOUNDFILE_SUFFIXES = {".wav", ".flac", ".ogg", ".oga", ".mp3", ".aif", ".aiff", ".au", ".w64"}
 
