@@ -187,9 +187,9 @@ def test_registry():
 
 
 def test_file_aligner_reads_beside_the_source(speech_dir, arctic):
-    al = get_aligner("lab").align(arctic[0], "", source=speech_dir / "arctic_a0009.wav")
-    assert (
-        al.method == "lab"
-        and al.phones
-        == [Interval(p.label, p.start, p.end) for p in arctic[2].phones][: len(al.phones)]
-    )
+    audio, _, ref = arctic
+    al = get_aligner("lab").align(audio, "", source=speech_dir / "arctic_a0009.wav")
+    assert al.method == "lab" and al.phones[:-1] == ref.phones[:-1]
+    # the last silence is stretched to the end of the audio
+    assert al.phones[-1].end == pytest.approx(len(audio) / 25000)
+    assert al.phones[-1].end > ref.phones[-1].end

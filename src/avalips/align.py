@@ -24,8 +24,10 @@ pocketsphinx's bundled en-us model and CMU dictionary:
   is not lost. ``Alignment.method`` says which of ``pocketsphinx``, ``pocketsphinx-wide``
   and ``word-timings`` produced it.
 - a transcript that does not match the audio: the first pass fails to reach the end of the
-  text at the normal beam and, at the wide beam, the acoustic score per 10 ms frame falls below
-  ``MISMATCH_SCORE``; that raises :class:`TranscriptMismatch` instead of aligning garbage.
+  text at the normal beam and, at the wide beam, fails too or gives an acoustic score per 10 ms
+  frame below ``MISMATCH_SCORE``; that raises :class:`TranscriptMismatch` (even with corpus
+  word timings) instead of aligning garbage. With ``bestpath=False`` the first pass reached
+  the end of the text on all 790 GRID s1 clips (NOTES), so this does not drop good data.
 
 Importers read alignments made elsewhere: Praat TextGrid (what Montreal Forced Aligner
 writes), pocketsphinx's JSON (``pocketsphinx align``), HTS/HTK ``.lab`` files.
@@ -218,7 +220,9 @@ def pronunciation(word: str) -> list[str] | None:
 
 
 class _AlignFailed(Exception):
-    pass
+    def __init__(self, msg: str, first_pass: bool = False):
+        super().__init__(msg)
+        self.first_pass = first_pass  # the text could not be matched to the audio at all
 
 
 def _resample_16k(audio: np.ndarray) -> bytes:
@@ -249,7 +253,7 @@ def _align_chunk(d, pcm: bytes, words: list[str], offset_s: float):
     try:
         _decode(d, pcm)
         if d.hyp() is None:
-            raise _AlignFailed("the first pass did not reach the end of the text")
+            raise _AlignFailed("the first pass did not reach the end of the text", True)
         d.set_alignment()
         _decode(d, pcm)
         al = d.get_alignment()
@@ -281,7 +285,7 @@ def _chunks(d, pcm: bytes, words: list[str]) -> list[tuple[int, int, list[str]]]
     d.set_align_text("<sil> " + " ".join(words))
     _decode(d, pcm)
     if d.hyp() is None:
-        raise _AlignFailed("the first pass did not reach the end of the text")
+        raise _AlignFailed("the first pass did not reach the end of the text", True)
     segs = [s for s in d.seg() if re.sub(r"\(\d+\)$", "", s.word) not in ("<sil>", "<s>", "</s>")]
     if len(segs) != len(words):
         raise _AlignFailed("pass-1 words do not match the text")
@@ -374,6 +378,7 @@ class PocketsphinxAligner:
         pcm = _resample_16k(audio)
         duration = len(audio) / SAMPLE_RATE
         notes: dict = {}
+        unmatched = 0  # beams at which the first pass could not reach the end of the text
         for method, beam in (("pocketsphinx", None), ("pocketsphinx-wide", WIDE_BEAM)):
             d = _decoder(beam)
             guessed = []
@@ -391,11 +396,13 @@ class PocketsphinxAligner:
                     frames += f
             except _AlignFailed as exc:
                 notes[method] = str(exc)
+                unmatched += exc.first_pass
                 continue
             per_frame = score / max(frames, 1)
             info = {"score_per_frame": round(per_frame, 3), "guessed_words": guessed}
-            if method == "pocketsphinx-wide" and per_frame < MISMATCH_SCORE:
+            if unmatched and per_frame < MISMATCH_SCORE:
                 notes[method] = f"acoustic score {per_frame:.1f} per frame"
+                unmatched += 1
                 break
             if words:
                 phones, wout, info["edges_clamped"] = _clamp_edges(phones, wout, words)
@@ -406,7 +413,7 @@ class PocketsphinxAligner:
                     continue
             phones = _tidy(phones, duration)
             return Alignment(phones, wout, method, {**info, **({"failed": notes} if notes else {})})
-        if words and "acoustic score" not in notes.get("pocketsphinx-wide", ""):
+        if words and unmatched < 2:
             al = distribute_phones(words, duration)
             al.info["failed"] = notes
             return al

@@ -72,8 +72,9 @@ class Store:
         self, seed: int = 0, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
     ) -> tuple[list[Record], list[Record], list[Record]]:
         """Train / validation / test records. Speaker-disjoint when there are several
-        speakers (speakers are shuffled with ``seed`` and dealt out until each part holds its
-        fraction of the utterances; train always gets one); utterance-disjoint, shuffled with
+        speakers (speakers are shuffled with ``seed``; each goes to the share in which the midpoint
+        of its utterances falls, counting utterances; train always gets one, validation and
+        then test get one while another share can spare one); utterance-disjoint, shuffled with
         ``seed``, when there is one."""
         if len(fractions) != 3 or min(fractions) < 0 or not 0.999 < sum(fractions) < 1.001:
             raise AvalipsError(f"split fractions {fractions}: need three shares summing to 1")
@@ -87,24 +88,20 @@ class Store:
             return order[:a], order[a:b], order[b:]
         by_spk = {s: [r for r in self.records if r.speaker == s] for s in speakers}
         order = [speakers[i] for i in rng.permutation(len(speakers))]
-        total = len(self.records)
+        goal = np.cumsum(fractions) * len(self.records)
+        sizes = np.array([len(by_spk[s]) for s in order])
+        mids = np.cumsum(sizes) - sizes / 2
+        # each speaker goes to the share its utterances' midpoint falls in; train gets the first
+        assign = [min(int(np.searchsorted(goal, m, side="right")), 2) for m in mids]
+        assign[0] = 0
+        for k in (1, 2):  # a non-empty share gets a speaker while another share can spare one
+            if fractions[k] > 0 and k not in assign:
+                spare = [i for i in reversed(range(len(order))) if assign.count(assign[i]) > 1]
+                if spare:
+                    assign[spare[0]] = k
         parts: list[list[Record]] = [[], [], []]
-        goal = np.cumsum(fractions) * total
-        done = 0
-        for i, s in enumerate(order):
-            left = len(order) - i
-            # the part whose cumulative target this speaker's midpoint falls under
-            mid = done + len(by_spk[s]) / 2
-            part = int(np.searchsorted(goal, mid, side="right"))
-            part = min(part, 2)
-            if i == 0:
-                part = 0
-            # keep a speaker for each later non-empty share while speakers remain
-            needed = [k for k in (1, 2) if fractions[k] > 0 and not parts[k] and k > part]
-            if left <= len(needed):
-                part = needed[0]
-            parts[part] += by_spk[s]
-            done += len(by_spk[s])
+        for s, k in zip(order, assign, strict=True):
+            parts[k] += by_spk[s]
         return parts[0], parts[1], parts[2]
 
 

@@ -167,13 +167,7 @@ def _prepare(utt: Utterance, out: Path, aligner_name: str) -> dict:
         return _row(utt, "skipped", f"video is {fps:.3g} fps, not {FPS}")
     audio = load_audio(utt.audio)
     feats = features(audio)
-    try:
-        alignment = get_aligner(aligner_name).align(
-            audio, utt.transcript, utt.words, source=utt.video
-        )
-    except TranscriptMismatch as exc:
-        return _row(utt, "skipped", str(exc))
-    track = track_video(utt.video)
+    track = track_video(utt.video)  # before aligning: a truncated file is reported as such
     t_audio, t_video = len(feats), track.n_frames
     if abs(t_audio - t_video) > MAX_FRAME_MISMATCH:
         return _row(
@@ -184,10 +178,16 @@ def _prepare(utt: Utterance, out: Path, aligner_name: str) -> dict:
     t = min(t_audio, t_video)
     valid = track.valid[:t]
     n_valid = int(valid.sum())
-    row = dict(frames=t, valid_frames=n_valid, align_method=alignment.method,
-               frames_audio=t_audio, frames_video=t_video)  # fmt: skip
+    row = dict(frames=t, valid_frames=n_valid, frames_audio=t_audio, frames_video=t_video)
     if n_valid < MIN_VALID_FRACTION * t:
         return _row(utt, "skipped", f"face found in only {n_valid} of {t} frames", **row)
+    try:
+        alignment = get_aligner(aligner_name).align(
+            audio, utt.transcript, utt.words, source=utt.video
+        )
+    except TranscriptMismatch as exc:
+        return _row(utt, "skipped", str(exc), **row)
+    row["align_method"] = alignment.method
     phones = phones_per_frame(alignment.phones, t)
     meta = _meta(utt, alignment, track, t_audio, t_video, t)
     _atomic_savez(

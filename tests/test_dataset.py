@@ -1,0 +1,85 @@
+"""The prepared-store loader: arrays back as written, speaker-disjoint splits."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from avalips.dataset import open_store
+from avalips.errors import AvalipsError
+from avalips.prepare import MANIFEST, _atomic_savez, record_path, store_config
+
+
+def _store(root, speakers):
+    rows, rng = [], np.random.default_rng(0)
+    for spk, n in speakers.items():
+        for i in range(n):
+            uid, t = f"u{i:03d}", 10 + i
+            meta = {"id": uid, "speaker": spk}
+            _atomic_savez(record_path(root, spk, uid), features=rng.normal(size=(t, 65)).astype(np.float32),
+                          landmarks=rng.normal(size=(t, 68, 2)).astype(np.float32),
+                          valid=np.ones(t, bool), phones=np.zeros(t, np.int16),
+                          meta=np.array(json.dumps(meta)))  # fmt: skip
+            rows.append({"id": uid, "speaker": spk, "status": "ok", "reason": "", "frames": t,
+                         "valid_frames": t, "align_method": "pocketsphinx"})  # fmt: skip
+    rows.append({"id": "bad", "speaker": "s9", "status": "skipped", "reason": "no face",
+                 "frames": 0, "valid_frames": 0, "align_method": None})  # fmt: skip
+    (root / "store.json").write_text(json.dumps(store_config("pocketsphinx")))
+    (root / MANIFEST).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return rows
+
+
+def test_loads_arrays_as_written(tmp_path):
+    _store(tmp_path, {"s1": 3})
+    store = open_store(tmp_path)
+    assert [r.id for r in store.records] == ["u000", "u001", "u002"]  # skipped rows left out
+    assert len(store.manifest) == 4 and store.config["aligner"] == "pocketsphinx"
+    r = store.records[2]
+    with np.load(record_path(tmp_path, "s1", "u002")) as z:
+        np.testing.assert_array_equal(r.features, z["features"])
+        np.testing.assert_array_equal(r.landmarks, z["landmarks"])
+    assert r.n_frames == 12 and r.phones.dtype == np.int16 and r.meta["speaker"] == "s1"
+
+
+def test_split_by_speaker(tmp_path):
+    _store(tmp_path, {f"s{k}": 10 for k in range(10)})
+    store = open_store(tmp_path)
+    train, val, test = store.split(seed=1, fractions=(0.8, 0.1, 0.1))
+    spk = [{r.speaker for r in part} for part in (train, val, test)]
+    assert not (spk[0] & spk[1]) and not (spk[0] & spk[2]) and not (spk[1] & spk[2])
+    assert (len(train), len(val), len(test)) == (80, 10, 10)
+    again = store.split(seed=1, fractions=(0.8, 0.1, 0.1))
+    assert [r.id for r in again[1]] == [r.id for r in val]
+    two = open_store(_two(tmp_path))
+    tr, va, te = two.split(seed=0)
+    assert tr and va and not te  # two speakers: one trains, one validates
+
+
+def _two(tmp_path):
+    root = tmp_path / "two"
+    root.mkdir()
+    _store(root, {"a": 5, "b": 5})
+    return root
+
+
+def test_split_one_speaker_by_utterance(tmp_path):
+    _store(tmp_path, {"s1": 20})
+    store = open_store(tmp_path)
+    train, val, test = store.split(seed=3, fractions=(0.7, 0.15, 0.15))
+    ids = [r.id for r in train + val + test]
+    assert sorted(ids) == sorted(r.id for r in store.records)  # a partition
+    assert (len(train), len(val), len(test)) == (14, 3, 3)
+    assert [r.id for r in store.split(seed=4)[0]] != [r.id for r in store.split(seed=3)[0]]
+
+
+def test_errors(tmp_path):
+    with pytest.raises(AvalipsError, match="not a prepared store"):
+        open_store(tmp_path)
+    _store(tmp_path, {"s1": 1})
+    record_path(tmp_path, "s1", "u000").write_bytes(b"junk")
+    with pytest.raises(AvalipsError, match="u000.npz"):
+        open_store(tmp_path)
+    with pytest.raises(AvalipsError, match="fractions"):
+        open_store(_two(tmp_path)).split(fractions=(0.5, 0.1))
