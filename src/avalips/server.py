@@ -144,7 +144,6 @@ class Server:
         self._sessions: set = set()
         self._ids = itertools.count(1)
         self.closes: collections.Counter[int] = collections.Counter()  # close codes sent
-        self._static: dict[str, tuple[bytes, str]] = {}
         self._avatar_path = resolve_avatar_file(config.avatar)
         self.port = config.port
         self.shapes: list[str] = []
@@ -245,8 +244,6 @@ class Server:
         return Response(200, "OK", headers, body)
 
     def _http_file(self, path: str) -> tuple[bytes, str] | None:
-        if path in self._static:
-            return self._static[path]
         if path == "/avatar.glb":
             if self._avatar_path is None:
                 return None
@@ -255,10 +252,7 @@ class Server:
             file = _web_file(path)
             if file is None:
                 return None
-        ctype = _content_type(file)
-        found = (file.read_bytes(), ctype)
-        self._static[path] = found
-        return found
+        return file.read_bytes(), _content_type(file)
 
     def _origin_ok(self, origin: str, host: str | None) -> bool:
         if origin in self.config.allowed_origins or "*" in self.config.allowed_origins:

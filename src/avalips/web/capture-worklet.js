@@ -3,7 +3,8 @@
 class AvalipsCapture extends AudioWorkletProcessor {
   constructor() {
     super();
-    this.block = new Float32Array(Math.round(sampleRate * 0.02));
+    this.size = Math.round(sampleRate * 0.02);
+    this.block = new Float32Array(this.size);
     this.filled = 0;
   }
 
@@ -13,13 +14,13 @@ class AvalipsCapture extends AudioWorkletProcessor {
     const ch = input[0];
     let i = 0;
     while (i < ch.length) {
-      const n = Math.min(ch.length - i, this.block.length - this.filled);
+      const n = Math.min(ch.length - i, this.size - this.filled);
       this.block.set(ch.subarray(i, i + n), this.filled);
       this.filled += n;
       i += n;
-      if (this.filled === this.block.length) {
-        this.port.postMessage(this.block, [this.block.buffer]);
-        this.block = new Float32Array(this.block.length);
+      if (this.filled === this.size) {
+        this.port.postMessage(this.block, [this.block.buffer]); // detaches this.block
+        this.block = new Float32Array(this.size);
         this.filled = 0;
       }
     }

@@ -133,7 +133,10 @@ function updatePanel() {
     fill.style.width = `${Math.round(w * 100)}%`;
     num.textContent = w.toFixed(2);
   });
-  if (state.latency.length) {
+  if (state.mode === "file" && playback) {
+    const ahead = (playback.timeline.length / (client ? client.fps : 25)) - heardTime();
+    $("latency").textContent = `latency: file streamed ${Math.max(0, ahead).toFixed(1)} s ahead of playback`;
+  } else if (state.latency.length) {
     const sorted = [...state.latency].sort((a, b) => a - b);
     const median = sorted[Math.floor(sorted.length / 2)];
     const lookahead = client ? client.lookaheadMs : 130;
@@ -204,6 +207,7 @@ async function playFile(file) {
   };
   status(`playing ${file.name} (${buffer.duration.toFixed(1)} s)`);
   await done;
+  c.close(); // every frame is in; the session's job is done
   return new Promise((resolve) => source.addEventListener("ended", () => resolve(), { once: true }));
 }
 
@@ -252,11 +256,13 @@ async function startMic() {
 }
 
 function stopAll() {
+  if (client) client.onframe = null; // frames still in flight must not move the face
   if (mic) {
     mic.stream.getTracks().forEach((t) => t.stop());
     mic.src.disconnect();
     mic.node.disconnect();
     mic = null;
+    client.end().finally(() => client.close());
     $("mic").textContent = "Microphone";
   }
   if (playback) {
@@ -267,10 +273,14 @@ function stopAll() {
   applyWeights(new Float32Array(state.shapes.length));
 }
 
+// Seconds into the file of the sound leaving the speakers now.
+function heardTime() {
+  return audioCtx.currentTime - (audioCtx.outputLatency || 0) - playback.t0;
+}
+
 // File playback: the weights for the audio being heard now, interpolated between frames.
 function filePlaybackWeights() {
-  const ctx = audioCtx;
-  const t = ctx.currentTime - (ctx.outputLatency || 0) - playback.t0;
+  const t = heardTime();
   const K = state.shapes.length;
   if (t < 0 || t > playback.duration) return new Float32Array(K);
   const f = t * client.fps;
@@ -318,10 +328,7 @@ window.addEventListener("drop", (e) => {
 function tick() {
   if (state.mode === "file" && playback) {
     applyWeights(filePlaybackWeights());
-    if (audioCtx) {
-      const t = audioCtx.currentTime - playback.t0;
-      state.history.push({ t, weights: meshWeights() });
-    }
+    state.history.push({ heard: heardTime(), weights: meshWeights() });
   }
   updatePanel();
   controls.update();
@@ -338,7 +345,10 @@ function meshWeights() {
 }
 
 // A handle for tests and the console.
-window.avalipsViewer = { state, handleFile, loadAvatar, meshWeights, playFile, stopAll };
+window.avalipsViewer = {
+  state, handleFile, loadAvatar, meshWeights, playFile, stopAll,
+  playbackDuration: () => (playback ? playback.duration : 0),
+};
 
 async function init() {
   const avatarUrl = "./avatar.glb" + (token ? `?token=${encodeURIComponent(token)}` : "");
