@@ -7,6 +7,13 @@
 
 from __future__ import annotations
 
+import os
+
+# avalips's matrix products are small (a frame, a 4097x52 filterbank): BLAS threads only
+# add contention, and on a loaded 2-core machine they made feature extraction 10x slower.
+# Set before numpy loads; a user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 from avalips.errors import AvalipsError
 
 __version__ = "0.1.0"

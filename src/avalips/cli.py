@@ -18,15 +18,21 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
     p.add_argument("audio", nargs="?", help="audio or video file (default: the packaged sample)")
     p.add_argument("-o", "--output", help="output file; format from the suffix or --format")
     p.add_argument("--format", help="json, csv, arkit-csv, glb, rhubarb-tsv, rhubarb-json")
-    p.add_argument("--model", default="default", help="checkpoint folder or name (default, tiny-random)")
+    p.add_argument(
+        "--model", default="default", help="checkpoint folder or name (default, tiny-random)"
+    )
     p.add_argument("--avatar", default="default", help="avatar file or name")
     p.add_argument("--viseme-set", help="viseme map name or JSON (default: the model's)")
     p.add_argument("--smoothing-ms", type=float, default=0.0, help="smoothing time constant")
     p.add_argument("--no-silence-gate", action="store_true", help="keep weights in silence")
     p.add_argument("--gain", action="append", default=[], metavar="SHAPE=G", help="per-shape gain")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--engine", default="numpy", choices=["numpy", "torch"],
-                   help="inference engine: numpy (light runtime) or the torch reference")
+    p.add_argument(
+        "--engine",
+        default="numpy",
+        choices=["numpy", "torch"],
+        help="inference engine: numpy (light runtime) or the torch reference",
+    )
 
 
 def _add_render(p: argparse.ArgumentParser) -> None:
@@ -80,8 +86,13 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avatar", default="default")
     p.add_argument("--split", default="test")
     p.add_argument("--report", metavar="DIR", help="write the markdown report, plots and video")
-    p.add_argument("--compare", action="append", default=[], metavar="MODEL",
-                   help="also evaluate this model (e.g. the one without phoneme regularisation)")
+    p.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="MODEL",
+        help="also evaluate this model (e.g. the one without phoneme regularisation)",
+    )
     p.add_argument("--no-perturb", action="store_true", help="skip the perturbed playback")
     p.add_argument("--no-video", action="store_true", help="no side-by-side video in the report")
 
@@ -110,6 +121,9 @@ def _add_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="default")
     p.add_argument("--avatar", default="default")
     p.add_argument("--max-sessions", type=int, default=200)
+    p.add_argument("--idle-timeout", type=float, help="seconds without a message (default 30)")
+    p.add_argument("--workers", type=int, help="compute threads (default: CPU count, at most 8)")
+    p.add_argument("--allow-origin", action="append", metavar="URL", help="extra browser origin")
 
 
 # name: (module owning cli_<name>, help, argument builder)
