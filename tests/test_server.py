@@ -453,3 +453,47 @@ def test_real_streamer_through_server_equals_streamer(jfk):
     np.testing.assert_allclose(
         np.stack([f[2] for f in frames]), [f.weights for f in want], atol=1e-6
     )
+
+
+def test_sigterm_closes_sessions_with_1001_and_exits_0(jfk):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "avalips", "serve", "--port", "0", "--model", "tiny-random"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    try:
+        line = proc.stdout.readline()
+        url = line.split("WebSocket ")[1].split()[0]
+        with ws_sync.connect(url) as ws:
+            ws.send(START)
+            json.loads(ws.recv(timeout=10))
+            ws.send(jfk[:8000].tobytes())  # mid-stream
+            ws.recv(timeout=10)
+            proc.send_signal(signal.SIGTERM)
+            with pytest.raises(ConnectionClosed) as closed:
+                while True:
+                    ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 1001
+        assert proc.wait(timeout=15) == 0
+    finally:
+        proc.kill()
+
+
+def test_cli_refuses_public_bind_without_token():
+    import subprocess
+    import sys
+
+    run = subprocess.run(
+        [sys.executable, "-m", "avalips", "serve", "--host", "0.0.0.0", "--model", "tiny-random"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 1 and "needs --token" in run.stderr and "Traceback" not in run.stderr
