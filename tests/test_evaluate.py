@@ -60,9 +60,14 @@ def test_viseme_floor_is_no_worse_than_any_convex_mix():
     scipy_opt = pytest.importorskip("scipy.optimize")
     A = P[:, 48:68].reshape(6, -1).T
     y = truth[0, 48:68].ravel()
-    r = scipy_opt.minimize(lambda a: ((A @ a - y) ** 2).sum(), np.full(6, 1 / 6), method="SLSQP",
-                           bounds=[(0, 1)] * 6, constraints={"type": "eq", "fun": lambda a: a.sum() - 1},
-                           options={"ftol": 1e-14, "maxiter": 500})
+    r = scipy_opt.minimize(
+        lambda a: ((A @ a - y) ** 2).sum(),
+        np.full(6, 1 / 6),
+        method="SLSQP",
+        bounds=[(0, 1)] * 6,
+        constraints={"type": "eq", "fun": lambda a: a.sum() - 1},
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
     assert best[0] <= r.fun + 1e-8
 
 
@@ -80,12 +85,27 @@ def test_evaluate_on_a_synthetic_store(tmp_path):
     from avalips import train as T
 
     store = make_store(n_utt=20)
-    cfg = T.TrainConfig(channels=16, lstm_hidden=16, conv_layers=2, epochs=25, batch_size=4,
-                        threads=1, val_fraction=0.2, test_fraction=0.2, lr=1e-2)
-    best = T.train("synthetic", tmp_path / "run", config=cfg, avatar=FakeAvatar(),
-                   viseme_set=FakeMap(), progress=False, store=store)
-    res = E.evaluate(tmp_path / "run", "synthetic", avatar=FakeAvatar(), store=store,
-                     perturb=False)
+    cfg = T.TrainConfig(
+        channels=16,
+        lstm_hidden=16,
+        conv_layers=2,
+        epochs=25,
+        batch_size=4,
+        threads=1,
+        val_fraction=0.2,
+        test_fraction=0.2,
+        lr=1e-2,
+    )
+    best = T.train(
+        "synthetic",
+        tmp_path / "run",
+        config=cfg,
+        avatar=FakeAvatar(),
+        viseme_set=FakeMap(),
+        progress=False,
+        store=store,
+    )
+    res = E.evaluate(tmp_path / "run", "synthetic", avatar=FakeAvatar(), store=store, perturb=False)
     names = [m.name for m in res["methods"]]
     assert names[0] == "still face" and names[-1].startswith("viseme floor")
     err = {m.name: m.overall() for m in res["methods"]}

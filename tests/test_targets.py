@@ -6,7 +6,6 @@ from types import SimpleNamespace
 
 import numpy as np
 
-import _synthetic  # noqa: F401  (stand-ins until modules land)
 from avalips.targets import MIN_REST_FRAMES, make_targets, rest_mask
 
 

@@ -188,7 +188,8 @@ def derive_map(
         name=name,
         classes=tuple(names),
         phone_to_class=phone_class,
-        source=f"derived from {len(shapes)} aligned frames by nearest-mean confusion (Bear & Harvey style)",
+        source=f"derived from {len(shapes)} aligned frames by nearest-mean confusion "
+        "(Bear & Harvey style)",
         reasons=reasons,
     )
     class_of = vmap.phone_ids_to_classes(phones)
@@ -239,7 +240,7 @@ def fit_class_shapes(avatar, class_means: dict, classes: tuple) -> tuple[dict, d
         b = np.asarray(mean).ravel()
         w = nnls(A, b)
         cls = classes[k]
-        shapes[cls] = {n: round(float(x), 4) for n, x in zip(names, w) if x > 1e-4}
+        shapes[cls] = {n: round(float(x), 4) for n, x in zip(names, w, strict=True) if x > 1e-4}
         resid[cls] = float(100 * np.linalg.norm(A @ w - b) / max(np.linalg.norm(b), 1e-12))
     return shapes, resid
 

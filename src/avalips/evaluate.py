@@ -39,7 +39,7 @@ def lip_error_frames(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def seed_lip_error_frames(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """The seed's literal form per frame: ``‖l − l̂‖_2`` over the 40 stacked mouth values / IOD, %."""
+    """The seed's literal form per frame: ``‖l − l̂‖_2`` over the 40 mouth values / IOD, %."""
     diff = (pred[:, MOUTH] - truth[:, MOUTH]).reshape(len(truth), -1)
     return 100.0 * np.linalg.norm(diff, axis=-1) / _iod(truth)
 
@@ -546,7 +546,8 @@ def cli_eval(args) -> int:
     print(table(result))
     lat = result["latency"]
     print(
-        f"latency: {lat['lookahead_ms']} ms lookahead + {lat['compute_ms']:.2f} ms compute per frame"
+        f"latency: {lat['lookahead_ms']} ms lookahead + {lat['compute_ms']:.2f} ms compute"
+        " per frame"
         f" = {lat['total_ms']:.1f} ms"
     )
     for k, v in result["perturbed"].items():
@@ -583,7 +584,8 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
     lines = [
         f"# Evaluation: {ck.name} on the {result['split']} split",
         "",
-        f"Prepared store: `{result['prepared']}`; {len(result['ids'])} {result['split']} utterances "
+        f"Prepared store: `{result['prepared']}`; {len(result['ids'])} {result['split']} "
+        "utterances "
         f"({sum(int(result['items'][i].valid.sum()) for i in result['ids'])} valid frames); avatar "
         f"`{result['avatar'].name}`; viseme set `{result['vmap'].name}`; targets: alignment on "
         f"{tr.get('align', 'rigid')} landmarks, `{tr.get('normalisation', 'rest')}` normalisation.",
@@ -594,7 +596,8 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
         "",
         table(result),
         "",
-        f"Latency: {lat['lookahead_ms']} ms lookahead + {lat['compute_ms']:.2f} ms measured compute "
+        f"Latency: {lat['lookahead_ms']} ms lookahead + {lat['compute_ms']:.2f} ms measured "
+        "compute "
         f"per frame (streaming step, batch 1) = {lat['total_ms']:.1f} ms.",
         "",
     ]
@@ -642,7 +645,7 @@ def _plot_curves(result: dict, path: Path) -> bool:
         return False
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4))
-    for (label, rows), color in zip(logs.items(), ("C0", "C1", "C2", "C3")):
+    for (label, rows), color in zip(logs.items(), ("C0", "C1", "C2", "C3"), strict=False):
         ep = [r["epoch"] for r in rows]
         short = label.replace("model ", "")
         ax.plot(ep, [r["train_land"] for r in rows], color=color, ls="--", label=f"{short}: train")
@@ -710,12 +713,14 @@ def side_by_side_video(result: dict, path: Path, n: int = 3) -> Path:
             alpha, _ = model_alpha(net, ckpt, it.features)
             with av.open(str(video_path)) as c:
                 imgs = [f.to_ndarray(format="rgb24").copy() for f in c.decode(video=0)]
-            audio.append(load_audio(video_path, sample_rate=AUDIO_RATE)[: len(alpha) * AUDIO_RATE // 25])
+            audio.append(
+                load_audio(video_path, sample_rate=AUDIO_RATE)[: len(alpha) * AUDIO_RATE // 25]
+            )
             for t in range(len(alpha)):
                 left = imgs[min(t, len(imgs) - 1)]
                 if it.landmarks_px is not None and it.valid[t]:
                     _draw_points(left, it.landmarks_px[t])
-                weights = {nm: float(a) for nm, a in zip(names, alpha[t, 1:])}
+                weights = {nm: float(a) for nm, a in zip(names, alpha[t, 1:], strict=True)}
                 if sil:
                     weights[sil] = float(alpha[t, 0])
                 right = r.render(weights)

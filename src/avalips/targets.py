@@ -98,13 +98,15 @@ def speaker_norm(
     """The normalisation of one speaker from all their aligned utterances ``[T_i, 68, 2]``."""
     if method not in NORMALISATIONS:
         raise AvalipsError(f"normalisation '{method}' is not one of {', '.join(NORMALISATIONS)}")
-    valid_frames = [a[v & np.isfinite(a).all(axis=(1, 2))] for a, v in zip(aligned, valid)]
+    valid_frames = [
+        a[v & np.isfinite(a).all(axis=(1, 2))] for a, v in zip(aligned, valid, strict=True)
+    ]
     all_valid = np.concatenate(valid_frames) if valid_frames else np.zeros((0, 68, 2))
     if len(all_valid) == 0:
         raise AvalipsError(f"speaker '{speaker}' has no valid landmark frames")
     rest = [
         a[rest_mask(p, v) & np.isfinite(a).all(axis=(1, 2))]
-        for a, p, v in zip(aligned, phones, valid)
+        for a, p, v in zip(aligned, phones, valid, strict=True)
     ]
     rest_frames = np.concatenate(rest)
     fallback = False

@@ -299,7 +299,8 @@ def _check_utterances(utts: list[Utterance], split: dict, prepared) -> None:
             )
         if len(u.targets) != len(u.features):
             raise AvalipsError(
-                f"{prepared}: record {u.id} has {len(u.targets)} landmark frames for {len(u.features)} feature frames"
+                f"{prepared}: record {u.id} has {len(u.targets)} landmark frames for "
+                f"{len(u.features)} feature frames"
             )
         if not np.isfinite(u.features).all():
             raise AvalipsError(f"{prepared}: record {u.id} has non-finite features")
@@ -344,7 +345,7 @@ def pad_batch(items: list[Utterance], mean: np.ndarray, std: np.ndarray):
 
 
 def blend_project(alpha, P):
-    """``g(α)`` of DESIGN step 5 in torch: ``alpha [..., C]``, ``P [C, 68, 2]`` → ``[..., 68, 2]``."""
+    """``g(α)`` of DESIGN step 5: ``alpha [..., C]``, ``P [C, 68, 2]`` → ``[..., 68, 2]``."""
     import torch
 
     return P[0] + torch.einsum("...c,cpk->...pk", alpha[..., 1:], P[1:] - P[0])
@@ -430,7 +431,8 @@ def train(
         for key in ("avatar", "split", "viseme_map"):
             if old.get(key) != json.loads(json.dumps(resolved[key])):
                 raise AvalipsError(
-                    f"{run_dir}: cannot resume: the run was started with another {key.replace('_', ' ')}"
+                    f"{run_dir}: cannot resume: the run was started with another "
+                    f"{key.replace('_', ' ')}"
                 )
         if old.get("train") != resolved["train"]:
             diff = [
@@ -506,6 +508,8 @@ def train(
         "viseme_shapes": shapes,
     }
 
+    t_start = time.perf_counter()
+    epoch = start_epoch - 1
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         model.train()
@@ -515,7 +519,10 @@ def train(
         sums = {"loss": 0.0, "land": 0.0, "phone": 0.0, "reg": 0.0}
         frames = 0
         pbar = tqdm(
-            batches, desc=f"epoch {epoch}", leave=False, disable=not ((progress if bar is None else bar) and rank == 0)
+            batches,
+            desc=f"epoch {epoch}",
+            leave=False,
+            disable=not ((progress if bar is None else bar) and rank == 0),
         )
         for b, idx in enumerate(pbar):
             items = [train_u[i] for i in idx]
@@ -528,7 +535,8 @@ def train(
             )
             if not torch.isfinite(loss):
                 raise NonFiniteLoss(
-                    f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, batch {b}; "
+                    f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, "
+                    f"batch {b}; "
                     f"the last good checkpoint is {run_dir / 'last.pt'}"
                 )
             opt.zero_grad(set_to_none=True)
@@ -598,7 +606,8 @@ def train(
             os.replace(tmp, run_dir / "last.pt")
             if progress:
                 print(
-                    f"epoch {epoch}: train land {row['train_land']:.4f}  val land {val['land']:.4f}  "
+                    f"epoch {epoch}: train land {row['train_land']:.4f}  "
+                    f"val land {val['land']:.4f}  "
                     f"val lip {val['lip_error_pct']:.3f}%  lr {row['lr']:.2g}  {seconds:.1f}s"
                     + ("  *" if improved else ""),
                     flush=True,
@@ -607,6 +616,8 @@ def train(
             break
     if writer is not None:
         writer.close()
+    if rank == 0:
+        _finish(run_dir, time.perf_counter() - t_start, epoch, best_epoch)
     if world > 1:
         torch.distributed.destroy_process_group()
     return run_dir / "best"
@@ -705,6 +716,34 @@ def _save_best(path: Path, net, model_cfg, vmap, mean, std, avatar, summary, epo
         avatar={"name": avatar.name, "sha256": avatar.sha256},
         training=training,
     )
+
+
+def _finish(run_dir: Path, seconds: float, last_epoch: int, best_epoch: int) -> None:
+    """Record the run's totals in ``summary.json`` and in the best checkpoint's training info
+    (seconds accumulate over resumed sessions)."""
+    from avalips.checkpoint import load_checkpoint, save_checkpoint
+
+    path = run_dir / "summary.json"
+    before = json.loads(path.read_text()).get("train_seconds", 0.0) if path.exists() else 0.0
+    summary = {
+        "train_seconds": round(before + seconds, 1),
+        "epochs_run": last_epoch + 1,
+        "best_epoch": best_epoch,
+    }
+    _write_json(path, summary)
+    best = run_dir / "best"
+    if (best / "config.json").exists():
+        ck = load_checkpoint(best)
+        save_checkpoint(
+            best,
+            ck.config,
+            ck.tensors,
+            viseme_map=ck.viseme_map,
+            feature_mean=ck.feature_mean,
+            feature_std=ck.feature_std,
+            avatar=ck.avatar,
+            training=dict(ck.training, **summary),
+        )
 
 
 def _tensorboard(run_dir: Path):
