@@ -55,7 +55,11 @@ def test_folder_layout(tmp_path):
     (tmp_path / "anna" / "two.lab").write_text("good day")
     (tmp_path / "anna" / "three.mkv").write_bytes(b"")
     utts = load_corpus(tmp_path)
-    assert [(u.speaker, u.id) for u in utts] == [("anna", "one"), ("anna", "three"), ("anna", "two")]
+    assert [(u.speaker, u.id) for u in utts] == [
+        ("anna", "one"),
+        ("anna", "three"),
+        ("anna", "two"),
+    ]
     one, three, two = utts
     assert one.transcript == "Hello, world." and one.words is None and one.problem is None
     assert two.transcript == "good day"

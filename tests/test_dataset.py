@@ -18,10 +18,14 @@ def _store(root, speakers):
         for i in range(n):
             uid, t = f"u{i:03d}", 10 + i
             meta = {"id": uid, "speaker": spk}
-            _atomic_savez(record_path(root, spk, uid), features=rng.normal(size=(t, 65)).astype(np.float32),
-                          landmarks=rng.normal(size=(t, 68, 2)).astype(np.float32),
-                          valid=np.ones(t, bool), phones=np.zeros(t, np.int16),
-                          meta=np.array(json.dumps(meta)))  # fmt: skip
+            _atomic_savez(
+                record_path(root, spk, uid),
+                features=rng.normal(size=(t, 65)).astype(np.float32),
+                landmarks=rng.normal(size=(t, 68, 2)).astype(np.float32),
+                valid=np.ones(t, bool),
+                phones=np.zeros(t, np.int16),
+                meta=np.array(json.dumps(meta)),
+            )
             rows.append({"id": uid, "speaker": spk, "status": "ok", "reason": "", "frames": t,
                          "valid_frames": t, "align_method": "pocketsphinx"})  # fmt: skip
     rows.append({"id": "bad", "speaker": "s9", "status": "skipped", "reason": "no face",
