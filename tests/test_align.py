@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from avalips.align import (
-    PHONES,
     Interval,
     TranscriptMismatch,
     aligner_names,
@@ -22,6 +21,7 @@ from avalips.align import (
 from avalips.audio import load_audio
 from avalips.corpus import Word, load_corpus
 from avalips.errors import AvalipsError
+from avalips.phonemes import PHONES
 
 pytest.importorskip("pocketsphinx")
 

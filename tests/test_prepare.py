@@ -10,9 +10,9 @@ import av
 import numpy as np
 import pytest
 
-from avalips.align import PHONES
 from avalips.cli import main
 from avalips.dataset import load_record, open_store
+from avalips.phonemes import PHONES
 from avalips.prepare import MANIFEST, prepare_corpus, record_path, summarize, write_report
 
 pytest.importorskip("dlib")

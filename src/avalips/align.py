@@ -45,6 +45,7 @@ from typing import Protocol
 import numpy as np
 
 from avalips.errors import AvalipsError, require
+from avalips.phonemes import normalize_phone, phone_id
 from avalips.timebase import FPS, SAMPLE_RATE
 
 PS_RATE = 16_000  # the en-us acoustic model's sample rate
@@ -55,27 +56,6 @@ EDGE_TOLERANCE_S = 0.06  # speech may start/end this much outside the corpus's w
 WIDE_BEAM = 1e-80
 MISMATCH_SCORE = -20.0  # acoustic score per frame; GRID s1 clips score about -6 to -11
 HTK_UNITS_PER_SECOND = 10_000_000  # .lab files count 100 ns
-
-try:  # the colleagues' phone inventory, when it has landed
-    from avalips.phonemes import PHONES, normalize_phone, phone_id
-except ImportError:  # pragma: no cover - stand-in until avalips.phonemes exists
-    PHONES = ("sil",) + tuple(
-        "AA AE AH AO AW AY B CH D DH EH ER EY F G HH IH IY JH K L M N NG OW OY P R S SH T TH"
-        " UH UW V W Y Z ZH".split()
-    )
-    _SIL = {"sil", "sp", "spn", "<sil>", "pau", "h#", "", "silence", "noise", "+nsn+"}
-
-    def normalize_phone(p: str) -> str:
-        q = p.strip()
-        if q.lower() in _SIL or q.startswith("+") or q.startswith("["):
-            return "sil"
-        q = re.sub(r"\d", "", q).upper()
-        if q not in PHONES:
-            raise AvalipsError(f"unknown phone {p!r}")
-        return q
-
-    def phone_id(p: str) -> int:
-        return PHONES.index(normalize_phone(p))
 
 
 class TranscriptMismatch(AvalipsError):

@@ -44,6 +44,7 @@ from avalips.audio import FEATURE_DIM, features, load_audio
 from avalips.corpus import Utterance, Word, load_corpus
 from avalips.errors import AvalipsError, require
 from avalips.landmarks import MIN_VALID_FRACTION, track_video, video_fps
+from avalips.phonemes import PHONES
 from avalips.timebase import FPS, HOP, LOOKAHEAD_MS, SAMPLE_RATE, WINDOW
 
 STORE_FORMAT = "avalips.prepared"
@@ -85,8 +86,6 @@ def store_config(aligner: str) -> dict:
 
 
 def _phones() -> list[str]:
-    from avalips.align import PHONES
-
     return list(PHONES)
 
 
