@@ -68,9 +68,11 @@ class Engine:
         w_hh = t["lstm.weight_hh_l0"].astype(np.float64)[order] * half[:, None]
         b = (t["lstm.bias_ih_l0"].astype(np.float64) + t["lstm.bias_hh_l0"])[order] * half
         self._w_ih = np.ascontiguousarray(w_ih.T, dtype=np.float32)  # [channels, 4H]
-        self._w_hh = np.ascontiguousarray(w_hh.T, dtype=np.float32)  # [H, 4H]
+        # [4H, H] as torch has it: W @ h is ~20 % faster than h @ W.T for one vector here.
+        self._w_hh_rows = np.ascontiguousarray(w_hh, dtype=np.float32)
+        self._w_hh = self._w_hh_rows.T  # [H, 4H] view, for inference's stand-in until it goes
         # Streaming does the input and recurrent products in one: [x, h] @ [W_ih; W_hh].
-        self._w_xh = np.ascontiguousarray(np.concatenate([self._w_ih, self._w_hh]))
+        self._w_xh = np.ascontiguousarray(np.concatenate([w_ih.T, w_hh.T]), dtype=np.float32)
         self._b_lstm = b.astype(np.float32)
         self._w_alpha = np.ascontiguousarray(t["alpha_head.weight"].T)
         self._b_alpha = t["alpha_head.bias"].copy()
@@ -111,29 +113,31 @@ class Engine:
         gates_x = y @ self._w_ih
         gates_x += self._b_lstm
         # The recurrence runs once per frame: fixed buffers and views, every op in place,
-        # because at this size Python's per-call overhead is a good part of the cost.
+        # because at this size Python's per-call overhead is a good part of the cost. The
+        # gates (i, f, o, g) are followed by c in one buffer so that [i, f] * [g, c] is one
+        # product.
         out = np.empty((n_t + 1, h_n), np.float32)  # row 0 is h before the first frame
         out[0] = state[-2][0]
-        c = state[-1][0].copy()
+        buf = np.empty(5 * h_n, np.float32)
+        buf[4 * h_n :] = state[-1][0]
+        gates, sig, o = buf[: 4 * h_n], buf[: 3 * h_n], buf[2 * h_n : 3 * h_n]
+        i_f, g_c, c = buf[: 2 * h_n], buf[3 * h_n :], buf[4 * h_n :]
+        prod = np.empty(2 * h_n, np.float32)
+        p_i, p_f = prod[:h_n], prod[h_n:]
         tc = np.empty(h_n, np.float32)
-        ig = np.empty(h_n, np.float32)
-        gates = np.empty(4 * h_n, np.float32)
-        sig, i, f, o, g = (gates[: 3 * h_n], gates[:h_n], gates[h_n : 2 * h_n],
-                           gates[2 * h_n : 3 * h_n], gates[3 * h_n :])  # fmt: skip
-        w_hh = self._w_hh
+        w_hh = self._w_hh_rows
         dot, add, tanh, mul = np.dot, np.add, np.tanh, np.multiply
-        for t in range(n_t):
-            dot(out[t], w_hh, out=gates)
-            add(gates, gates_x[t], out=gates)
+        for gx, h_prev, h_next in zip(gates_x, out[:-1], out[1:], strict=True):
+            dot(w_hh, h_prev, out=gates)
+            add(gates, gx, out=gates)
             tanh(gates, out=gates)
             mul(sig, 0.5, out=sig)
             add(sig, 0.5, out=sig)
-            mul(c, f, out=c)
-            mul(i, g, out=ig)
-            add(c, ig, out=c)
+            mul(i_f, g_c, out=prod)  # [i * g, f * c]
+            add(p_i, p_f, out=c)
             tanh(c, out=tc)
-            mul(o, tc, out=out[t + 1])
-        new_state += [out[n_t][None].copy(), c[None]]
+            mul(o, tc, out=h_next)
+        new_state += [out[n_t][None].copy(), c[None].copy()]
         return out[1:], tuple(new_state)
 
     def run(self, raw_features: np.ndarray) -> np.ndarray:
