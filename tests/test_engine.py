@@ -199,14 +199,22 @@ def test_loads_without_torch(design, speech, tmp_path):
             a, state = engine.step(row[None], state)
             out.append(a[0])
         diff = max(diff, np.abs(np.array(out) - want).max())
-        print(diff, "torch" in sys.modules and sys.modules["torch"] is not None)
+        print(diff)
         """
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    diff, torch_loaded = out.stdout.split()
-    assert float(diff) <= TOL
-    assert torch_loaded == "False"
+    assert float(out.stdout) <= TOL
+    # and where torch is installed, the engine still does not import it
+    code = (
+        "import sys, numpy as np\n"
+        "from avalips.engine import Engine\n"
+        f"Engine({str(ckpt.path)!r}).run(np.zeros((5, 65), np.float32))\n"
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
 
 
 def test_engine_accepts_names_and_folders(design):

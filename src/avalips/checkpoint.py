@@ -342,7 +342,8 @@ def save_checkpoint(
 
 def _load_folder(folder: Path, name: str) -> Checkpoint:
     if not folder.exists():
-        raise AvalipsError(f"model {folder}: no such file or folder")
+        hint = "" if len(folder.parts) > 1 else f" (names: {', '.join(MODEL_NAMES)})"
+        raise AvalipsError(f"model {folder}: no such file or folder{hint}")
     if folder.is_file():
         if folder.name in (CONFIG_FILE, WEIGHTS_FILE):
             folder = folder.parent
