@@ -82,16 +82,12 @@ def test_resume_after_a_kill_continues_at_the_next_epoch(tmp_path):
     _run(tmp_path, epochs=3)
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
     assert state["epoch"] == 2
-    # pretend the run was killed after epoch 2 while configured for 5 epochs
-    import json
-
-    cfgp = tmp_path / "run" / "config.json"
-    c = json.loads(cfgp.read_text())
-    c["train"]["epochs"] = 5
-    cfgp.write_text(json.dumps(c))
+    # the run was killed after epoch 2; resume it with a longer budget (epochs may change)
     _run(tmp_path, epochs=5, resume=True)
     log = T.read_log(tmp_path / "run" / "log.csv")
     assert [r["epoch"] for r in log] == [0, 1, 2, 3, 4]
+    # it continued from the trained weights, not from a fresh start
+    assert log[3]["train_land"] < log[0]["train_land"]
 
 
 def test_refuses_other_options_on_resume_and_a_used_folder(tmp_path):

@@ -71,7 +71,7 @@ def run_done(name) -> bool:
     return (RUNS / name / "summary.json").exists()
 
 
-def train_runs(prepared, only=None):
+def train_runs(prepared, only=None, threads=2):
     from avalips.train import parse_overrides, train
 
     for name, (opts, avatar) in RUNS_TO_TRAIN.items():
@@ -79,7 +79,7 @@ def train_runs(prepared, only=None):
             continue
         if run_done(name):
             continue
-        cfg = parse_overrides(COMMON + opts)
+        cfg = parse_overrides(COMMON + opts + [f"--threads={threads}"])
         resume = (RUNS / name / "last.pt").exists()
         print(f"== training {name}: {' '.join(COMMON + opts)} (avatar {avatar})", flush=True)
         train(
@@ -257,13 +257,14 @@ def main():
     ap.add_argument("phases", nargs="+", choices=["train", "ship", "report", "extras"])
     ap.add_argument("--prepared", default=str(ROOT / "prepared"))
     ap.add_argument("--only", nargs="*")
+    ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     import torch
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(a.threads)
     for phase in a.phases:
         if phase == "train":
-            train_runs(a.prepared, a.only)
+            train_runs(a.prepared, a.only, a.threads)
         elif phase == "ship":
             ship()
         elif phase == "report":

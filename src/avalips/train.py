@@ -142,6 +142,10 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError("--val-fraction and --test-fraction must lie in [0, 1)")
 
 
+# options a resumed run may change: they do not alter what was learnt so far
+RESUMABLE = frozenset({"epochs", "early_stop", "threads"})
+
+
 # ---------------------------------------------------------------- splits
 
 
@@ -434,10 +438,12 @@ def train(
                     f"{run_dir}: cannot resume: the run was started with another "
                     f"{key.replace('_', ' ')}"
                 )
-        if old.get("train") != resolved["train"]:
-            diff = [
-                k for k in resolved["train"] if old.get("train", {}).get(k) != resolved["train"][k]
-            ]
+        diff = [
+            k
+            for k in resolved["train"]
+            if k not in RESUMABLE and old.get("train", {}).get(k) != resolved["train"][k]
+        ]
+        if diff:
             raise AvalipsError(f"{run_dir}: cannot resume with other options ({', '.join(diff)})")
         if not (run_dir / "last.pt").exists():
             raise AvalipsError(f"{run_dir}: nothing to resume (no last.pt)")
