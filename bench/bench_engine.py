@@ -56,14 +56,16 @@ def _per_frame(step, frames: np.ndarray) -> np.ndarray:
     return out
 
 
-def _best_of(fn, repeats: int) -> float:
+def _best_of(fn, repeats: int) -> tuple[float, float]:
+    """Best wall and best CPU seconds of ``fn()`` over ``repeats`` runs (after one warm-up)."""
     fn()
-    best = float("inf")
+    wall = cpu = float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return wall, cpu
 
 
 def _report_step(label: str, times: np.ndarray) -> float:
@@ -101,6 +103,8 @@ def main() -> None:
         feature_mean=feats.mean(0),
         feature_std=feats.std(0) + 1e-3,
     )
+    load = os.getloadavg()[0]
+    print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f} (other jobs inflate p99)")
     print(
         f"model: DESIGN size ({sum(v.size for v in ckpt.tensors.values()) / 1e6:.2f} M "
         f"weights), {n_frames} frames = {SECONDS:.0f} s of speech, 1 thread, batch 1"
@@ -150,19 +154,18 @@ def main() -> None:
         print(f"streaming step, numpy vs onnxruntime: {med_ort / med_np:.2f}x faster")
 
     # --- offline, the whole 60 s at once
-    t_np = _best_of(lambda: engine.run(feats), args.repeats)
+    t_np, c_np = _best_of(lambda: engine.run(feats), args.repeats)
     x = torch.from_numpy((feats - ckpt.feature_mean) / ckpt.feature_std).float()[None]
     with torch.inference_mode():
-        t_torch = _best_of(lambda: net(x), args.repeats)
+        t_torch, c_torch = _best_of(lambda: net(x), args.repeats)
+    for label, wall, cpu in (("numpy engine", t_np, c_np), ("torch", t_torch, c_torch)):
+        print(
+            f"offline, {label}: {wall * 1e3:.1f} ms wall ({SECONDS / wall:.0f}x real time), "
+            f"{cpu * 1e3:.1f} ms CPU for {SECONDS:.0f} s of features"
+        )
     print(
-        f"offline, numpy engine: {t_np * 1e3:.1f} ms for {SECONDS:.0f} s "
-        f"({SECONDS / t_np:.0f}x real time)"
+        f"offline, numpy vs torch: {t_torch / t_np:.2f}x faster (wall), {c_torch / c_np:.2f}x (CPU)"
     )
-    print(
-        f"offline, torch: {t_torch * 1e3:.1f} ms for {SECONDS:.0f} s "
-        f"({SECONDS / t_torch:.0f}x real time)"
-    )
-    print(f"offline, numpy vs torch: {t_torch / t_np:.2f}x faster")
     if med_ort is not None:
         # onnxruntime has the step graph only: offline is the step run over every frame.
         print(
