@@ -497,3 +497,41 @@ def test_cli_refuses_public_bind_without_token():
         timeout=60,
     )
     assert run.returncode == 1 and "needs --token" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_a_flooding_session_does_not_starve_a_small_one(jfk):
+    """Sessions take turns per message: 1 s of audio finishes long before a 60 s flood does."""
+    flood = np.tile(jfk, 20)
+
+    async def flooder(url, done):
+        async with ws_async.connect(url) as ws:
+            await ws.send(json.dumps({"type": "start", "sample_rate": 16000, "output": "binary"}))
+            await ws.recv()
+
+            async def send():
+                for c in chunks(flood, 320):
+                    await ws.send(c.tobytes())
+                await ws.send('{"type": "end"}')
+
+            task = asyncio.create_task(send())
+            while isinstance(await ws.recv(), bytes):
+                pass
+            await task
+            done.set()
+
+    async def small(url, flood_done):
+        await asyncio.sleep(0.3)  # the flood is well under way
+        n, end = await _one_session(url, jfk[:16000], 16000)
+        return n, flood_done.is_set()
+
+    with running(model="tiny-random", avatar="default", factory=None) as srv:
+
+        async def main():
+            done = asyncio.Event()
+            f = asyncio.create_task(flooder(ws_url(srv), done))
+            result = await small(ws_url(srv), done)
+            await f
+            return result
+
+        n, flood_finished_first = asyncio.run(main())
+    assert n == 25 and not flood_finished_first

@@ -183,7 +183,7 @@ def connect(
 
 def _binary_frame(msg: bytes) -> Frame:
     index = int(np.frombuffer(msg[:4], dtype="<u4")[0])
-    time_s = float(np.frombuffer(msg[4:FRAME_HEADER_BYTES], dtype="<f4")[0])
+    time_s = round(float(np.frombuffer(msg[4:FRAME_HEADER_BYTES], dtype="<f4")[0]), 6)
     weights = np.frombuffer(msg[FRAME_HEADER_BYTES:], dtype="<f4").astype(np.float32)
     return Frame(index, time_s, weights)
 
