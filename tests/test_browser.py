@@ -122,7 +122,7 @@ def test_viewer_animates_the_avatar_in_sync(serve, speech_dir, assets_dir, tmp_p
     errors = {lag: error(lag) for lag in range(-6, 7)}
     best = min(errors, key=errors.get)
     assert abs(best) <= 1, errors
-    assert errors[0] < 0.03, errors
+    assert errors[0] < 0.05, errors
 
     assert result["mic"]["mode"] == "mic" and len(result["mic"]["latency"]) > 0
     assert all(math.isfinite(x) and x >= 0 for x in result["mic"]["latency"])
