@@ -78,7 +78,6 @@ class ServerConfig:
     send_timeout: float = 5.0  # seconds a full send queue may stay full (client not reading)
     send_queue: int = 512  # frames queued per session before the sender is waited on
     workers: int = 0  # compute threads (0: the CPU count, at most 8)
-    inline_seconds: float = 0.1  # pushes of at most this much audio run on the event loop
     close_timeout: float = 2.0  # seconds to wait for a closing handshake before dropping
     allowed_origins: list[str] = field(default_factory=list)  # besides this server's own
 
@@ -310,14 +309,9 @@ class Server:
         except (asyncio.TimeoutError, OSError):
             ws.transport.abort()
 
-    async def compute(self, fn, *args, small: bool = False):
-        """Run streamer work: small pushes inline (a thread hop costs more than they do, and
-        GIL hand-offs between threads add milliseconds), the rest in the pool. Either way
-        the loop is yielded to after each, so sessions take turns."""
-        if small:
-            result = fn(*args)
-            await asyncio.sleep(0)
-            return result
+    async def compute(self, fn, *args):
+        """Streamer work in the pool: the loop keeps serving the other sessions meanwhile;
+        each session has at most one push in flight, so the pool's FIFO makes them take turns."""
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
 
@@ -346,8 +340,7 @@ class _Session:
                         CLOSE_AUDIO_BEFORE_START, "binary audio before the start message"
                     )
                 samples = self._decode(message)
-                small = len(samples) <= self.cfg.inline_seconds * self.rate
-                frames = await self.server.compute(self.streamer.push, samples, small=small)
+                frames = await self.server.compute(self.streamer.push, samples)
                 await self._emit(frames)
                 continue
             msg = _parse_control(message)
@@ -397,7 +390,6 @@ class _Session:
             raise _SessionError(CLOSE_BAD_FORMAT, f"output {output!r}: need one of {list(OUTPUTS)}")
         self.streamer = await self.server.compute(self.server._factory, int(rate))
         self.dtype, self.output, self.frames_sent = FORMATS[fmt], output, 0
-        self.rate = int(rate)
         shapes = shape_names(self.streamer)
         await self._put(
             json.dumps(
