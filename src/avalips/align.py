@@ -211,7 +211,20 @@ def _resample_16k(audio: np.ndarray) -> bytes:
     return (np.clip(x, -1.0, 1.0) * 32767).astype("<i2").tobytes()
 
 
+_decoders: dict = {}
+_guessed: set[str] = set()  # words this process added with guessed pronunciations
+
+
 def _decoder(beam: float | None):
+    """One decoder per beam and process: loading the model and the 134 000-word dictionary
+    costs more than aligning a 3 s clip. ``reinit_feat()`` before every utterance keeps the
+    results independent of what the decoder aligned before."""
+    if beam not in _decoders:
+        _decoders[beam] = _new_decoder(beam)
+    return _decoders[beam]
+
+
+def _new_decoder(beam: float | None):
     ps = require("pocketsphinx", "prepare")
     hmm, dict_path = _model_paths()
     kw = {} if beam is None else {"beam": beam, "wbeam": beam, "pbeam": beam}
@@ -361,11 +374,11 @@ class PocketsphinxAligner:
         unmatched = 0  # beams at which the first pass could not reach the end of the text
         for method, beam in (("pocketsphinx", None), ("pocketsphinx-wide", WIDE_BEAM)):
             d = _decoder(beam)
-            guessed = []
             for w in dict.fromkeys(text):
                 if d.lookup_word(w) is None:
                     d.add_word(w, guess_pronunciation(w), True)
-                    guessed.append(w)
+                    _guessed.add(w)
+            guessed = [w for w in dict.fromkeys(text) if w in _guessed]
             try:
                 phones, wout, score, frames = [], [], 0.0, 0
                 for a, b, ws in _chunks(d, pcm, text):
