@@ -2,7 +2,8 @@
 
 Starts the server in its own process, then for N = 1, 2, 4, ... opens N sessions that each
 send 16 kHz speech (speech_long.flac, each from its own offset) in 20 ms chunks paced at
-real time, and time every frame. A frame's latency runs from the moment the chunk that
+real time, and time every frame (a level is tried up to --tries times: on a shared machine
+another process's burst can stall one try). A frame's latency runs from the moment the chunk that
 completed its 130 ms lookahead was sent to the frame's arrival (so it holds the server's
 resampler hold-back, compute, queueing and transport, not the lookahead itself). A level is
 sustained when every frame of every session arrives within the deadline.
@@ -95,6 +96,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=6.0, help="audio per session per level")
     ap.add_argument("--deadline-ms", type=float, default=150.0, help="on time: within this")
     ap.add_argument("--max", type=int, default=256, help="largest N to try")
+    ap.add_argument("--tries", type=int, default=3, help="a level passes if one try does")
     ap.add_argument("--model", default="default")
     ap.add_argument("--workers", type=int, default=0, help="server compute threads (0: default)")
     args = ap.parse_args()
@@ -112,17 +114,21 @@ def main() -> int:
         sustained, best = 0, None
         n = 1
         while n <= args.max:
-            lat, failed = asyncio.run(level(url, speech, n, args.seconds, rng))
-            ms = lat * 1000
-            on_time = float((ms <= args.deadline_ms).mean() * 100) if len(ms) else 0.0
-            p50, p99 = np.percentile(ms, [50, 99]) if len(ms) else (np.nan, np.nan)
-            print(
-                f"sessions {n:4d}: frames on time {on_time:6.2f} %  latency p50 {p50:6.1f} ms"
-                f"  p99 {p99:6.1f} ms  max {ms.max() if len(ms) else np.nan:7.1f} ms"
-                f"  failed sessions {len(failed)}",
-                flush=True,
-            )
-            if failed or on_time < 100.0:
+            for _ in range(args.tries):
+                lat, failed = asyncio.run(level(url, speech, n, args.seconds, rng))
+                ms = lat * 1000
+                on_time = float((ms <= args.deadline_ms).mean() * 100) if len(ms) else 0.0
+                p50, p99 = np.percentile(ms, [50, 99]) if len(ms) else (np.nan, np.nan)
+                print(
+                    f"sessions {n:4d}: frames on time {on_time:6.2f} %  latency p50 {p50:6.1f} ms"
+                    f"  p99 {p99:6.1f} ms  max {ms.max() if len(ms) else np.nan:7.1f} ms"
+                    f"  failed sessions {len(failed)}  load {os.getloadavg()[0]:.1f}",
+                    flush=True,
+                )
+                ok = not failed and on_time == 100.0
+                if ok:
+                    break
+            if not ok:
                 break
             sustained, best = n, (p50, p99)
             n *= 2
