@@ -1,7 +1,7 @@
 """avalips beside the lip-sync tools users would pick instead (issue 7), on the same audio.
 
     .venv/bin/python bench/compare.py [--prepared prepared] [--model default] [--fit 120]
-        [--test 0] [--rhubarb phonetic[,pocketSphinx]] [--json out.json]
+        [--test 0] [--rhubarb phonetic,pocketSphinx] [--skip ...] [--json out.json]
 
 Systems: avalips (``animate()`` with its defaults, the numpy engine), our text-driven
 procedural baseline (``evaluate.procedural_alpha``), openfacefx (text-driven, coarticulated;
@@ -240,6 +240,7 @@ class System:
     note: str = ""
     speech_cpu: dict = field(default_factory=dict)
     speech_audio_s: dict = field(default_factory=dict)
+    fit_from: System | None = None  # another system whose fit-utterance outputs fit the maps
 
 
 def _timed(fn, *a, **kw):
@@ -258,9 +259,10 @@ def run_avalips(utts, ids, speech, model, avatar, P, vmap) -> System:
         anim, cpu[i] = _timed(animate, utts[i].wav, model=model, avatar=avatar)
         outputs[i] = fit_frames(anim.alpha().astype(np.float64), utts[i].n)
         audio[i] = utts[i].duration
+    info = anim.model_info
     sys_ = System(
-        f"avalips ({anim.model_info.get('name')} model)",
-        anim.model_info.get("sha256", "")[:12],
+        f"avalips ({info.get('name')} model, sha256 {info.get('sha256', '')[:12]})",
+        "",
         "g",
         outputs,
         cpu,
@@ -338,8 +340,9 @@ def best_sigma(utts, ids, P, vmap) -> float:
     return best_s
 
 
-def run_procedural(utts, ids, fit_ids, P, vmap, align_cpu) -> System:
+def run_procedural(utts, ids, fit_ids, P, vmap, align_cpu, speech_align) -> System:
     from avalips.evaluate import procedural_alpha
+    from avalips.phonemes import phone_id
 
     sigma = best_sigma(utts, fit_ids, P, vmap)
     outputs, cpu, audio = {}, {}, {}
@@ -348,7 +351,7 @@ def run_procedural(utts, ids, fit_ids, P, vmap, align_cpu) -> System:
         outputs[i], c = _timed(procedural_alpha, cls, vmap.n_classes, sigma)
         cpu[i], audio[i] = c + align_cpu.get(i, 0.0), utts[i].duration
     r = int(np.ceil(3 * sigma))
-    return System(
+    s = System(
         f"procedural text-driven (avalips.evaluate, σ = {sigma * 40:.0f} ms)",
         "",
         "g",
@@ -361,6 +364,20 @@ def run_procedural(utts, ids, fit_ids, P, vmap, align_cpu) -> System:
         vmap,
         P,
     )
+    phones, acpu = speech_align
+    for name, ph in phones.items():
+        n = int(np.ceil(ph[-1][2] * FPS))
+        ids_ = np.array([phone_id(_phone_at(ph, t / FPS)) for t in range(n)])
+        _, c = _timed(procedural_alpha, vmap.phone_ids_to_classes(ids_), vmap.n_classes, sigma)
+        s.speech_cpu[name] = c + acpu[name]
+    return s
+
+
+def _phone_at(phones, t: float) -> str:
+    for p, a, b in phones:
+        if a <= t < b:
+            return p
+    return "sil"
 
 
 def run_openfacefx(utts, ids, P_oc, vmap_oc, align_cpu, speech_align, jali: bool) -> System:
@@ -422,23 +439,27 @@ def run_pylipsync(utts, ids, speech) -> System:
     return s
 
 
-def run_rhubarb(utts, ids, speech, recognizer: str, dialog: bool) -> System:
+def run_rhubarb(utts, ids, speech, recognizer: str, fit_from: System | None = None) -> System:
+    """Rhubarb with ``recognizer``. pocketSphinx (English) is given the transcript (``-d``),
+    as a user with known text would; phonetic is not. With ``fit_from`` (a Rhubarb system on
+    the same shapes) only the test ids run and the fitted maps come from that system."""
     from peers import rhubarb
 
-    wavs = [utts[i].wav for i in ids] + [w for w, _, _ in speech.values()]
+    english = recognizer == "pocketSphinx"
+    clips = {k: v for k, v in speech.items() if v[2] or not english}
+    wavs = [utts[i].wav for i in ids] + [w for w, _, _ in clips.values()]
     dialogs = {}
-    if dialog:
+    if english:
         dialogs = {utts[i].wav: utts[i].transcript for i in ids}
-        dialogs.update({w: t for w, _, t in speech.values() if t})
+        dialogs.update({w: t for w, _, t in clips.values()})
     out = rhubarb.run(wavs, recognizer, dialogs)
     outputs, cpu, audio = {}, {}, {}
     for i in ids:
         cues, cpu[i], _ = out[utts[i].wav]
         outputs[i] = rhubarb.cues_to_onehot(cues, utts[i].n, FPS)
         audio[i] = utts[i].duration
-    label = f"{rhubarb.NAME} ({recognizer}{', with transcript' if dialog else ''})"
     s = System(
-        label,
+        f"{rhubarb.NAME} ({recognizer}{', given the transcript' if english else ''})",
         rhubarb.version(),
         "affine",
         outputs,
@@ -447,8 +468,11 @@ def run_rhubarb(utts, ids, speech, recognizer: str, dialog: bool) -> System:
         "the whole clip",
         rhubarb.STREAMS,
         list(rhubarb.SHAPES),
+        fit_from=fit_from,
     )
-    for name, (wav, _, _) in speech.items():
+    if fit_from is not None:
+        s.note = f"shapes → landmarks map and class map fitted on the outputs of {fit_from.name}"
+    for name, (wav, _, _) in clips.items():
         s.speech_cpu[name] = out[wav][1]
     return s
 
@@ -473,8 +497,9 @@ def score_system(s: System, utts, fit_ids, test_ids, vmap_oc) -> dict:
     accuracy; speed."""
     from avalips.evaluate import g_np
 
+    src = s.fit_from or s
     W = fit_affine(
-        [s.outputs[i] for i in fit_ids],
+        [src.outputs[i] for i in fit_ids],
         [utts[i].truth for i in fit_ids],
         [utts[i].valid for i in fit_ids],
     )
@@ -482,21 +507,21 @@ def score_system(s: System, utts, fit_ids, test_ids, vmap_oc) -> dict:
     if s.mapping == "g":
         own = {i: g_np(s.outputs[i], s.P) for i in test_ids}
         truth_cls = {i: s.vmap.phone_ids_to_classes(utts[i].phones) for i in utts}
-        acc_ids, mapped = test_ids, False
+        mapped = False
         pred_cls = {i: s.outputs[i].argmax(axis=1) for i in test_ids}
     else:
         own = affine
         truth_cls = {i: vmap_oc.phone_ids_to_classes(utts[i].phones) for i in utts}
         m = majority_map(
-            [s.outputs[i].argmax(axis=1) for i in fit_ids],
+            [src.outputs[i].argmax(axis=1) for i in fit_ids],
             [truth_cls[i] for i in fit_ids],
             len(s.classes),
             vmap_oc.n_classes,
         )
         pred_cls = {i: m[s.outputs[i].argmax(axis=1)] for i in test_ids}
-        acc_ids, mapped = test_ids, True
-    correct = sum(int((pred_cls[i] == truth_cls[i]).sum()) for i in acc_ids)
-    total = sum(len(truth_cls[i]) for i in acc_ids)
+        mapped = True
+    correct = sum(int((pred_cls[i] == truth_cls[i]).sum()) for i in test_ids)
+    total = sum(len(truth_cls[i]) for i in test_ids)
     err, seed = lip_error_over(own, utts, test_ids)
     err_aff, _ = lip_error_over(affine, utts, test_ids)
     cpu = sum(s.cpu[i] for i in test_ids)
@@ -576,6 +601,8 @@ def markdown(result: dict) -> str:
             acc += " *"
         mapping = " (affine)" if r["mapping"] == "affine" else ""
         sp = "" if r["speech_rtf"] is None else f"{r['speech_rtf']:.4f}"
+        if sp and r["speech_clips"] != sorted(result["speech_clips"]):
+            sp += " †"
         version = f" {r['version']}" if r["version"] else ""
         lines.append(
             f"| {r['name']}{version} | {r['lip_error_pct']:.3f}{mapping} "
@@ -595,9 +622,10 @@ def markdown(result: dict) -> str:
         "% of inter-ocular distance (DESIGN step 10); gap closed = (still − system) / "
         "(still − floor). RTF = CPU seconds ÷ audio seconds on one thread (lower is faster; "
         "1/RTF is the speed-up over real time). Speech clips: "
-        f"{clips}; text-driven systems only on those with a transcript "
-        "(their RTF includes pocketsphinx forced alignment). * class mapped by majority on the "
-        "fit utterances (the system outputs another class set).",
+        f"{clips}; † only those with a transcript (jfk, arctic_a0009). Text-driven systems' "
+        "RTF includes forced alignment of the transcript (pocketsphinx, avalips.align). "
+        "* class mapped by majority on the fit utterances (the system outputs another class "
+        "set).",
     ]
     for r in result["systems"]:
         if r["note"]:
@@ -612,8 +640,11 @@ def main() -> None:
     ap.add_argument("--avatar", default="default")
     ap.add_argument("--fit", type=int, default=120, help="training utterances for the maps")
     ap.add_argument("--test", type=int, default=0, help="use only the first N test ids (0: all)")
-    ap.add_argument("--rhubarb", default="phonetic", help="recognisers, comma-separated")
-    ap.add_argument("--rhubarb-dialog", action="store_true", help="give Rhubarb the transcript")
+    ap.add_argument(
+        "--rhubarb",
+        default="phonetic,pocketSphinx",
+        help="Rhubarb's recognisers, comma-separated (pocketSphinx runs on the test ids only)",
+    )
     ap.add_argument("--skip", default="", help="systems to leave out: pylipsync,rhubarb,openfacefx")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
@@ -645,7 +676,9 @@ def main() -> None:
     systems = [run_avalips(utts, ids, speech, args.model, args.avatar, P, vmap)]
     a_grid, a_speech = _align_cpu(utts, test_ids, speech)
     speech_phones = _speech_phones(speech)
-    systems.append(run_procedural(utts, ids, fit_ids, P_oc, vmap_oc, a_grid))
+    systems.append(
+        run_procedural(utts, ids, fit_ids, P_oc, vmap_oc, a_grid, (speech_phones, a_speech))
+    )
     if "openfacefx" not in skip:
         for jali in (False, True):
             systems.append(
@@ -654,9 +687,12 @@ def main() -> None:
     if "pylipsync" not in skip:
         systems.append(run_pylipsync(utts, ids, speech))
     if "rhubarb" not in skip:
+        first = None
         for rec in [r for r in args.rhubarb.split(",") if r]:
             print(f"compare: rhubarb {rec}", file=sys.stderr)
-            systems.append(run_rhubarb(utts, ids, speech, rec, args.rhubarb_dialog))
+            run_ids = ids if first is None else test_ids
+            systems.append(run_rhubarb(utts, run_ids, speech, rec, fit_from=first))
+            first = first or systems[-1]
     for s in systems:
         s.speech_audio_s = {k: speech[k][1] for k in s.speech_cpu}
     refs = references(utts, fit_ids, test_ids, P_oc)
