@@ -8,6 +8,7 @@ need_apt=()
 for pkg in libegl1 libgl1 libgl1-mesa-dri chromium; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
+command -v npm >/dev/null 2>&1 || need_apt+=(nodejs npm)  # the browser test's driver
 if [ "${1:-}" != light ] && [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
   $SUDO apt-get update -qq
