@@ -31,7 +31,8 @@ CEPLIFTER = 22
 FEATURE_DIM = N_MFCC + 2 * N_FILT  # 65: MFCC, MFB, SSC in that order
 
 RESAMPLE_QUALITY = "HQ"  # soxr's high quality
-_BLOCK_FRAMES = 32  # frames per FFT batch: bounded memory, FFT input and output stay in cache
+_BLOCK_FRAMES = 16  # frames per FFT batch: FFT input and output (2 MB) stay in cache
+_RMS_BLOCK = 250  # samples per partial sum of squares: divides HOP and WINDOW
 _EPS = np.finfo(float).eps  # what python_speech_features puts in place of a zero energy
 _SOUNDFILE_SUFFIXES = {".wav", ".flac", ".ogg", ".oga", ".mp3", ".aif", ".aiff", ".au", ".w64"}
 
@@ -370,57 +371,126 @@ def _frames_features(padded: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray
     if t == 0:
         return out, np.zeros(0, np.float32)
     raw = padded[: (t - 1) * HOP + WINDOW].astype(np.float64)
-    # Pre-emphasis once over the signal equals psf's per-window pre-emphasis everywhere but
-    # at each window's first sample, which psf keeps raw: that column is put back below.
-    emph = raw.copy()
-    emph[1:] -= PREEMPH * raw[:-1]
-    windows = np.lib.stride_tricks.sliding_window_view(emph, WINDOW)[::HOP]
-    block = np.zeros((min(t, _BLOCK_FRAMES), NFFT))  # zero-padded FFT input, reused
+    rms = _window_rms(raw, t)
+    windows = np.lib.stride_tricks.sliding_window_view(raw, WINDOW)[::HOP]
+    n = min(t, _BLOCK_FRAMES)
+    block = np.zeros((n, NFFT))  # zero-padded FFT input, reused
+    spec = np.empty((n, NFFT // 2 + 1), np.complex128)
     for i in range(0, t, _BLOCK_FRAMES):
-        b = min(_BLOCK_FRAMES, t - i)
-        block[:b, :WINDOW] = windows[i : i + b]
-        block[:b, 0] = raw[(i + np.arange(b)) * HOP]
-        out[i : i + b] = _spectrum_features(block[:b])
-    return out, _window_rms(raw, t)
+        w = windows[i : i + _BLOCK_FRAMES]
+        e = block[: len(w)]
+        # psf's pre-emphasis of each window, its first sample kept: w[1:] - 0.97 * w[:-1]
+        np.multiply(w[:, :-1], -PREEMPH, out=e[:, 1:WINDOW])
+        e[:, 1:WINDOW] += w[:, 1:]
+        e[:, 0] = w[:, 0]
+        np.fft.rfft(e, out=spec[: len(w)])
+        out[i : i + len(w)] = _spectrum_features(spec[: len(w)])
+    return out, rms
 
 
 def _window_rms(raw: np.ndarray, t: int) -> np.ndarray:
-    c = np.concatenate([[0.0], np.cumsum(raw * raw)])
-    starts = np.arange(t) * HOP
-    return np.sqrt(np.maximum(c[starts + WINDOW] - c[starts], 0.0) / WINDOW).astype(np.float32)
+    """RMS of the ``t`` windows of ``raw`` (float64, starting at frame 0's window).
+
+    Sums of squares over 250-sample blocks (HOP and WINDOW are multiples of 250), then 25
+    blocks per window: each window's value depends on its own samples only, so any chunking
+    of a stream gives the same numbers."""
+    sq = raw[: (t - 1) * HOP + WINDOW].reshape(-1, _RMS_BLOCK)
+    blocks = np.einsum("ij,ij->i", sq, sq)
+    per_window = np.lib.stride_tricks.sliding_window_view(blocks, WINDOW // _RMS_BLOCK)
+    sums = per_window[:: HOP // _RMS_BLOCK].sum(axis=1)
+    return np.sqrt(sums / WINDOW).astype(np.float32)
 
 
-def _spectrum_features(e: np.ndarray) -> np.ndarray:
-    """python_speech_features' mfcc, logfbank and ssc of each row of ``e`` [B, 8192]: one
-    pre-emphasised rectangular frame per row, zero-padded to NFFT. Returns ``[B, 65]``."""
-    fb, fb_hz, dct_lift = _filters()
-    spec = np.fft.rfft(e)
-    pspec = spec.real**2
-    pspec += spec.imag**2
-    pspec /= NFFT  # psf's powspec
-    energy = pspec.sum(axis=1)
-    energy[energy == 0] = _EPS
-    sums = pspec @ _stacked_filters()  # [B, 2*N_FILT]: filter energies, Hz-weighted ones
+def _spectrum_features(spec: np.ndarray) -> np.ndarray:
+    """python_speech_features' mfcc, logfbank and ssc from ``spec [B, 4097]``, the rfft of one
+    pre-emphasised rectangular frame per row zero-padded to NFFT (overwritten). ``[B, 65]``.
+
+    psf's power spectrum is ``|X|^2 / NFFT``; its filter sums are dense products with the
+    26 triangles, which are zero outside their two mel segments. Here ``spec`` is squared in
+    place (re^2, im^2 side by side) and each band of bins is multiplied only with the
+    filters that touch it, the 1/NFFT and the re/im pair folded into those weights.
+    """
+    b = len(spec)
+    sq = spec.view(np.float64).reshape(b, -1)
+    np.square(sq, out=sq)  # [B, 2*4097]: re^2, im^2 of each bin
+    bands, combine = _band_filters()
+    parts = np.empty((b, len(combine)))
+    for lo, hi, c0, c1, w in bands:
+        np.matmul(sq[:, lo:hi], w, out=parts[:, c0:c1])
+    parts[:, -1] = sq[:, :2].sum(axis=1) + sq[:, -2:].sum(axis=1)  # bins in no band
+    sums = parts @ combine  # [B, 53]: filter energies, Hz-weighted sums, frame energy
+    energy = sums[:, -1]
     mel = sums[:, :N_FILT]
     with np.errstate(divide="ignore", invalid="ignore"):  # zero rows are redone just below
-        ssc = sums[:, N_FILT:] / mel
-    has_zero = ~(pspec > 0).all(axis=1)
-    if has_zero.any():
-        # psf's ssc puts eps in every zero bin (its fbank only in zero filter sums)
-        p0 = pspec[has_zero]
-        p0[p0 == 0] = _EPS
-        ssc[has_zero] = (p0 @ fb_hz.T) / (p0 @ fb.T)
+        ssc = sums[:, N_FILT : 2 * N_FILT] / mel
+    # psf's ssc puts eps in every zero bin (its fbank only in zero filter sums). An FFT bin
+    # of real audio is exactly zero essentially only in all-zero windows; look closer only
+    # when some component is zero (the rfft's DC and Nyquist imaginary parts always are).
+    sq[:, 1] = sq[:, -1] = 1.0
+    if not sq.min() > 0:
+        sq[:, 1] = sq[:, -1] = 0.0
+        pspec = (sq[:, 0::2] + sq[:, 1::2]) / NFFT
+        has_zero = ~(pspec > 0).all(axis=1)
+        if has_zero.any():
+            fb, fb_hz, _ = _filters()
+            p0 = pspec[has_zero]
+            p0[p0 == 0] = _EPS
+            ssc[has_zero] = (p0 @ fb_hz.T) / (p0 @ fb.T)
+    energy[energy == 0] = _EPS
     mel = np.where(mel == 0, _EPS, mel)
     logmel = np.log(mel)
-    mfcc = logmel @ dct_lift
+    mfcc = logmel @ _filters()[2]
     mfcc[:, 0] = np.log(energy)
     return np.concatenate([mfcc, logmel, ssc], axis=1).astype(np.float32)
 
 
 @functools.cache
-def _stacked_filters() -> np.ndarray:
+def _band_filters() -> tuple[list[tuple[int, int, int, int, np.ndarray]], np.ndarray]:
+    """The filter bank cut into bands of bins, for :func:`_spectrum_features`.
+
+    Returns ``(bands, combine)``: per band ``(lo, hi, c0, c1, W)``, where columns ``lo:hi`` of
+    the interleaved squared spectrum times ``W`` give columns ``c0:c1`` of the band products
+    (the band's share of the energies and Hz-weighted sums of the filters it touches, and
+    of the frame energy; one last column is for the bins in no band); ``products @ combine
+    [n, 53]`` sums them into 26 filter energies, 26 Hz-weighted sums and the frame energy.
+
+    Bands are cut where filters start, choosing by dynamic programming the cuts that
+    minimise the multiply-adds plus a fixed cost per product (measured: eight bands, a
+    quarter of the dense product's time)."""
     fb, fb_hz, _ = _filters()
-    return np.ascontiguousarray(np.concatenate([fb, fb_hz]).T)  # [4097, 52]
+    nz = fb > 0
+    first = nz.argmax(axis=1)
+    last = nz.shape[1] - 1 - nz[:, ::-1].argmax(axis=1)
+    cuts = sorted(set(first.tolist()) | {int(last.max()) + 1})
+
+    def touched(a: int, b: int) -> np.ndarray:
+        return np.nonzero((first < b) & (last >= a))[0]
+
+    call_cost = 5000  # multiply-adds one more small matrix product is worth
+    best, prev = [0.0] + [np.inf] * (len(cuts) - 1), [0] * len(cuts)
+    for j in range(1, len(cuts)):
+        for i in range(j):
+            n_cols = 2 * len(touched(cuts[i], cuts[j])) + 1
+            cost = best[i] + 2 * (cuts[j] - cuts[i]) * n_cols + call_cost
+            if cost < best[j]:
+                best[j], prev[j] = cost, i
+    chosen = [len(cuts) - 1]
+    while chosen[-1]:
+        chosen.append(prev[chosen[-1]])
+    bands, targets, c0 = [], [], 0
+    for i, j in zip(chosen[:0:-1], chosen[-2::-1], strict=True):
+        a, b = cuts[i], cuts[j]
+        f = touched(a, b)
+        w = np.concatenate([fb[f, a:b], fb_hz[f, a:b], np.ones((1, b - a))]).T / NFFT
+        bands.append((2 * a, 2 * b, c0, c0 + len(w.T), np.repeat(w, 2, axis=0)))
+        targets += [*f, *(f + N_FILT), 2 * N_FILT]
+        c0 += len(w.T)
+    assert cuts[0] == 1 and cuts[-1] == NFFT // 2  # bins 0 and NFFT/2 are in no band
+    targets.append(2 * N_FILT)
+    combine = np.zeros((len(targets), 2 * N_FILT + 1))
+    combine[np.arange(len(targets)), targets] = 1.0
+    combine[-1, -1] = 1.0 / NFFT
+    return bands, combine
 
 
 @functools.cache
