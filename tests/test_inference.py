@@ -12,7 +12,7 @@ from avalips import AvalipsError
 from avalips import audio as audio_mod
 from avalips.cli import main
 from avalips.engine import Engine
-from avalips.inference import Streamer, _numpy_run_stream, animate
+from avalips.inference import Streamer, animate
 from avalips.timebase import n_frames
 
 
@@ -37,8 +37,8 @@ def test_engine_run_continues_the_streaming_state(speech_dir):
         a, state = eng.step(row[None], state)
         stepped.append(a[0])
     st = eng.init_state(1)
-    a1, st = _numpy_run_stream(eng, feats[:50], st)
-    a2, st = _numpy_run_stream(eng, feats[50:], st)
+    a1, st = eng.run_stream(feats[:50], st)
+    a2, st = eng.run_stream(feats[50:], st)
     np.testing.assert_allclose(np.concatenate([a1, a2]), np.stack(stepped), atol=1e-5)
     np.testing.assert_allclose(a1, eng.run(feats[:50]), atol=1e-5)
     for got, want in zip(st, state, strict=True):

@@ -70,7 +70,6 @@ class Engine:
         self._w_ih = np.ascontiguousarray(w_ih.T, dtype=np.float32)  # [channels, 4H]
         # [4H, H] as torch has it: W @ h is ~20 % faster than h @ W.T for one vector here.
         self._w_hh_rows = np.ascontiguousarray(w_hh, dtype=np.float32)
-        self._w_hh = self._w_hh_rows.T  # [H, 4H] view, for inference's stand-in until it goes
         # Streaming does the input and recurrent products in one: [x, h] @ [W_ih; W_hh].
         self._w_xh = np.ascontiguousarray(np.concatenate([w_ih.T, w_hh.T]), dtype=np.float32)
         self._b_lstm = b.astype(np.float32)

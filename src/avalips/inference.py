@@ -223,55 +223,11 @@ class _Runtime:
         run_stream = getattr(self.engine, "run_stream", None)
         if run_stream is not None:
             return run_stream(raw, state)
-        if len(raw) > 1 and hasattr(self.engine, "_conv"):
-            return _numpy_run_stream(self.engine, raw, state)
         out = np.empty((len(raw), len(self.classes)), np.float32)
         for i in range(len(raw)):
             a, state = self.engine.step(raw[i : i + 1], state)
             out[i] = a[0]
         return out, state
-
-
-def _numpy_run_stream(e, raw: np.ndarray, state) -> tuple[np.ndarray, Any]:
-    """``Engine.run`` continuing a batch-1 streaming state: ``(alpha [T, C], state)``.
-
-    TEMPORARY: engine.Engine offers ``run`` (from the zero state) and ``step`` (one frame);
-    offline chunks need the whole-sequence products *and* the carried state. This mirrors
-    ``Engine._lstm_outputs`` on the engine's own folded weights until the engine provides
-    ``run_stream(raw, state)`` itself (then this is unused). Equal to ``step`` frame by frame
-    (tests/test_inference.py checks it).
-    """
-    raw = np.asarray(raw, dtype=np.float32)
-    n_t = raw.shape[0]
-    y = (raw - e._mean) * e._inv_std
-    k = e._k
-    bufs = []
-    for (w, b), buf in zip(e._conv, state[:-2], strict=True):
-        n_in = y.shape[1]
-        padded = np.concatenate([buf[0], y])
-        bufs.append(np.ascontiguousarray(padded[n_t:])[None])
-        z = padded[0:n_t] @ w[0:n_in]
-        for j in range(1, k):
-            z += padded[j : j + n_t] @ w[j * n_in : (j + 1) * n_in]
-        z += b
-        y = np.maximum(z, 0.0, out=z)
-    h_n = e._hidden
-    gates_x = y @ e._w_ih
-    gates_x += e._b_lstm
-    out = np.empty((n_t, h_n), np.float32)
-    h, c = state[-2][0].copy(), state[-1][0].copy()
-    w_hh, tanh = e._w_hh, np.tanh
-    for t in range(n_t):
-        gates = tanh(gates_x[t] + h @ w_hh)
-        sig = gates[: 3 * h_n] * 0.5 + 0.5
-        c = sig[h_n : 2 * h_n] * c + sig[:h_n] * gates[3 * h_n :]
-        h = sig[2 * h_n :] * tanh(c)
-        out[t] = h
-    z = out @ e._w_alpha + e._b_alpha
-    z -= z.max(axis=1, keepdims=True)
-    np.exp(z, out=z)
-    z /= z.sum(axis=1, keepdims=True)
-    return z, (*bufs, h[None], c[None])
 
 
 def _make_engine(ckpt, engine):
