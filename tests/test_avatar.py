@@ -20,6 +20,7 @@ from avalips.avatar import (
     blend,
     default_avatar_path,
     g,
+    head_mesh_index,
     load_avatar,
     load_recipe,
     project,
@@ -160,6 +161,8 @@ def test_talkinghead_avatar(assets_dir, tmp_path):
     assert len(avatar.target_names) == 67
     assert avatar.missing_shapes(OCULUS) == []
     assert avatar.silence_target == "viseme_sil"
+    # Unannotated, the landmark mesh is the head (the largest with targets), not EyeLeft.
+    assert avatar.meshes[avatar.landmark_mesh].name == "Wolf3D_Head"
     with pytest.raises(AvalipsError, match="no landmark annotation: run avalips avatar annotate"):
         avatar.projection(OCULUS)
     # With a landmark JSON beside it (as `avalips avatar annotate` writes it), it projects.
@@ -233,6 +236,21 @@ def test_ict_identity_variant_any_face(assets_dir, tmp_path):
     alpha = _simplex(rng, 5, OCULUS.n_classes)
     blended = blend(variant, _mouth_weights(variant, alpha))[0]
     np.testing.assert_allclose(g(alpha, P), project(blended, variant.landmark_indices), atol=1e-12)
+
+
+def test_head_mesh_is_the_largest_with_targets():
+    def mesh(name, v, targets):
+        pos = np.zeros((v, 3), np.float32)
+        return Mesh(name, pos, np.zeros((1, 3), np.int32),
+                    targets={"jawOpen": pos} if targets else {})  # fmt: skip
+
+    eye, head, teeth = mesh("eye", 50, True), mesh("head", 900, True), mesh("teeth", 300, True)
+    body = mesh("body", 5000, False)  # does not move with speech
+    assert head_mesh_index([eye, body, teeth, head]) == 3
+    assert Avatar("a", [eye, body, teeth, head]).landmark_mesh == 3
+    assert Avatar("a", [eye, head], landmark_mesh=0).landmark_mesh == 0  # an explicit choice
+    assert head_mesh_index([mesh("a", 5, False), mesh("b", 9, False)]) == 1  # no targets at all
+    assert head_mesh_index([]) == 0
 
 
 def test_vrm_vowels_map_and_report_missing(tmp_path):
@@ -310,7 +328,8 @@ def test_visemes_to_arkit_known_answer():
     for shape, value in recipe.visemes["PP"].items():
         assert arkit[1, ARKIT_NAMES.index(shape)] == pytest.approx(value)
     jaw = ARKIT_NAMES.index("jawOpen")
-    assert arkit[2, jaw] == pytest.approx(0.5 * recipe.visemes["aa"]["jawOpen"])
+    both = recipe.visemes["PP"].get("jawOpen", 0.0) + recipe.visemes["aa"]["jawOpen"]
+    assert arkit[2, jaw] == pytest.approx(0.5 * both)
     assert arkit[3, jaw] == 1.0  # clipped
     with pytest.raises(AvalipsError, match="no viseme 'viseme_XX'"):
         visemes_to_arkit(np.zeros((1, 1)), ["viseme_XX"], recipe)

@@ -267,3 +267,68 @@ def test_cli_render_audio_runs_the_model(tmp_path, speech_dir):
     assert cli_render(_args(audio=str(wav), output=str(out), model="tiny-random")) == 0
     frames, rate, audio = _decode(out)
     assert len(frames) == expected and rate == 25 and audio == [("aac", 48_000)]
+
+
+def test_open_mouth_is_dark_inside(renderer, avatar):
+    """The mouth interior (inside the inner lip contour under aa) renders dark, far darker than
+    the cheeks: the socket, tongue and gums are shaded by depth, not a bright pink."""
+    from matplotlib.path import Path as Polygon
+
+    image = renderer.render({"viseme_aa": 1.0}).astype(float).mean(-1)
+    face = avatar.meshes[avatar.landmark_mesh]
+    lm = (face.positions + face.targets["viseme_aa"])[avatar.landmark_indices]
+    pix = renderer.camera.to_pixels(lm, renderer.size)[:, :2]
+    rows, cols = np.mgrid[: renderer.size, : renderer.size]
+    inside = Polygon(pix[60:68]).contains_points(np.c_[cols.ravel(), rows.ravel()], radius=-2)
+    mouth = image.ravel()[inside]
+    cheek = _box(image, pix, [2, 3, 4, 31], pad=0)  # between the jaw line and the nose
+    assert mouth.size > 100
+    assert np.median(mouth) < 0.4 * np.median(cheek)
+
+
+def test_texture_colours_per_vertex_and_mean():
+    import io
+
+    from PIL import Image
+
+    from avalips.render import _mesh_colors
+
+    # A 2x2 texture, top row red | green, bottom row blue | white (sRGB 255 = linear 1).
+    texels = np.array([[[255, 0, 0], [0, 255, 0]], [[0, 0, 255], [255, 255, 255]]], np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(texels).save(buf, format="PNG")
+    uvs = np.array([[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]], np.float32)
+    mesh = SimpleNamespace(name="eye", positions=np.zeros((4, 3), np.float32), colors=None,
+                           color=(1.0, 0.5, 1.0, 1.0), texture=buf.getvalue(), uvs=uvs)  # fmt: skip
+    # glTF's v runs down from the image's top; colour = texel (linear) * base colour factor.
+    want = np.array([[1, 0, 0], [0, 0.5, 0], [0, 0, 1], [1, 0.5, 1]], np.float32)
+    np.testing.assert_allclose(_mesh_colors(mesh), want, atol=1e-6)
+    # Without UVs every vertex gets the image's mean colour.
+    mesh.uvs = None
+    np.testing.assert_allclose(_mesh_colors(mesh), np.tile([0.5, 0.25, 0.5], (4, 1)), atol=1e-6)
+    # An undecodable texture leaves the material colour.
+    mesh.texture = b"not an image"
+    np.testing.assert_allclose(_mesh_colors(mesh), np.tile([1.0, 0.5, 1.0], (4, 1)))
+
+
+def test_talkinghead_textures_and_head_mesh(assets_dir):
+    """The TalkingHead avatar's materials are texture-only: its eyes get an iris (dark
+    vertices among light ones), not plain white; the unannotated landmark mesh is the head."""
+    from avalips.avatar import load_avatar
+    from avalips.render import _mesh_colors, landmark_mesh_index
+
+    avatar = load_avatar(assets_dir / "talkinghead" / "brunette-t.glb")
+    assert avatar.meshes[landmark_mesh_index(avatar)].name == "Wolf3D_Head"
+    eye = next(m for m in avatar.meshes if m.name == "EyeLeft")
+    assert eye.colors is None and tuple(eye.color[:3]) == (1.0, 1.0, 1.0) and eye.texture
+    lum = _mesh_colors(eye).mean(1)
+    assert lum.max() > 0.3 and lum.min() < 0.1  # sclera and iris/pupil
+
+
+def test_renderer_survives_another_renderer_released(renderer, avatar):
+    """Each frame makes the renderer's own GL context current: releasing a second renderer
+    (as `avalips render` and the viseme grid do) must not leave this one drawing nothing."""
+    before = renderer.render({"viseme_aa": 1.0})
+    with Renderer(avatar, size=64) as other:
+        other.render({})
+    assert np.array_equal(renderer.render({"viseme_aa": 1.0}), before)

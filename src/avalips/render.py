@@ -11,6 +11,7 @@ Frames are ``[H, W, 3]`` uint8 RGB, row 0 at the top. Weights are either a dict
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Iterable, Iterator, Sequence
@@ -30,6 +31,7 @@ BACKGROUND = (0.20, 0.21, 0.23)
 KEY_LIGHT = (-0.45, 0.55, 0.70)  # towards the light: upper left, in front
 FILL_LIGHT = (0.60, -0.10, 0.80)  # lower right, in front, weaker
 AUDIO_RATE = 48_000  # AAC has no 25 kHz mode
+TEXTURE_SIDE = 64  # textures are sampled per vertex from a box-filtered copy this wide
 VIDEO_FORMATS = {".mp4": "mp4", ".mov": "mov", ".mkv": "matroska"}
 
 _VERTEX_SHADER = """
@@ -129,10 +131,13 @@ def frame_camera(avatar, margin: float = 1.7) -> Camera:
 
 def landmark_mesh_index(avatar) -> int:
     """The mesh that carries (or should carry) the landmarks: the avatar's own choice when it
-    is annotated, else the mesh with the most vertices (the head, not an eye)."""
+    is annotated, else its head by the loader's rule (`avatar.head_mesh_index`: the largest
+    mesh with morph targets, not an eye)."""
+    from avalips.avatar.core import head_mesh_index
+
     if getattr(avatar, "landmark_indices", None) is not None:
         return int(avatar.landmark_mesh)
-    return int(np.argmax([len(m.positions) for m in avatar.meshes]))
+    return head_mesh_index(avatar.meshes)
 
 
 def _vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -149,9 +154,10 @@ def _vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def _mesh_colors(mesh) -> np.ndarray:
-    """``[V, 3]`` float32 linear RGB: the mesh's vertex colours, else its material colour
-    (``color``). Pure white is glTF's "untinted texture" default and textures are not drawn, so
-    such a mesh gets a colour by its name instead (teeth, eyes, else skin)."""
+    """``[V, 3]`` float32 linear RGB: the mesh's vertex colours, else its base colour texture
+    sampled at each vertex's UV (or its mean colour without UVs) times the material colour,
+    else the material colour (``color``). Pure white without a texture is glTF's "untinted"
+    default, so such a mesh gets a colour by its name instead (teeth, eyes, else skin)."""
     n = len(mesh.positions)
     colors = getattr(mesh, "colors", None)
     if colors is not None:
@@ -159,6 +165,9 @@ def _mesh_colors(mesh) -> np.ndarray:
         if c.ndim == 2 and c.shape[0] == n and c.shape[1] in (3, 4):
             return np.ascontiguousarray(c[:, :3])
     c = np.asarray(getattr(mesh, "color", None) or (1.0, 1.0, 1.0), dtype=np.float32)[:3]
+    textured = _texture_colors(mesh)
+    if textured is not None:
+        return np.ascontiguousarray(textured * c, dtype=np.float32)
     if np.all(c == 1.0):
         name = str(getattr(mesh, "name", "")).lower()
         c = np.asarray(
@@ -166,6 +175,31 @@ def _mesh_colors(mesh) -> np.ndarray:
             dtype=np.float32,
         )
     return np.tile(c, (n, 1))
+
+
+def _texture_colors(mesh, side: int = TEXTURE_SIDE) -> np.ndarray | None:
+    """``[V, 3]`` linear RGB of the mesh's base colour texture at each vertex's UV (glTF: v
+    down from the image's top, repeating), from the image box-filtered to ``side`` pixels so a
+    vertex gets its neighbourhood's colour, not one texel's; the image's mean colour for every
+    vertex when the mesh has no UVs. None without a texture, or one that does not decode."""
+    data = getattr(mesh, "texture", None)
+    if not data:
+        return None
+    pil = require("PIL.Image", "render")
+    try:
+        with pil.open(io.BytesIO(data)) as im:
+            small = im.convert("RGB").resize((side, side), pil.BOX)
+    except (OSError, ValueError, pil.DecompressionBombError):
+        return None  # an undecodable texture leaves the mesh its material colour
+    linear = (np.asarray(small, dtype=np.float32) / 255.0) ** 2.2  # sRGB-encoded image
+    n = len(mesh.positions)
+    uvs = getattr(mesh, "uvs", None)
+    if uvs is None or np.shape(uvs) != (n, 2) or not np.all(np.isfinite(uvs)):
+        return np.tile(linear.reshape(-1, 3).mean(0), (n, 1))
+    uv = np.asarray(uvs, dtype=np.float64)
+    col = np.floor(uv[:, 0] * side).astype(np.int64) % side
+    row = np.floor(uv[:, 1] * side).astype(np.int64) % side
+    return linear[row, col]
 
 
 class _MeshBuffers:
@@ -293,8 +327,9 @@ class Renderer:
         """Free the GL context and buffers (also done on leaving a ``with`` block)."""
         if getattr(self, "ctx", None) is None:
             return
-        for m in self._meshes:
-            m.release()
+        with self.ctx:  # GL object names belong to this context, whichever is current now
+            for m in self._meshes:
+                m.release()
         self.ctx.release()
         self.ctx = None
 
@@ -327,8 +362,9 @@ class Renderer:
         """``[V, 3]`` float32 positions of every mesh under ``weights`` (None: the base mesh),
         exactly as the next :meth:`render` draws them."""
         vec = self.weight_vector({} if weights is None else weights)
-        for m in self._meshes:
-            m.blend(vec)
+        with self.ctx:
+            for m in self._meshes:
+                m.blend(vec)
         return [m.positions.copy() for m in self._meshes]
 
     def render(self, weights=None, *, depth: bool = False):
@@ -336,18 +372,21 @@ class Renderer:
         mesh). With ``depth=True`` also the ``[H, W]`` float32 window depth (0 nearest, 1 empty),
         always from a single-sample pass."""
         vec = self.weight_vector({} if weights is None else weights)
-        for m in self._meshes:
-            m.blend(vec)
-        target = self._msaa or self._fbo
-        self._draw(target)
-        if self._msaa is not None:
-            self.ctx.copy_framebuffer(self._fbo, self._msaa)
-        image = self._read()
-        if not depth:
-            return image
-        if self._msaa is not None:
-            self._draw(self._fbo)
-        raw = np.frombuffer(self._depth.read(alignment=1), dtype=np.float32)
+        # Make this renderer's context current: another Renderer made or released since
+        # (a second avatar, a contact sheet) leaves its own, or none, current.
+        with self.ctx:
+            for m in self._meshes:
+                m.blend(vec)
+            target = self._msaa or self._fbo
+            self._draw(target)
+            if self._msaa is not None:
+                self.ctx.copy_framebuffer(self._fbo, self._msaa)
+            image = self._read()
+            if not depth:
+                return image
+            if self._msaa is not None:
+                self._draw(self._fbo)
+            raw = np.frombuffer(self._depth.read(alignment=1), dtype=np.float32)
         return image, raw.reshape(self.size, self.size)[::-1].copy()
 
     def render_sequence(self, names: Sequence[str], weights: np.ndarray) -> Iterator[np.ndarray]:

@@ -12,6 +12,7 @@ from avalips.avatar.core import (
     Mesh,
     blend,
     g,
+    head_mesh_index,
     project,
     vertex_normals,
 )
@@ -40,6 +41,7 @@ __all__ = [
     "blend",
     "default_avatar_path",
     "g",
+    "head_mesh_index",
     "landmarks_path",
     "load_avatar",
     "load_recipe",

@@ -75,6 +75,8 @@ class Mesh:
 class Avatar:
     """Meshes sharing morph names, plus the landmark annotation the projection needs.
 
+    landmark_mesh: the mesh that carries (or, unannotated, should carry) the landmarks;
+    None at construction picks the head by `head_mesh_index`.
     landmark_indices [68] int (vertex indices into `meshes[landmark_mesh]`) or None when the
     avatar is not annotated; rigid_landmarks: landmark numbers used for alignment;
     synthesized: target names built at load time from the ARKit recipe (not in the file:
@@ -83,12 +85,16 @@ class Avatar:
 
     name: str
     meshes: list[Mesh]
-    landmark_mesh: int = 0
+    landmark_mesh: int | None = None
     landmark_indices: np.ndarray | None = None
     rigid_landmarks: tuple[int, ...] = RIGID_LANDMARKS
     source: str | None = None
     sha256: str = ""
     synthesized: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.landmark_mesh is None:
+            self.landmark_mesh = head_mesh_index(self.meshes)
 
     @property
     def target_names(self) -> list[str]:
@@ -147,6 +153,17 @@ class Avatar:
         idx = self.landmark_vertices()
         shapes = [self.silence_target, *self.viseme_shape_names(viseme_map)]
         return np.stack([project(self.shape_positions(s), idx) for s in shapes])
+
+
+def head_mesh_index(meshes: Sequence) -> int:
+    """The head among an avatar's meshes: the largest one that carries morph targets (not an
+    eye or the teeth, which share the head's target names but have far fewer vertices); the
+    largest mesh when none has targets; 0 for no meshes."""
+    if not meshes:
+        return 0
+    sizes = [len(m.positions) for m in meshes]
+    moving = [i for i, m in enumerate(meshes) if getattr(m, "targets", None)]
+    return max(moving or range(len(meshes)), key=lambda i: (sizes[i], -i))
 
 
 def project(vertices: np.ndarray, landmark_indices: np.ndarray) -> np.ndarray:

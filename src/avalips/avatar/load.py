@@ -4,7 +4,9 @@ Naming schemes: Oculus `viseme_*` (Ready Player Me, TalkingHead), VRM vowels (`A
 `aa ih ou ee oh`), and ARKit-52-only avatars, whose `viseme_*` targets are then mixed from
 the ARKit recipe at load time (listed in `Avatar.synthesized`). Landmarks come from a JSON
 beside the avatar (`<avatar>.landmarks.json`, as `avalips avatar annotate` writes it; for an
-OBJ folder also `<folder>/landmarks.json`), else from glTF extras; the JSON wins.
+OBJ folder also `<folder>/landmarks.json`), else from glTF extras; the JSON wins. An
+unannotated avatar's `landmark_mesh` is its head (`head_mesh_index`: the largest mesh with
+morph targets), the mesh an annotation will put the landmarks on.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.avatar.core import N_LANDMARKS, RIGID_LANDMARKS, Avatar
+from avalips.avatar.core import N_LANDMARKS, RIGID_LANDMARKS, Avatar, head_mesh_index
 from avalips.avatar.gltf import read_gltf
 from avalips.avatar.obj import read_obj_folder
 from avalips.avatar.recipe import DEFAULT_RECIPE, Recipe, arkit_coverage, load_recipe, mix_targets
@@ -107,7 +109,7 @@ def _apply_annotation(avatar: Avatar, ann: dict, where: Path) -> None:
     names = [m.name for m in avatar.meshes]
     mesh_name = ann.get("mesh")
     if mesh_name is None:
-        index = int(np.argmax([m.n_vertices for m in avatar.meshes]))
+        index = head_mesh_index(avatar.meshes)
     elif mesh_name in names:
         index = names.index(mesh_name)
     else:
