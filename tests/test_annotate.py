@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -20,6 +21,7 @@ from avalips.annotate import (  # noqa: E402
     UPPER_LIP,
     annotate,
     cli_avatar,
+    landmarks_output,
     visible_vertices,
     write_landmarks,
 )
@@ -145,6 +147,20 @@ def test_cli_annotate_writes_json_and_png(tmp_path, capsys):
     data = json.loads(out.read_text())
     assert len(data["landmarks"]) == 68 and data["rigid"] == list(RIGID_LANDMARKS)
     assert (tmp_path / "default.landmarks.png").is_file()
+
+
+def test_annotate_output_never_inside_the_package(avatar, assets_dir, tmp_path):
+    """A packaged avatar's landmark JSON goes to the current folder, a file's beside it."""
+    import avalips
+
+    out = landmarks_output(avatar)
+    assert out == Path("default.landmarks.json") and not out.is_absolute()
+    assert not out.resolve().is_relative_to(Path(avalips.__file__).parent)
+    assert landmarks_output(avatar, tmp_path / "x.json") == tmp_path / "x.json"
+    th = SimpleNamespace(name="brunette-t", source=str(assets_dir / "talkinghead/brunette-t.glb"))
+    assert landmarks_output(th) == assets_dir / "talkinghead" / "brunette-t.landmarks.json"
+    with pytest.raises(AvalipsError, match="give -o"):
+        landmarks_output(SimpleNamespace(name="mem", source=None))
 
 
 def test_cli_inspect_default(tmp_path, capsys):

@@ -224,21 +224,36 @@ def _inspect(args) -> int:
     return 0
 
 
+def landmarks_output(avatar, output: str | os.PathLike | None = None) -> Path:
+    """Where `avalips avatar annotate` writes the landmark JSON: ``output`` when given; beside
+    an avatar file (``<avatar>.landmarks.json``, which `load_avatar` then reads); for an
+    avatar shipped inside the package (read-only where it is installed) the current folder,
+    ``./<name>.landmarks.json``."""
+    from avalips.avatar import landmarks_path
+
+    if output:
+        return Path(output)
+    source = Path(avatar.source) if avatar.source else None
+    if source is None or not source.exists():
+        raise AvalipsError(f"avatar {avatar.name}: not a file; give -o for the landmark JSON")
+    package = Path(__file__).resolve().parent
+    if source.resolve().is_relative_to(package):
+        return Path(f"{avatar.name}.landmarks.json")
+    return landmarks_path(source)
+
+
 def _annotate(args) -> int:
-    from avalips.avatar import landmarks_path, load_avatar
+    from avalips.avatar import load_avatar
 
     avatar = load_avatar(args.avatar)
+    out = landmarks_output(avatar, args.output)
     indices, picture = annotate(avatar)
-    if args.output:
-        out = Path(args.output)
-    elif avatar.source and Path(avatar.source).exists():
-        out = landmarks_path(Path(avatar.source))
-    else:
-        raise AvalipsError(f"avatar {args.avatar}: not a file; give -o for the landmark JSON")
     png = Path(args.png) if args.png else out.with_name(out.name.removesuffix(".json") + ".png")
     write_landmarks(out, indices, avatar.meshes[landmark_mesh_index(avatar)].name)
     save_png(png, picture)
-    print(f"{out}: 68 landmark vertices; picture {png}")
+    print(f"wrote {out.resolve()}: 68 landmark vertices on mesh "
+          f"{avatar.meshes[landmark_mesh_index(avatar)].name}")  # fmt: skip
+    print(f"wrote {png.resolve()}: the detected points (red) and chosen vertices (green)")
     return 0
 
 

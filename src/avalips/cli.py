@@ -54,7 +54,12 @@ def _add_avatar(p: argparse.ArgumentParser) -> None:
     i.add_argument("--viseme-set", default="oculus15")
     a = sub.add_parser("annotate", help="find the 68 landmark vertices with dlib on a render")
     a.add_argument("avatar")
-    a.add_argument("-o", "--output", help="landmark JSON (default: beside the avatar)")
+    a.add_argument(
+        "-o",
+        "--output",
+        help="landmark JSON (default: beside the avatar; ./<name>.landmarks.json for a packaged"
+        " one such as default)",
+    )
     a.add_argument("--png", help="picture of the points on the render")
 
 
