@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
+
+# torch's optimisers import torch._dynamo, which imports triton when it is installed (the
+# PyPI torch wheel pulls it in). triton carries its own LLVM, which segfaults when Mesa's
+# llvmpipe (loaded by the renderer tests) already holds libLLVM in the same process.
+# avalips never uses torch.compile, so the suite runs with triton hidden.
+sys.modules.setdefault("triton", None)
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("AVALIPS_SHARED", ROOT.parent / "shared")).resolve()
