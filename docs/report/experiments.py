@@ -30,16 +30,22 @@ ICT = ROOT.parent / "shared" / "assets" / "ict-facekit" / "ict_face.npz"
 SMALL = ["--channels=128", "--lstm-hidden=128", "--conv-layers=3"]
 AUG = ["--aug-speed", "--aug-noise", "--aug-silence", "--aug-pitch", "--aug-formant"]
 COMMON = ["--early-stop=15"]
+# L_land is in avatar units (metres: the ICT face's IOD is 0.089), the phoneme terms in nats, so
+# the DESIGN's λ1 = λ2 = 1 lets the phoneme terms outweigh the landmarks ~100 to 1 (measured: the
+# validation lip error stalled at 3.1 % IOD, worse than the still face). λ is tuned on validation.
+LAMBDA = ["--lambda1=0.01", "--lambda2=0.01"]
 RUNS_TO_TRAIN = {  # name: (options, avatar), the first ones ship first
-    "full128": (SMALL, "default"),
+    "full128": (SMALL + LAMBDA, "default"),
+    "full128_l0001": (SMALL + ["--lambda1=0.001", "--lambda2=0.001"], "default"),
     "noreg128": (SMALL + ["--no-phoneme-reg"], "default"),
-    "full256": ([], "default"),
-    "aug128": (SMALL + AUG, "default"),
-    "mean128": (SMALL + ["--normalisation=mean"], "default"),
-    "none128": (SMALL + ["--normalisation=none"], "default"),
-    "ict_identity128": (SMALL, "ict-identity"),
+    "full256": (["--lambda1=0.001", "--lambda2=0.001"], "default"),
+    "noreg256": (["--no-phoneme-reg"], "default"),
+    "aug128": (SMALL + LAMBDA + AUG, "default"),
+    "mean128": (SMALL + LAMBDA + ["--normalisation=mean"], "default"),
+    "none128": (SMALL + LAMBDA + ["--normalisation=none"], "default"),
+    "ict_identity128": (SMALL + LAMBDA, "ict-identity"),
 }
-CANDIDATES = ("full128", "full256", "aug128")  # settings the default is chosen from
+CANDIDATES = ("full128", "full128_l0001", "full256", "noreg128", "noreg256", "aug128")  # settings the default is chosen from
 ICT_IDENTITY = {0: 2.0, 1: -1.5}  # identity modes and their weights of the variant
 
 
@@ -96,7 +102,8 @@ def train_runs(prepared, only=None, threads=2):
 def best_val(name) -> float:
     from avalips.train import read_log
 
-    return min(r["val_lip_error_pct"] for r in read_log(RUNS / name / "log.csv"))
+    rows = read_log(RUNS / name / "log.csv")
+    return min(rows, key=lambda r: r["val_land"])["val_lip_error_pct"]  # the kept checkpoint's
 
 
 def ship():
@@ -108,10 +115,15 @@ def ship():
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(RUNS / choice / "best", tmp)
     shutil.copy(RUNS / choice / "log.csv", tmp / "training_log.csv")
-    if run_done("noreg128"):
-        abl = tmp / "ablations" / "no-phoneme-reg"
-        shutil.copytree(RUNS / "noreg128" / "best", abl)
-        shutil.copy(RUNS / "noreg128" / "log.csv", abl / "training_log.csv")
+    # the ablation: the best run of the other kind (with / without the phoneme head)
+    chosen_reg = "noreg" not in choice
+    others = [c for c in scores if ("noreg" not in c) != chosen_reg]
+    if others:
+        other = min(others, key=scores.get)
+        label = "no-phoneme-reg" if chosen_reg else "phoneme-reg"
+        abl = tmp / "ablations" / label
+        shutil.copytree(RUNS / other / "best", abl)
+        shutil.copy(RUNS / other / "log.csv", abl / "training_log.csv")
     card = SHIP / "MODEL_CARD.md"
     if card.exists():
         shutil.copy(card, tmp / "MODEL_CARD.md")
