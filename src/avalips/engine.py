@@ -21,6 +21,20 @@ from avalips.errors import AvalipsError
 
 State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
 
+_TIME_BLOCK = 256  # frames per convolution block offline
+_CONV_THREAD = True  # offline: convolve ahead in a second thread
+_POOL = None
+
+
+def _pool():
+    """The one worker thread that convolves ahead of the recurrence (started on first use)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(1, thread_name_prefix="avalips-engine")
+    return _POOL
+
 
 def _fold_conv(t: dict[str, np.ndarray], layer: int) -> tuple[np.ndarray, np.ndarray]:
     """Conv weight [C, in, k] and the batch norm after it → (W [k*in, C], b [C]).
@@ -70,6 +84,7 @@ class Engine:
         self._w_ih = np.ascontiguousarray(w_ih.T, dtype=np.float32)  # [channels, 4H]
         # [4H, H] as torch has it: W @ h is ~20 % faster than h @ W.T for one vector here.
         self._w_hh_rows = np.ascontiguousarray(w_hh, dtype=np.float32)
+        self._half = np.full(3 * h, 0.5, np.float32)
         # Streaming does the input and recurrent products in one: [x, h] @ [W_ih; W_hh].
         self._w_xh = np.ascontiguousarray(np.concatenate([w_ih.T, w_hh.T]), dtype=np.float32)
         self._b_lstm = b.astype(np.float32)
@@ -91,53 +106,85 @@ class Engine:
         return raw
 
     def _sequence(self, raw: np.ndarray, state: State, name: str) -> tuple[np.ndarray, State]:
-        """raw [T, F] of one stream, its state → (LSTM outputs [T, H], state after frame T-1)."""
+        """raw [T, F] of one stream, its state → (LSTM outputs [T, H], state after frame T-1).
+
+        The convolutions and the LSTM's input products run over blocks of frames; only the
+        recurrence loops frame by frame. On long inputs the convolutions of the next blocks
+        run in a second thread (BLAS releases the GIL) while this one runs the recurrence.
+        """
         raw = self._check_raw(raw, 2, name)
         if state[-1].shape[0] != 1:
             raise ValueError(f"{name} runs one stream; the state holds {state[-1].shape[0]}")
         n_t = raw.shape[0]
-        y = (raw - self._mean) * self._inv_std
+        conv_bufs = [buf[0] for buf in state[:-2]]  # the last k-1 inputs of each layer
+        out = np.empty((n_t + 1, self._hidden), np.float32)  # row 0: h before the first frame
+        out[0] = state[-2][0]
+        cell = state[-1][0].copy()
+        starts = range(0, n_t, _TIME_BLOCK)
+        if len(starts) > 1 and _CONV_THREAD:
+            # one worker, tasks in order: each block's convolution continues the buffers
+            futures = [
+                _pool().submit(self._conv_block, raw[s : s + _TIME_BLOCK], conv_bufs)
+                for s in starts
+            ]
+            gx_blocks = (f.result() for f in futures)
+        else:
+            gx_blocks = (self._conv_block(raw[s : s + _TIME_BLOCK], conv_bufs) for s in starts)
+        for s, gates_x in zip(starts, gx_blocks, strict=True):
+            self._recurrence(gates_x, out[s : s + len(gates_x) + 1], cell)
+        new_state = [buf[None].copy() for buf in conv_bufs]
+        new_state += [out[n_t][None].copy(), cell[None]]
+        return out[1:], tuple(new_state)
+
+    def _conv_block(self, raw: np.ndarray, bufs: list[np.ndarray]) -> np.ndarray:
+        """Normalise, convolve and project ``raw [n, F]``: the LSTM input gates ``[n, 4H]``.
+        ``bufs`` (each layer's last k-1 inputs) is advanced in place."""
+        n = len(raw)
         k = self._k
-        new_state = []
-        for (w, b), buf in zip(self._conv, state, strict=False):
+        y = (raw - self._mean) * self._inv_std
+        for layer, (w, b) in enumerate(self._conv):
             n_in = y.shape[1]
-            padded = np.concatenate([buf[0], y])  # the last k-1 inputs, then these frames
-            new_state.append(padded[n_t:][None].copy())
-            z = padded[0:n_t] @ w[0:n_in]
+            padded = np.concatenate([bufs[layer], y])  # the last k-1 inputs, then these frames
+            bufs[layer] = padded[n:]
+            z = padded[0:n] @ w[0:n_in]
             for j in range(1, k):
-                z += padded[j : j + n_t] @ w[j * n_in : (j + 1) * n_in]
+                z += padded[j : j + n] @ w[j * n_in : (j + 1) * n_in]
             z += b
             y = np.maximum(z, 0.0, out=z)
-        h_n = self._hidden
         gates_x = y @ self._w_ih
         gates_x += self._b_lstm
-        # The recurrence runs once per frame: fixed buffers and views, every op in place,
-        # because at this size Python's per-call overhead is a good part of the cost. The
-        # gates (i, f, o, g) are followed by c in one buffer so that [i, f] * [g, c] is one
-        # product.
-        out = np.empty((n_t + 1, h_n), np.float32)  # row 0 is h before the first frame
-        out[0] = state[-2][0]
+        return gates_x
+
+    def _recurrence(self, gates_x: np.ndarray, h: np.ndarray, cell: np.ndarray) -> None:
+        """The LSTM over ``gates_x [n, 4H]``: ``h [n+1, H]`` holds h before the first frame in
+        row 0 and receives the outputs in rows 1..n; ``cell [H]`` is updated in place.
+
+        Fixed buffers and views, every op in place and no Python scalars (a scalar operand
+        costs a conversion per call), because at this size Python's per-call overhead is a
+        good part of the cost. The gates (i, f, o, g) are followed by c in one buffer so that
+        [i, f] * [g, c] is one product."""
+        h_n = self._hidden
         buf = np.empty(5 * h_n, np.float32)
-        buf[4 * h_n :] = state[-1][0]
+        buf[4 * h_n :] = cell
         gates, sig, o = buf[: 4 * h_n], buf[: 3 * h_n], buf[2 * h_n : 3 * h_n]
         i_f, g_c, c = buf[: 2 * h_n], buf[3 * h_n :], buf[4 * h_n :]
         prod = np.empty(2 * h_n, np.float32)
         p_i, p_f = prod[:h_n], prod[h_n:]
         tc = np.empty(h_n, np.float32)
+        half = self._half
         w_hh = self._w_hh_rows
         dot, add, tanh, mul = np.dot, np.add, np.tanh, np.multiply
-        for gx, h_prev, h_next in zip(gates_x, out[:-1], out[1:], strict=True):
+        for gx, h_prev, h_next in zip(gates_x, h[:-1], h[1:], strict=True):
             dot(w_hh, h_prev, out=gates)
             add(gates, gx, out=gates)
             tanh(gates, out=gates)
-            mul(sig, 0.5, out=sig)
-            add(sig, 0.5, out=sig)
+            mul(sig, half, out=sig)  # sigmoid(z) = 0.5 * tanh(z / 2) + 0.5
+            add(sig, half, out=sig)
             mul(i_f, g_c, out=prod)  # [i * g, f * c]
             add(p_i, p_f, out=c)
             tanh(c, out=tc)
             mul(o, tc, out=h_next)
-        new_state += [out[n_t][None].copy(), c[None].copy()]
-        return out[1:], tuple(new_state)
+        cell[:] = c
 
     def run(self, raw_features: np.ndarray) -> np.ndarray:
         """raw_features [T, n_features] (unnormalised) → alpha [T, C] on the simplex."""
