@@ -2,8 +2,11 @@
 
 Times ``audio.features`` on the first 60 s of ../shared/data/speech/speech_long.flac (already
 decoded and resampled to 25 kHz), and ``FeatureStream`` fed 20 ms chunks (a live
-microphone's size) plus 0.5 s chunks. Prints one line per figure: the real-time ratio by
-CPU time and by the wall clock.
+microphone's size) plus 0.5 s chunks; then the two resamplers (soxr, what training uses, and
+the low-delay FIR, what animation uses) on the same 60 s, and how far apart the features of
+real speech are after each (mean |difference| in units of each feature's standard deviation
+over the clips). Prints one line per figure: the real-time ratio by CPU time and by the wall
+clock.
 
     python bench/bench_features.py [--repeat 5] [--seconds 60]
 """
@@ -20,6 +23,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+import soundfile  # noqa: E402
 
 from avalips import audio  # noqa: E402
 from avalips.timebase import SAMPLE_RATE  # noqa: E402
@@ -76,6 +80,39 @@ def main() -> None:
         print(_line(f"FeatureStream ({chunk_ms} ms chunks)", wall, cpu, dur, per_frame))
     wall, cpu = _best(lambda: audio.frame_rms(x), args.repeat)
     print(_line("frame_rms", wall, cpu, dur))
+
+    x16, rate = soundfile.read(CLIP, dtype="float32", frames=int(args.seconds * 16000))
+    for name, low_delay in (("soxr HQ", False), ("low-delay FIR", True)):
+        fn = lambda low_delay=low_delay: audio.resample(x16, rate, low_delay=low_delay)  # noqa: E731
+        wall, cpu = _best(fn, args.repeat)
+        print(_line(f"resample {rate} -> {SAMPLE_RATE} Hz, {name}", wall, cpu, dur))
+    _resampler_feature_difference()
+
+
+def _resampler_feature_difference() -> None:
+    """Features after soxr (training) vs after the low-delay FIR (animation) on real speech."""
+    clips = [SHARED / "data" / "speech" / f for f in ("jfk.wav", "arctic_a0009.wav", "english.wav")]
+    clips += sorted((SHARED / "data" / "grid" / "s1").glob("*.mkv"))[:5]
+    pairs = {}
+    for path in clips:
+        a = audio.features(audio.load_audio(path))
+        b = audio.features(audio.load_audio(path, low_delay=True))
+        pairs[path] = (a, b)
+    std = np.concatenate([a for a, _ in pairs.values()]).std(axis=0)
+    groups = {"MFCC": slice(0, 13), "MFB": slice(13, 39), "SSC": slice(39, 65)}
+    by_rate: dict[int, list[np.ndarray]] = {}
+    for path, (a, b) in pairs.items():
+        rate = soundfile.info(str(path)).samplerate if path.suffix != ".mkv" else 44100
+        by_rate.setdefault(rate, []).append(np.abs(a - b) / std)
+    for rate, diffs in sorted(by_rate.items()):
+        d = np.concatenate(diffs)
+        parts = ", ".join(f"{g} {d[:, sl].mean():.3f}" for g, sl in groups.items())
+        worst = int(d.mean(axis=0).argmax())
+        print(
+            f"features after soxr vs the low-delay FIR, {rate} Hz speech ({len(diffs)} clips, "
+            f"{len(d)} frames): mean |delta| {d.mean():.3f} std ({parts}); worst dimension "
+            f"{worst} at {d.mean(axis=0)[worst]:.2f} std"
+        )
 
 
 if __name__ == "__main__":

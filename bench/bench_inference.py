@@ -99,30 +99,34 @@ def main() -> None:
         f"CPU {min(cpu) * 1000:.0f} ms = {dur / min(cpu):.0f}x (target >= 500x)"
     )
 
-    s = Streamer(rate, **kw)
     hop = rate // 25
-    per_frame, per_cpu = [], []
-    for i in range(0, len(x) - hop, hop):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        frames = s.push(x[i : i + hop])
-        dt, dc = time.perf_counter() - t0, time.thread_time() - c0
-        if frames:
-            per_frame.append(dt / len(frames))
-            per_cpu.append(dc / len(frames))
-    s.flush()
-    for what, v in (("wall", per_frame), ("CPU", per_cpu)):
-        ms = np.asarray(v) * 1000
-        med, p99 = np.median(ms), np.percentile(ms, 99)
-        print(
-            f"streaming compute per 40 ms frame, 1 stream, {what} (resample+features+network"
-            f"+post): median {med:.3f} ms ({40 / med:.0f}x real time, target < 0.4 ms), "
-            f"p99 {p99:.3f} ms (target < 2 ms)"
-        )
+    for chunk_ms in (20, 40):
+        s = Streamer(rate, **kw)
+        step = rate * chunk_ms // 1000
+        wall, cpu, acc_w, acc_c = [], [], 0.0, 0.0
+        for i in range(0, len(x) - step, step):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            frames = s.push(x[i : i + step])
+            acc_w += time.perf_counter() - t0
+            acc_c += time.thread_time() - c0
+            if frames:  # pushes that emit nothing count towards the next frame
+                wall += [acc_w / len(frames)] * len(frames)
+                cpu += [acc_c / len(frames)] * len(frames)
+                acc_w = acc_c = 0.0
+        s.flush()
+        for what, v in (("CPU", cpu), ("wall", wall)):
+            ms = np.asarray(v[25:]) * 1000  # after the first second (warm caches)
+            med, p99 = np.median(ms), np.percentile(ms, 99)
+            print(
+                f"streaming compute per 40 ms frame, {chunk_ms} ms chunks, 1 stream, {what} "
+                f"(resample+features+network+post): median {med:.3f} ms ({40 / med:.0f}x real "
+                f"time, target < 0.4 ms), p99 {p99:.3f} ms (target < 2 ms)"
+            )
     lat = s.latency
     print(
-        f"latency budget: lookahead {lat.lookahead_ms:.0f} ms + buffering "
-        f"{lat.buffering_ms:.1f} ms (soxr HQ hold-back at {rate} Hz; 0 at 25 kHz) + compute "
-        f"{lat.compute_ms:.2f} ms = {lat.total_ms:.1f} ms (+ up to one 40 ms hop of chunking)"
+        f"latency budget at {rate} Hz: lookahead {lat.lookahead_ms:.0f} ms + buffering "
+        f"{lat.buffering_ms:.1f} ms (resampler delay) + compute {lat.compute_ms:.2f} ms = "
+        f"{lat.total_ms:.1f} ms (+ up to one chunk of waiting for the lookahead to arrive)"
     )
 
     sustained, n = 0, 50

@@ -125,17 +125,48 @@ def test_resampled_16k_wav_equals_the_tone_and_resample_poly(tmp_path):
     np.testing.assert_allclose(audio.resample(x, sr), y, atol=1e-7)
 
 
-def test_stream_resampler_equals_one_shot():
+@pytest.mark.parametrize("rate", [8000, 16000, 44100, 48000])
+def test_stream_resampler_is_chunk_invariant(rate):
+    """Any chunking, down to one sample per push, gives the one-shot samples bit for bit, and
+    every output comes out as soon as its inputs (delay_ms of lookahead) have arrived."""
     rng = np.random.default_rng(1)
-    x = rng.standard_normal(44_100).astype(np.float32)
-    rs = audio.StreamResampler(44_100)
-    parts, i = [], 0
-    while i < len(x):
-        n = int(rng.integers(1, 5000))
-        parts.append(rs.push(x[i : i + n]))
-        i += n
-    parts.append(rs.flush())
-    np.testing.assert_allclose(np.concatenate(parts), audio.resample(x, 44_100), atol=1e-6)
+    x = rng.standard_normal(rate).astype(np.float32)
+    whole = audio.resample(x, rate, low_delay=True)
+    assert len(whole) == SAMPLE_RATE  # round(n * 25000 / rate), as soxr
+    for sizes in (rng.integers(1, 5000, 400), [1] * 3000 + [len(x)], [len(x)]):
+        rs = audio.StreamResampler(rate)
+        parts, i = [], 0
+        for n in sizes:
+            parts.append(rs.push(x[i : i + n]))
+            i += n
+            # outputs so far: those at times up to delay_ms before the input's end
+            done = sum(len(p) for p in parts)
+            t_end = min(i, len(x)) / rate - rs.delay_ms / 1000
+            assert abs(done - max(0.0, t_end) * SAMPLE_RATE) <= 1, (i, done)
+            if i >= len(x):
+                break
+        parts.append(rs.flush())
+        np.testing.assert_array_equal(np.concatenate(parts)[: len(whole)], whole)
+    assert rs.delay_ms <= (4.3 if rate == 8000 else 2.2)
+
+
+@pytest.mark.parametrize("rate", [16000, 44100, 48000])
+def test_low_delay_resampler_passband_and_stopband(rate):
+    """Known answers: tones below the passband edge come out as the same tones at 25 kHz, in
+    phase (linear phase, no shift); a tone above the lower Nyquist frequency is gone."""
+    n = rate
+    t_in, t_out = np.arange(n) / rate, np.arange(SAMPLE_RATE) / SAMPLE_RATE
+    edge = min(rate, SAMPLE_RATE) / 2 - 1300  # the transition band is 1.25 kHz
+    tones = [(0.3, 200.0, 0.0), (0.2, 1500.0, 1.0), (0.2, edge - 500, 2.0)]
+    x = sum(a * np.sin(2 * np.pi * f * t_in + p) for a, f, p in tones).astype(np.float32)
+    y = audio.resample(x, rate, low_delay=True)
+    truth = sum(a * np.sin(2 * np.pi * f * t_out + p) for a, f, p in tones)
+    inner = slice(200, -200)  # away from the edges, where the filter sees zeros
+    assert np.abs(y - truth)[inner].max() < 1e-4  # 80 dB: ripple ~1e-4 near the edge
+    stop = min(rate, SAMPLE_RATE) / 2 + 300
+    if stop < rate / 2:  # a tone the input can carry but the output must not
+        z = audio.resample(np.sin(2 * np.pi * stop * t_in).astype(np.float32), rate, low_delay=True)
+        assert 20 * np.log10(np.abs(z[inner]).max()) < -70
 
 
 @pytest.mark.parametrize(
@@ -145,10 +176,10 @@ def test_stream_resampler_equals_one_shot():
 def test_iter_audio_equals_load_audio(shared, clip, chunk_seconds):
     path = shared / "data" / clip
     chunks = list(iter_audio(path, chunk_seconds=chunk_seconds))
-    whole = load_audio(path)
+    whole = load_audio(path, low_delay=True)
     assert len(chunks) >= 2
     assert max(len(c) for c in chunks[:-1]) < 2 * chunk_seconds * SAMPLE_RATE + 5000
-    np.testing.assert_allclose(np.concatenate(chunks), whole, atol=1e-6)
+    np.testing.assert_array_equal(np.concatenate(chunks), whole)
 
 
 def _stream(x: np.ndarray, sizes) -> tuple[np.ndarray, FeatureStream]:

@@ -41,16 +41,28 @@ def test_frames_come_out_within_one_hop_of_their_lookahead(speech_dir):
     assert lat.lookahead_ms == 130 and lat.buffering_ms == 0 and lat.compute_ms > 0
 
 
-def test_latency_at_16k_includes_the_resampler_hold_back(speech_dir):
-    x, rate = sf.read(speech_dir / "arctic_a0009.wav", dtype="float32")
+@pytest.mark.parametrize("rate", [16000, 48000])
+def test_resampled_frames_come_out_within_one_hop_of_their_lookahead(speech_dir, rate):
+    """At 16 and 48 kHz the resampler's own lookahead (its delay, ~2 ms) is all the streamer
+    adds: frame t comes out once its 130 ms of lookahead and that delay have arrived, and no
+    later than 130 ms + one 40 ms hop after its time; ``latency`` reports that delay."""
+    from avalips.audio import StreamResampler, resample
+
+    x, sr = sf.read(speech_dir / "arctic_a0009.wav", dtype="float32")
+    x = resample(x, sr, rate)  # soxr: just a 48 kHz input signal
+    delay = StreamResampler(rate).delay_ms / 1000
+    assert 0 < delay <= 0.0022
     s = Streamer(rate, **KW)
-    frames, pushed_at, _ = _push_all(s, x, [160] * (len(x) // 160))  # 10 ms chunks
-    held = s.latency.buffering_ms
-    assert 0 < held < 60  # soxr HQ holds back up to ~58 ms at 16 kHz in blocks
+    chunk = rate // 100  # 10 ms, a typical audio callback
+    frames, pushed_at, _ = _push_all(s, x, [chunk] * (len(x) // chunk))
+    assert len(frames) > 50
     for f, n in zip(frames, pushed_at, strict=True):
         arrived_s = n / rate
-        assert arrived_s >= f.time_s + 0.130 - 1e-9
-        assert arrived_s <= f.time_s + 0.130 + 0.040 + held / 1000 + 1e-9
+        assert arrived_s >= f.time_s + 0.130 + delay - 1e-9  # not before its audio
+        assert arrived_s - chunk / rate < f.time_s + 0.130 + delay + 1 / SAMPLE_RATE  # asap
+        assert arrived_s <= f.time_s + 0.130 + 0.040  # the issue's bound: lookahead + a hop
+    lat = s.latency
+    assert lat.buffering_ms == pytest.approx(delay * 1000, abs=1000 / SAMPLE_RATE)
 
 
 def test_bad_chunks_are_refused_and_change_nothing(speech_dir):

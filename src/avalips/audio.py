@@ -1,18 +1,19 @@
 """Audio in, features out (DESIGN step 1).
 
 Any audio or video file becomes mono float32 at 25 000 Hz (the mean of its channels,
-resampled by soxr). Frame ``t`` is analysed on the 250 ms window of samples
-``[t*1000 - 3000, t*1000 + 3250)`` (zeros outside the clip) and gives 65 values: 13 MFCC,
-26 log mel filterbank energies and 26 spectral subband centroids, computed exactly as
-``python_speech_features`` computes ``mfcc``, ``logfbank`` and ``ssc`` on that one window.
-:func:`features` does all frames at once; :class:`FeatureStream` gives the same numbers
-from pushed chunks of any size.
+resampled by soxr for training, by a low-delay polyphase FIR for animation). Frame ``t`` is
+analysed on the 250 ms window of samples ``[t*1000 - 3000, t*1000 + 3250)`` (zeros outside
+the clip) and gives 65 values: 13 MFCC, 26 log mel filterbank energies and 26 spectral
+subband centroids, computed exactly as ``python_speech_features`` computes ``mfcc``,
+``logfbank`` and ``ssc`` on that one window. :func:`features` does all frames at once;
+:class:`FeatureStream` gives the same numbers from pushed chunks of any size.
 """
 
 from __future__ import annotations
 
 import functools
 import importlib.resources
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -66,44 +67,172 @@ def check_samples(x, name: str = "audio", *, min_samples: int = 0) -> np.ndarray
     return a
 
 
-def resample(x: np.ndarray, sr_in: int, sr_out: int = SAMPLE_RATE) -> np.ndarray:
-    """Resample 1-D ``x`` from ``sr_in`` to ``sr_out`` Hz with soxr (high quality), float32."""
+def resample(
+    x: np.ndarray, sr_in: int, sr_out: int = SAMPLE_RATE, *, low_delay: bool = False
+) -> np.ndarray:
+    """Resample 1-D ``x`` from ``sr_in`` to ``sr_out`` Hz, float32.
+
+    By default with soxr (high quality: what :func:`load_audio` and training use); with
+    ``low_delay`` with the short FIR of :class:`StreamResampler` (what streaming and
+    :func:`iter_audio` use), equal to pushing ``x`` through one in any chunks.
+    """
     sr_in, sr_out = _check_rate(sr_in), _check_rate(sr_out)
     x = np.asarray(x, dtype=np.float32)
     if sr_in == sr_out or len(x) == 0:
         return x
+    if low_delay:
+        rs = StreamResampler(sr_in, sr_out)
+        return np.concatenate([rs.push(x), rs.flush()])
     import soxr
 
     return soxr.resample(x, sr_in, sr_out, quality=RESAMPLE_QUALITY)
 
 
 class StreamResampler:
-    """Stateful soxr resampler: ``push`` chunks, then ``flush``; equals :func:`resample`."""
+    """Low-delay streaming resampler: ``push`` chunks, then ``flush``.
+
+    A polyphase FIR for the exact rational ratio ``sr_out / sr_in``: a Kaiser-windowed sinc
+    (stopband RESAMPLE_STOPBAND_DB, starting at the lower rate's Nyquist frequency), linear
+    phase, so output sample ``j`` is the signal at time ``j / sr_out`` with no shift. It
+    needs input up to :attr:`delay_ms` after that time (2 ms; longer only where the lower
+    Nyquist frequency is so low that the transition band would take more than 15 % of it:
+    4.2 ms at 8 kHz) and emits each output as soon as that has arrived. Each output is computed from
+    the same samples with the same weights whatever the chunking, in float64 and rounded to
+    float32, so any chunking gives :func:`resample` ``(low_delay=True)``'s samples; total
+    output ``round(n_in * sr_out / sr_in)`` samples, as soxr's.
+    """
 
     def __init__(self, sr_in: int, sr_out: int = SAMPLE_RATE) -> None:
         self.sr_in, self.sr_out = _check_rate(sr_in), _check_rate(sr_out)
-        self._stream = None
-        if self.sr_in != self.sr_out:
-            import soxr
+        self._fir = None if self.sr_in == self.sr_out else _polyphase(self.sr_in, self.sr_out)
+        self.delay_ms = 0.0 if self._fir is None else 1000.0 * self._fir.k0 / self.sr_in
+        self._reset()
 
-            self._stream = soxr.ResampleStream(
-                self.sr_in, self.sr_out, 1, dtype="float32", quality=RESAMPLE_QUALITY
-            )
+    def _reset(self) -> None:
+        k0 = 0 if self._fir is None else self._fir.k0
+        self._buf = np.zeros(k0)  # inputs from index self._start on (zeros before the signal)
+        self._start = -k0
+        self._n_in = 0  # input samples received
+        self._n_out = 0  # output samples emitted
 
     def push(self, x: np.ndarray) -> np.ndarray:
-        """Resampled samples available so far (soxr holds back a few for its filter)."""
+        """The output samples whose inputs have all arrived (float32)."""
         x = np.asarray(x, dtype=np.float32)
-        if self._stream is None:
+        if self._fir is None:
             return x
-        return self._stream.resample_chunk(x, last=False)
+        self._buf = np.concatenate([self._buf, x])
+        self._n_in += len(x)
+        return self._emit(self._fir.ready(self._n_in))
 
     def flush(self) -> np.ndarray:
-        """The held-back tail; the resampler is then ready for a new signal."""
-        if self._stream is None:
+        """The outputs left (the signal continued by zeros); the resampler then starts over."""
+        if self._fir is None:
             return np.zeros(0, np.float32)
-        tail = self._stream.resample_chunk(np.zeros(0, np.float32), last=True)
-        self._stream.clear()
-        return tail
+        fir = self._fir
+        total = (2 * self._n_in * fir.up + fir.down) // (2 * fir.down)  # round(n * up / down)
+        y = self._emit(total)  # reading zeros past the end
+        self._reset()
+        return y
+
+    def _emit(self, upto: int) -> np.ndarray:
+        fir = self._fir
+        j0 = self._n_out
+        if upto <= j0:
+            return np.zeros(0, np.float32)
+        q0, q1 = j0 // fir.up, (upto - 1) // fir.up + 1  # periods touched
+        # period q reads inputs q*down + [fir.lo, fir.hi): zeros past what has arrived, where
+        # only outputs not emitted yet have non-zero weights
+        need = (q1 - 1) * fir.down + fir.hi - self._start + fir.down  # + whole-period rows
+        buf = self._buf
+        if need > len(buf):
+            buf = np.concatenate([buf, np.zeros(need - len(buf))])
+        out = np.empty((q1 - q0, fir.up))
+        for b0 in range(q0, q1, _RESAMPLE_BLOCK):
+            b1 = min(b0 + _RESAMPLE_BLOCK, q1)
+            nq = b1 - b0
+            for p0, p1, lo, w in fir.groups:
+                # rows[q] = the group's inputs of period b0 + q: whole periods of the input
+                # side by side (a view when the group reads less than one period)
+                first = b0 * fir.down + lo - self._start
+                nb = -(-len(w) // fir.down)
+                x = buf[first : first + (nq + nb - 1) * fir.down].reshape(-1, fir.down)
+                if nb == 1:
+                    rows = x
+                else:
+                    rows = np.empty((nq, nb * fir.down))
+                    for c in range(nb):
+                        rows[:, c * fir.down : (c + 1) * fir.down] = x[c : c + nq]
+                np.matmul(rows[:, : len(w)], w, out=out[b0 - q0 : b1 - q0, p0:p1])
+        y = out.reshape(-1)[j0 - q0 * fir.up : upto - q0 * fir.up].astype(np.float32)
+        self._n_out = upto
+        keep = (upto // fir.up) * fir.down + fir.lo  # first input the next outputs read
+        self._buf = self._buf[keep - self._start :].copy()
+        self._start = keep
+        return y
+
+
+RESAMPLE_DELAY_MS = 2.0  # the low-delay resampler's lookahead, where the rate allows
+RESAMPLE_STOPBAND_DB = 80.0
+_TRANSITION_MAX = 0.15  # of the lower Nyquist frequency: wider costs too much of the band
+_RESAMPLE_BLOCK = 256  # periods per matrix product: the copied input rows stay in cache
+
+
+class _Polyphase:
+    """Polyphase form of the Kaiser-windowed sinc from ``sr_in`` to ``sr_out``.
+
+    ``up / down`` is the reduced ratio: each period of ``up`` outputs reads ``down`` new
+    inputs. Output ``j = q*up + p`` is the signal at input time ``tau = q*down + p*down/up``;
+    its ``2*k0 + 1`` taps are the inputs ``floor(tau) - k0 ... floor(tau) + k0``.
+    ``groups`` are ``(p0, p1, lo, W)``: phases ``p0:p1`` of period ``q`` are the inputs
+    ``q*down + lo + [0, len(W))`` times ``W [span, p1-p0]``; ``[lo, hi)`` covers all groups.
+    """
+
+    def __init__(self, sr_in: int, sr_out: int) -> None:
+        g = math.gcd(sr_in, sr_out)
+        self.up, self.down = sr_out // g, sr_in // g
+        nyquist = min(sr_in, sr_out) / 2
+        a = RESAMPLE_STOPBAND_DB
+        # Kaiser's formula: length N = (A - 8) / (2.285 * 2 pi * transition / rate)
+        delay_s = max(
+            RESAMPLE_DELAY_MS / 1000, (a - 8) / (2.285 * 4 * np.pi * _TRANSITION_MAX * nyquist)
+        )
+        half = delay_s * sr_in  # half length, input samples
+        transition = (a - 8) / (2.285 * 4 * np.pi * delay_s)
+        cutoff = (nyquist - transition / 2) / sr_in  # cycles per input sample
+        beta = 0.1102 * (a - 8.7)
+        self.k0 = k0 = int(math.ceil(half))
+        n_taps = 2 * k0 + 1
+        phases = np.arange(self.up)
+        base = phases * self.down // self.up  # floor(tau) - q*down of each phase
+        u = (phases * self.down / self.up - base)[:, None] + k0 - np.arange(n_taps)  # tau - n
+        inside = np.clip(1 - (u / half) ** 2, 0, None)
+        taps = 2 * cutoff * np.sinc(2 * cutoff * u) * np.i0(beta * np.sqrt(inside)) / np.i0(beta)
+        taps[np.abs(u) > half] = 0
+        taps /= taps.sum(axis=1, keepdims=True)  # every phase passes DC exactly
+        # Phases per product: fewer, wider groups copy less input into rows, narrower ones
+        # multiply fewer zeros; this balances the two (a copied value ~ 4 multiply-adds).
+        size = max(1, round(math.sqrt(4 * self.up * n_taps / self.down)))
+        self.groups = []
+        for p0 in range(0, self.up, size):
+            p1 = min(p0 + size, self.up)
+            span = base[p1 - 1] - base[p0] + n_taps
+            w = np.zeros((span, p1 - p0))
+            for c, p in enumerate(range(p0, p1)):
+                r = base[p] - base[p0]
+                w[r : r + n_taps, c] = taps[p]
+            self.groups.append((p0, p1, int(base[p0]) - k0, w))
+        self.lo = -k0
+        self.hi = max(lo + len(w) for _, _, lo, w in self.groups)
+
+    def ready(self, n_in: int) -> int:
+        """How many outputs can be computed from the first ``n_in`` inputs."""
+        # output j needs inputs up to floor(j * down / up) + k0
+        return max(0, -(-(n_in - self.k0) * self.up // self.down))
+
+
+@functools.lru_cache(maxsize=16)
+def _polyphase(sr_in: int, sr_out: int) -> _Polyphase:
+    return _Polyphase(sr_in, sr_out)
 
 
 def _check_rate(sr) -> int:
@@ -115,29 +244,34 @@ def _check_rate(sr) -> int:
 # --------------------------------------------------------------------------- files
 
 
-def load_audio(path, *, sample_rate: int = SAMPLE_RATE) -> np.ndarray:
+def load_audio(path, *, sample_rate: int = SAMPLE_RATE, low_delay: bool = False) -> np.ndarray:
     """Read any audio file or the audio track of a video: mono float32 ``[N]`` at ``sample_rate``.
 
     Mono is the mean of the channels. wav/flac/ogg/mp3 go through soundfile, everything else
-    (and whatever soundfile refuses) through PyAV. Raises AvalipsError naming the file when it
-    is missing, unreadable, has no audio stream, is empty or shorter than one frame, or holds
-    NaN/infinite samples.
+    (and whatever soundfile refuses) through PyAV. Resampled by soxr (high quality, what
+    training uses), or with ``low_delay`` by the :class:`StreamResampler` FIR (what
+    :func:`iter_audio`, offline animation and streaming use). Raises AvalipsError naming the
+    file when it is missing, unreadable, has no audio stream, is empty or shorter than one
+    frame, or holds NaN/infinite samples.
     """
     path = Path(path)
     sr_in, blocks = _open_blocks(path, 60.0)
     x = np.concatenate([np.zeros(0, np.float32), *blocks])
     x = check_samples(x, str(path))
-    y = resample(x, sr_in, sample_rate)
+    y = resample(x, sr_in, sample_rate, low_delay=low_delay)
     return check_samples(y, str(path), min_samples=_min_samples(sample_rate))
 
 
 def iter_audio(
     path, *, chunk_seconds: float = 30.0, sample_rate: int = SAMPLE_RATE
 ) -> Iterator[np.ndarray]:
-    """The samples of :func:`load_audio` in chunks of about ``chunk_seconds``, in bounded memory.
+    """The samples of ``load_audio(path, low_delay=True)`` in chunks of about
+    ``chunk_seconds``, in bounded memory.
 
-    Decodes and resamples incrementally (for hour-long files); the concatenated chunks equal
-    ``load_audio(path)``. The same errors are raised, a short clip's after its last chunk.
+    Decodes and resamples incrementally (for hour-long files) with the low-delay
+    :class:`StreamResampler`, the one a :class:`~avalips.inference.Streamer` uses, so that a
+    file animated offline and the same audio streamed give the same frames. The same errors
+    are raised as by :func:`load_audio`, a short clip's after its last chunk.
     """
     if not chunk_seconds > 0:
         raise AvalipsError(f"chunk_seconds {chunk_seconds!r}: must be positive")

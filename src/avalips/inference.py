@@ -5,7 +5,7 @@ the engine (the numpy network of ``engine.py``, state carried across calls) →
 :class:`postprocess.PostProcess` (stateful) → weights in the avatar's morph-target names.
 :func:`animate` pushes a file through that pipeline in bounded chunks; :class:`Streamer`
 pushes whatever the caller hands it. So the offline result *is* a streamed result, and a
-file resampled by :func:`audio.iter_audio` meets the same soxr stream resampler as a
+file resampled by :func:`audio.iter_audio` meets the same low-delay stream resampler as a
 :class:`Streamer` at the file's rate.
 
 >>> import avalips
@@ -36,7 +36,8 @@ from avalips.postprocess import SILENCE_GATE_DB, PostProcess
 from avalips.timebase import FPS, LOOKAHEAD_MS, SAMPLE_RATE, frame_time
 
 ENGINES = ("numpy", "torch")
-CHUNK_SECONDS = 30.0  # offline: audio decoded and analysed per piece (bounded memory)
+CHUNK_SECONDS = 30.0  # offline: audio decoded per piece (bounded memory)
+PIPELINE_SECONDS = 4.0  # offline: analysis of one piece overlaps the network on the one before
 _GENERIC_SIL = "viseme_sil"
 
 
@@ -417,14 +418,9 @@ def animate(
         stream = _Stream(rt, rate, post)
         source = {"audio": None, "sample_rate": rate}
         total = len(x) / rate
-    weights = []
     bar = _progress(total, progress)
     try:
-        for chunk in chunks:
-            weights.append(stream.run(*stream.analyse(chunk)))
-            if bar is not None:
-                bar.update(len(chunk) / stream.sample_rate)
-        weights.append(stream.run(*stream.analyse_end()))
+        weights = _pipeline(stream, chunks, bar)
     finally:
         if bar is not None:
             bar.close()
@@ -439,6 +435,46 @@ def animate(
         source=source,
         avatar=rt.avatar,
     )
+
+
+def _pipeline(stream: _Stream, chunks: Iterable[np.ndarray], bar) -> list[np.ndarray]:
+    """Push ``chunks`` through ``stream`` to the end: the weights of every frame, in pieces.
+
+    Two stages overlap on two cores: a worker thread analyses piece ``k + 1`` (resampling,
+    features) while this thread runs piece ``k`` through the network and post-processing.
+    Each stage keeps its own order, so the result is the sequential one, bit for bit.
+    """
+    pool = _analysis_pool()
+    weights: list[np.ndarray] = []
+    pending = None  # the analysis of the piece before this one
+    for chunk in chunks:
+        step = max(1, int(PIPELINE_SECONDS * stream.sample_rate))
+        for i in range(0, len(chunk), step):
+            piece = chunk[i : i + step]
+            job = pool.submit(stream.analyse, piece)
+            if pending is not None:
+                weights.append(stream.run(*pending.result()))
+            pending = job
+            if bar is not None:
+                bar.update(len(piece) / stream.sample_rate)
+    end = pool.submit(stream.analyse_end)
+    if pending is not None:
+        weights.append(stream.run(*pending.result()))
+    weights.append(stream.run(*end.result()))
+    return weights
+
+
+_POOL = None
+
+
+def _analysis_pool():
+    """The worker thread of :func:`_pipeline` (numpy's FFT and BLAS release the GIL)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(1, thread_name_prefix="avalips-analysis")
+    return _POOL
 
 
 def _native_rate(path: Path) -> int | None:
@@ -481,11 +517,11 @@ class Streamer:
     """Real-time animation: push PCM as it arrives, get each frame once its lookahead is in.
 
     ``Streamer(sample_rate=16000)`` accepts float32 mono chunks of any length at that rate
-    (resampled to 25 kHz with soxr's stream resampler). :meth:`push` returns every frame
-    whose 130 ms of lookahead has arrived; :meth:`flush` the rest at the end of the stream;
-    :meth:`reset` starts a new one. Model, avatar and post-processing options are those of
-    :func:`animate`, and so are the numbers: streaming a clip in any chunking gives the
-    offline weights.
+    (resampled to 25 kHz by :class:`audio.StreamResampler`, a FIR with a 2 ms delay).
+    :meth:`push` returns every frame whose 130 ms of lookahead (and that delay) has
+    arrived; :meth:`flush` the rest at the end of the stream; :meth:`reset` starts a new one.
+    Model, avatar and post-processing options are those of :func:`animate`, and so are the
+    numbers: streaming a clip in any chunking gives the offline weights.
 
     A bad chunk (not float32, not 1-D, NaN/inf) raises AvalipsError and changes nothing:
     the next good chunk continues as if the bad one never came.
@@ -548,9 +584,9 @@ class Streamer:
 
     @property
     def latency(self) -> Latency:
-        """Lookahead (130 ms), buffering (the resampler's worst hold-back so far) and the
-        median measured compute per frame (resampling, features, network, post-processing)
-        of recent pushes."""
+        """Lookahead (130 ms), buffering (the resampler's worst hold-back so far: its ~2 ms
+        delay, 0 at 25 kHz) and the median measured compute per frame (resampling, features,
+        network, post-processing) of recent pushes."""
         compute = float(np.median(self._compute)) * 1000 if self._compute else 0.0
         return Latency(LOOKAHEAD_MS, self._stream.held_ms, compute)
 
