@@ -98,7 +98,13 @@ def _resampler_feature_difference() -> None:
         a = audio.features(audio.load_audio(path))
         b = audio.features(audio.load_audio(path, low_delay=True))
         pairs[path] = (a, b)
-    std = np.concatenate([a for a, _ in pairs.values()]).std(axis=0)
+    try:  # the training set's spread, as the network sees the features
+        from avalips.checkpoint import load_checkpoint
+
+        std, unit = load_checkpoint("default").feature_std, "the default model's training std"
+    except Exception:  # noqa: BLE001 - no trained model installed: the clips' own spread
+        std, unit = np.concatenate([a for a, _ in pairs.values()]).std(axis=0), "the clips' std"
+    print(f"feature differences below are in units of {unit}")
     groups = {"MFCC": slice(0, 13), "MFB": slice(13, 39), "SSC": slice(39, 65)}
     by_rate: dict[int, list[np.ndarray]] = {}
     for path, (a, b) in pairs.items():
