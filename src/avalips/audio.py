@@ -440,9 +440,11 @@ class FeatureStream:
 
     def reset(self) -> None:
         """Start a new signal."""
-        # _buf holds the samples from frames_emitted*HOP - HISTORY on (zeros before the clip)
-        self._buf = np.zeros(HISTORY, np.float32)
-        self._pending: list[np.ndarray] = []
+        # _buf[:_fill] holds the samples from frames_emitted*HOP - HISTORY on (zeros before
+        # the clip); it is preallocated and grows only for a chunk larger than any before
+        self._buf = np.zeros(2 * WINDOW, np.float32)
+        self._fill = HISTORY
+        self._work = _Workspace()
         self._total = 0
         self._flushed = False
         self.frames_emitted = 0
@@ -457,9 +459,7 @@ class FeatureStream:
         if self._flushed:
             raise RuntimeError("FeatureStream.push after flush: call reset() first")
         x = check_samples(x, "audio chunk")
-        if len(x):
-            self._pending.append(x)
-            self._total += len(x)
+        self._append(x)
         ready = (self._total - LOOKAHEAD) // HOP + 1 if self._total >= LOOKAHEAD else 0
         return self._emit(ready)
 
@@ -470,25 +470,58 @@ class FeatureStream:
             return np.zeros((0, FEATURE_DIM), np.float32)
         t = n_frames(self._total)
         k = t - self.frames_emitted
-        need = (k - 1) * HOP + WINDOW - (len(self._buf) + sum(len(p) for p in self._pending))
+        need = (k - 1) * HOP + WINDOW - self._fill
         if k > 0 and need > 0:
-            self._pending.append(np.zeros(need, np.float32))
+            self._append(np.zeros(need, np.float32), count=False)
         out = self._emit(t)
         self._flushed = True
         return out
+
+    def _append(self, x: np.ndarray, count: bool = True) -> None:
+        end = self._fill + len(x)
+        if end > len(self._buf):
+            grown = np.zeros(max(end, 2 * len(self._buf)), np.float32)
+            grown[: self._fill] = self._buf[: self._fill]
+            self._buf = grown
+        self._buf[self._fill : end] = x
+        self._fill = end
+        if count:
+            self._total += len(x)
 
     def _emit(self, upto: int) -> np.ndarray:
         k = upto - self.frames_emitted
         if k <= 0:
             self.last_rms = np.zeros(0, np.float32)
             return np.zeros((0, FEATURE_DIM), np.float32)
-        if self._pending:
-            self._buf = np.concatenate([self._buf, *self._pending])
-            self._pending = []
-        feats, self.last_rms = _frames_features(self._buf, k)
-        self._buf = self._buf[k * HOP :]
+        feats, self.last_rms = _frames_features(self._buf[: self._fill], k, self._work)
+        rest = self._fill - k * HOP
+        self._buf[:rest] = self._buf[k * HOP : self._fill]  # memmove: the rest to the front
+        self._fill = rest
         self.frames_emitted = upto
         return feats
+
+
+class _Workspace:
+    """FFT input and output buffers of :func:`_frames_features`, kept by a stream between
+    calls (the input's zero padding past the window stays zero)."""
+
+    def __init__(self) -> None:
+        self.block = np.zeros((0, NFFT))
+        self.spec = np.empty((0, NFFT // 2 + 1), np.complex128)
+
+    def get(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        if len(self.block) < n:
+            self.block = np.zeros((n, NFFT))
+            self.spec = np.empty((n, NFFT // 2 + 1), np.complex128)
+        return self.block, self.spec
+
+
+def _frames_view(a: np.ndarray, n: int, length: int, step: int) -> np.ndarray:
+    """``[n, length]`` read-only view of rows ``a[i*step : i*step + length]`` of contiguous
+    ``a`` (cheaper than numpy's stride tricks, which matters for one frame at a time)."""
+    view = np.ndarray((n, length), a.dtype, buffer=a, strides=(step * a.itemsize, a.itemsize))
+    view.flags.writeable = False
+    return view
 
 
 def _padded(x: np.ndarray, t: int) -> np.ndarray:
@@ -499,17 +532,17 @@ def _padded(x: np.ndarray, t: int) -> np.ndarray:
     return padded
 
 
-def _frames_features(padded: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+def _frames_features(
+    padded: np.ndarray, t: int, work: _Workspace | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Features and RMS of the ``t`` windows ``padded[j*HOP : j*HOP + WINDOW]``."""
     out = np.empty((t, FEATURE_DIM), np.float32)
     if t == 0:
         return out, np.zeros(0, np.float32)
     raw = padded[: (t - 1) * HOP + WINDOW].astype(np.float64)
     rms = _window_rms(raw, t)
-    windows = np.lib.stride_tricks.sliding_window_view(raw, WINDOW)[::HOP]
-    n = min(t, _BLOCK_FRAMES)
-    block = np.zeros((n, NFFT))  # zero-padded FFT input, reused
-    spec = np.empty((n, NFFT // 2 + 1), np.complex128)
+    windows = _frames_view(raw, t, WINDOW, HOP)
+    block, spec = (work or _Workspace()).get(min(t, _BLOCK_FRAMES))
     for i in range(0, t, _BLOCK_FRAMES):
         w = windows[i : i + _BLOCK_FRAMES]
         e = block[: len(w)]
@@ -523,16 +556,15 @@ def _frames_features(padded: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray
 
 
 def _window_rms(raw: np.ndarray, t: int) -> np.ndarray:
-    """RMS of the ``t`` windows of ``raw`` (float64, starting at frame 0's window).
+    """RMS of the ``t`` windows of ``raw`` (contiguous float64, from frame 0's window on).
 
     Sums of squares over 250-sample blocks (HOP and WINDOW are multiples of 250), then 25
     blocks per window: each window's value depends on its own samples only, so any chunking
     of a stream gives the same numbers."""
     sq = raw[: (t - 1) * HOP + WINDOW].reshape(-1, _RMS_BLOCK)
     blocks = np.einsum("ij,ij->i", sq, sq)
-    per_window = np.lib.stride_tricks.sliding_window_view(blocks, WINDOW // _RMS_BLOCK)
-    sums = per_window[:: HOP // _RMS_BLOCK].sum(axis=1)
-    return np.sqrt(sums / WINDOW).astype(np.float32)
+    per_window = _frames_view(blocks, t, WINDOW // _RMS_BLOCK, HOP // _RMS_BLOCK)
+    return np.sqrt(per_window.sum(axis=1) / WINDOW).astype(np.float32)
 
 
 def _spectrum_features(spec: np.ndarray) -> np.ndarray:

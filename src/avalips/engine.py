@@ -22,6 +22,7 @@ from avalips.errors import AvalipsError
 State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
 
 _TIME_BLOCK = 256  # frames per convolution block offline
+_STEP_FRAMES = 2  # run_stream of at most this many frames goes frame by frame
 _CONV_THREAD = True  # offline: convolve ahead in a second thread
 _POOL = None
 
@@ -195,6 +196,13 @@ class Engine:
         """Like ``run`` but continuing a one-stream ``state`` (batch 1): → (alpha [T, C],
         the state after the last frame). Equal to ``step`` frame by frame, at ``run``'s speed:
         for offline audio taken in chunks."""
+        if len(raw_features) <= _STEP_FRAMES:  # live streams: step has less overhead
+            raw = self._check_raw(raw_features, 2, "Engine.run_stream")
+            alpha = np.empty((len(raw), self.n_classes), np.float32)
+            for i in range(len(raw)):
+                a, state = self.step(raw[i : i + 1], state)
+                alpha[i] = a[0]
+            return alpha, state
         h, state = self._sequence(raw_features, state, "Engine.run_stream")
         return _softmax(h @ self._w_alpha + self._b_alpha), state
 
