@@ -21,7 +21,7 @@ from avalips.errors import AvalipsError
 
 State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
 
-_TIME_BLOCK = 256  # frames per convolution block offline
+_TIME_BLOCK = 64  # frames per convolution block offline
 _STEP_FRAMES = 2  # run_stream of at most this many frames goes frame by frame
 _CONV_THREAD = True  # offline: convolve ahead in a second thread
 _POOL = None

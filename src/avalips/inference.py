@@ -256,11 +256,24 @@ def _cached_runtime(model, avatar, viseme_set, engine) -> _Runtime:
     return _Runtime(model, avatar, viseme_set, engine)
 
 
+_CKPT_RUNTIMES: dict[tuple, _Runtime] = {}  # runtimes of loaded Checkpoints, by content hash
+
+
 def _runtime(model, avatar, viseme_set, engine) -> _Runtime:
     # Sessions of a server make one Streamer each: load model and avatar once per configuration.
     key = (model, avatar, viseme_set, engine)
     if all(isinstance(k, (str, type(None))) for k in key):
         return _cached_runtime(*key)
+    sha = getattr(model, "sha256", None)
+    if isinstance(sha, str) and all(isinstance(k, (str, type(None))) for k in key[1:]):
+        # a loaded Checkpoint: the same weights need not be folded again for every call
+        norm = (np.asarray(model.feature_mean).tobytes(), np.asarray(model.feature_std).tobytes())
+        key = (sha, str(getattr(model, "path", "")), norm, *key[1:])
+        if key not in _CKPT_RUNTIMES:
+            if len(_CKPT_RUNTIMES) >= 8:
+                _CKPT_RUNTIMES.pop(next(iter(_CKPT_RUNTIMES)))
+            _CKPT_RUNTIMES[key] = _Runtime(model, avatar, viseme_set, engine)
+        return _CKPT_RUNTIMES[key]
     return _Runtime(*key)
 
 
