@@ -45,7 +45,14 @@ RUNS_TO_TRAIN = {  # name: (options, avatar), the first ones ship first
     "none128": (SMALL + LAMBDA + ["--normalisation=none"], "default"),
     "ict_identity128": (SMALL + LAMBDA, "ict-identity"),
 }
-CANDIDATES = ("full128", "full128_l0001", "full256", "noreg128", "noreg256", "aug128")  # settings the default is chosen from
+CANDIDATES = (
+    "full128",
+    "full128_l0001",
+    "full256",
+    "noreg128",
+    "noreg256",
+    "aug128",
+)  # settings the default is chosen from
 ICT_IDENTITY = {0: 2.0, 1: -1.5}  # identity modes and their weights of the variant
 
 
@@ -185,7 +192,8 @@ def extras(prepared):
         "# Further measurements",
         "",
         "Test split of the default model's split (seeded); "
-        "all runs 3 conv × 128 channels, LSTM 128, phoneme regularisation, early stop 15.",
+        "all runs 3 conv × 128 channels, LSTM 128, phoneme regularisation with "
+        "λ1 = λ2 = 0.01, early stop 15 (the shipped model: 4 × 256, λ = 0.001).",
         "",
     ]
     lines += [

@@ -616,6 +616,12 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
         lines += [f"## {title}", "", f"![{title}]({f})", ""]
     if vid:
         lines += ["## Side by side", "", f"[{vid.name}]({vid.name}): " + _video_note(n_video), ""]
+    if (folder / "experiments.md").exists():
+        lines += [
+            "Further measurements (normalisation, augmentation, another avatar): "
+            "[experiments.md](experiments.md)",
+            "",
+        ]
     path = folder / "report.md"
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("\n".join(lines))
