@@ -154,12 +154,7 @@ def main() -> None:
         print(f"streaming step, numpy vs onnxruntime: {med_ort / med_np:.2f}x faster")
 
     # --- offline, the whole 60 s at once
-    from avalips import engine as engine_mod
-
-    engine_mod._CONV_THREAD = False
     t_np, c_np = _best_of(lambda: engine.run(feats), args.repeats)
-    engine_mod._CONV_THREAD = True
-    t_np2, c_np2 = _best_of(lambda: engine.run(feats), args.repeats)
     x = torch.from_numpy((feats - ckpt.feature_mean) / ckpt.feature_std).float()[None]
     with torch.inference_mode():
         t_torch, c_torch = _best_of(lambda: net(x), args.repeats)
@@ -168,7 +163,6 @@ def main() -> None:
         torch.set_num_threads(1)
     for label, wall, cpu in (
         ("numpy engine, 1 thread", t_np, c_np),
-        ("numpy engine, convolutions ahead in a 2nd thread", t_np2, c_np2),
         ("torch, 1 thread", t_torch, c_torch),
         ("torch, 2 threads", t_torch2, c_torch2),
     ):
@@ -178,8 +172,7 @@ def main() -> None:
         )
     print(
         f"offline, numpy vs torch at 1 thread: {t_torch / t_np:.2f}x faster (wall), "
-        f"{c_torch / c_np:.2f}x (CPU); as shipped (2 threads) vs torch at 2 threads: "
-        f"{t_torch2 / t_np2:.2f}x (wall)"
+        f"{c_torch / c_np:.2f}x (CPU)"
     )
     if med_ort is not None:
         # onnxruntime has the step graph only: offline is the step run over every frame.

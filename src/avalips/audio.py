@@ -96,10 +96,12 @@ class StreamResampler:
     phase, so output sample ``j`` is the signal at time ``j / sr_out`` with no shift. It
     needs input up to :attr:`delay_ms` after that time (2 ms; longer only where the lower
     Nyquist frequency is so low that the transition band would take more than 15 % of it:
-    4.2 ms at 8 kHz) and emits each output as soon as that has arrived. Each output is computed from
-    the same samples with the same weights whatever the chunking, in float64 and rounded to
-    float32, so any chunking gives :func:`resample` ``(low_delay=True)``'s samples; total
-    output ``round(n_in * sr_out / sr_in)`` samples, as soxr's.
+    4.2 ms at 8 kHz) and emits each output as soon as that has arrived. Each output is
+    computed from the same samples with the same weights whatever the chunking, in float64
+    and rounded to float32, so any chunking gives :func:`resample` ``(low_delay=True)``'s
+    samples bit for bit; ``round(n_in * sr_out / sr_in)`` samples in all, as soxr gives.
+    Passband ripple and stopband: 80 dB (1e-4); soxr's high quality is better (~3e-7 on a
+    tone) and passes more of the band (to 91 % of the Nyquist frequency; this to 85-90 %).
     """
 
     def __init__(self, sr_in: int, sr_out: int = SAMPLE_RATE) -> None:
@@ -146,10 +148,11 @@ class StreamResampler:
         buf = self._buf
         if need > len(buf):
             buf = np.concatenate([buf, np.zeros(need - len(buf))])
-        out = np.empty((q1 - q0, fir.up))
+        pieces = []
         for b0 in range(q0, q1, _RESAMPLE_BLOCK):
             b1 = min(b0 + _RESAMPLE_BLOCK, q1)
             nq = b1 - b0
+            out = np.empty((nq, fir.up))
             for p0, p1, lo, w in fir.groups:
                 # rows[q] = the group's inputs of period b0 + q: whole periods of the input
                 # side by side (a view when the group reads less than one period)
@@ -162,8 +165,9 @@ class StreamResampler:
                     rows = np.empty((nq, nb * fir.down))
                     for c in range(nb):
                         rows[:, c * fir.down : (c + 1) * fir.down] = x[c : c + nq]
-                np.matmul(rows[:, : len(w)], w, out=out[b0 - q0 : b1 - q0, p0:p1])
-        y = out.reshape(-1)[j0 - q0 * fir.up : upto - q0 * fir.up].astype(np.float32)
+                np.matmul(rows[:, : len(w)], w, out=out[:, p0:p1])
+            pieces.append(out.astype(np.float32).reshape(-1))
+        y = np.concatenate(pieces)[j0 - q0 * fir.up : upto - q0 * fir.up]
         self._n_out = upto
         keep = (upto // fir.up) * fir.down + fir.lo  # first input the next outputs read
         self._buf = self._buf[keep - self._start :].copy()

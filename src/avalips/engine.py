@@ -21,20 +21,7 @@ from avalips.errors import AvalipsError
 
 State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
 
-_TIME_BLOCK = 64  # frames per convolution block offline
 _STEP_FRAMES = 2  # run_stream of at most this many frames goes frame by frame
-_CONV_THREAD = True  # offline: convolve ahead in a second thread
-_POOL = None
-
-
-def _pool():
-    """The one worker thread that convolves ahead of the recurrence (started on first use)."""
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL = ThreadPoolExecutor(1, thread_name_prefix="avalips-engine")
-    return _POOL
 
 
 def _fold_conv(t: dict[str, np.ndarray], layer: int) -> tuple[np.ndarray, np.ndarray]:
@@ -109,30 +96,20 @@ class Engine:
     def _sequence(self, raw: np.ndarray, state: State, name: str) -> tuple[np.ndarray, State]:
         """raw [T, F] of one stream, its state → (LSTM outputs [T, H], state after frame T-1).
 
-        The convolutions and the LSTM's input products run over blocks of frames; only the
-        recurrence loops frame by frame. On long inputs the convolutions of the next blocks
-        run in a second thread (BLAS releases the GIL) while this one runs the recurrence.
+        The convolutions and the LSTM's input products run over all frames at once; only
+        the recurrence loops frame by frame. (Measured: cutting the frames into blocks, or
+        convolving ahead in a second thread, made it no faster.)
         """
         raw = self._check_raw(raw, 2, name)
         if state[-1].shape[0] != 1:
             raise ValueError(f"{name} runs one stream; the state holds {state[-1].shape[0]}")
         n_t = raw.shape[0]
         conv_bufs = [buf[0] for buf in state[:-2]]  # the last k-1 inputs of each layer
+        gates_x = self._conv_block(raw, conv_bufs)
         out = np.empty((n_t + 1, self._hidden), np.float32)  # row 0: h before the first frame
         out[0] = state[-2][0]
         cell = state[-1][0].copy()
-        starts = range(0, n_t, _TIME_BLOCK)
-        if len(starts) > 1 and _CONV_THREAD:
-            # one worker, tasks in order: each block's convolution continues the buffers
-            futures = [
-                _pool().submit(self._conv_block, raw[s : s + _TIME_BLOCK], conv_bufs)
-                for s in starts
-            ]
-            gx_blocks = (f.result() for f in futures)
-        else:
-            gx_blocks = (self._conv_block(raw[s : s + _TIME_BLOCK], conv_bufs) for s in starts)
-        for s, gates_x in zip(starts, gx_blocks, strict=True):
-            self._recurrence(gates_x, out[s : s + len(gates_x) + 1], cell)
+        self._recurrence(gates_x, out, cell)
         new_state = [buf[None].copy() for buf in conv_bufs]
         new_state += [out[n_t][None].copy(), cell[None]]
         return out[1:], tuple(new_state)
