@@ -51,14 +51,16 @@ def main() -> None:
     venv = work / "venv"
     if not (venv / "bin" / "python").exists():
         subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-        subprocess.run(
-            [str(venv / "bin" / "pip"), "install", "-q", "--upgrade", "pip"], check=True
-        )
+        subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--upgrade", "pip"], check=True)
         subprocess.run([str(venv / "bin" / "pip"), "install", "-q", str(ROOT)], check=True)
     size = _du(venv)
     print(f"light venv size: {size / 1e6:.1f} MB (target < 150 MB)")
-    no_torch = subprocess.run([str(venv / "bin" / "python"), "-c", "import torch"],
-                              capture_output=True).returncode != 0
+    no_torch = (
+        subprocess.run(
+            [str(venv / "bin" / "python"), "-c", "import torch"], capture_output=True
+        ).returncode
+        != 0
+    )
     print(f"torch importable in light venv: {'no' if no_torch else 'YES (wrong)'}")
     full = ROOT / ".venv"
     if full.exists():
@@ -72,14 +74,28 @@ def main() -> None:
     for label, py, engine in runs:
         if not py.exists():
             continue
-        cmd = [str(py), "-m", "avalips", "animate", str(JFK), "-o", str(out / f"{label}.json"),
-               "--no-progress", "--engine", engine]
+        cmd = [
+            str(py),
+            "-m",
+            "avalips",
+            "animate",
+            str(JFK),
+            "-o",
+            str(out / f"{label}.json"),
+            "--no-progress",
+            "--engine",
+            engine,
+        ]
         _time_cmd(cmd, 1, work)  # warm the file cache
         times = _time_cmd(cmd, args.runs, work)
         results[label] = statistics.median(times)
-        print(f"cold start + animate jfk.wav ({label}): {results[label]:.2f} s median of {args.runs}")
+        print(
+            f"cold start + animate jfk.wav ({label}): {results[label]:.2f} s median of {args.runs}"
+        )
     if len(results) == 2:
-        print(f"cold start ratio full/light: {results['full'] / results['light']:.1f}x (target >= 3x)")
+        print(
+            f"cold start ratio full/light: {results['full'] / results['light']:.1f}x (target >= 3x)"
+        )
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
 

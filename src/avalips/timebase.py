@@ -37,7 +37,7 @@ def n_frames(n_samples: int) -> int:
 
 
 def frame_window(t: int) -> tuple[int, int]:
-    """Sample range ``[start, end)`` of frame ``t``'s analysis window (may reach outside the clip)."""
+    """Sample range ``[start, end)`` of frame ``t``'s analysis window (may pass the clip's ends)."""
     return t * HOP - HISTORY, t * HOP + LOOKAHEAD
 
 
