@@ -455,7 +455,9 @@ def _pipeline(stream: _Stream, chunks: Iterable[np.ndarray], bar) -> list[np.nda
 
     Two stages overlap on two cores: a worker thread analyses piece ``k + 1`` (resampling,
     features) while this thread runs piece ``k`` through the network and post-processing.
-    Each stage keeps its own order, so the result is the sequential one, bit for bit.
+    Each stage keeps its own order, so the result is the sequential one, bit for bit. The
+    overlap is partial: BLAS and numpy's large loops release the GIL, numpy's FFT does not
+    (measured: two threads of rfft run no faster than one).
     """
     pool = _analysis_pool()
     weights: list[np.ndarray] = []
@@ -481,7 +483,7 @@ _POOL = None
 
 
 def _analysis_pool():
-    """The worker thread of :func:`_pipeline` (numpy's FFT and BLAS release the GIL)."""
+    """The worker thread of :func:`_pipeline`."""
     global _POOL
     if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
