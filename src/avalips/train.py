@@ -54,8 +54,12 @@ class TrainConfig:
     grad_clip: float = 0.0  # 0: off
     # losses
     phoneme_reg: bool = True
-    lambda1: float = 1.0
-    lambda2: float = 1.0
+    # DESIGN step 8 says 1.0 and 1.0 "to be tuned on validation". L_land is in avatar units
+    # (metres for the default avatar: IOD 0.089) and L_ph in nats, so at 1.0 the phoneme terms
+    # outweigh the landmarks ~100:1 and training stalls at 2.15 % IOD on GRID s1 validation.
+    # 0.001 evaluated best on validation (docs/report/experiments.md); it is the default.
+    lambda1: float = 1e-3
+    lambda2: float = 1e-3
     # network (DESIGN step 7)
     conv_layers: int = 4
     kernel_size: int = 3
