@@ -135,3 +135,46 @@ def test_refuses_bad_data_before_training(tmp_path):
     with pytest.raises(AvalipsError, match="split is empty"):
         _run(tmp_path, name="c", store=make_store(n_utt=2))
     assert not (tmp_path / "run").exists() and not (tmp_path / "b").exists()
+
+
+_DDP_SCRIPT = """
+import sys
+sys.modules.setdefault("triton", None)
+sys.path.insert(0, {tests!r})
+from _synthetic import FakeAvatar, FakeMap, make_store
+from avalips import train as T
+cfg = T.TrainConfig(channels=8, lstm_hidden=8, conv_layers=2, epochs=3, batch_size=4,
+                    threads=1, val_fraction=0.2, test_fraction=0.1, early_stop=100)
+T.train("synthetic", {run!r}, config=cfg, avatar=FakeAvatar(), viseme_set=FakeMap(),
+        progress=False, store=make_store(n_utt=13))
+"""
+
+
+@pytest.mark.slow
+def test_two_process_ddp_on_cpu_with_uneven_batches(tmp_path):
+    """torchrun with 2 CPU processes (gloo): 9 training utterances in batches of 4 give 3
+    batches, which the ranks can only share after padding; unpadded, rank 1 would wait forever
+    in the last all-reduce. Rank 0 alone writes the run folder."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "ddp.py"
+    run = tmp_path / "run"
+    script.write_text(_DDP_SCRIPT.format(tests=str(Path(__file__).parent), run=str(run)))
+    import socket
+
+    with socket.socket() as s:  # torchrun's --master_port=0 never rendezvouses: pick one
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+           f"--master_port={port}", str(script)]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    log = T.read_log(run / "log.csv")
+    assert [r["epoch"] for r in log] == [0, 1, 2]
+    from avalips.checkpoint import load_checkpoint
+
+    assert load_checkpoint(run / "best").training["utterances"]["train"] == 9

@@ -502,7 +502,9 @@ def train(
 
     tqdm = require("tqdm", "train").tqdm
     writer = _tensorboard(run_dir) if rank == 0 else None
-    rng = np.random.default_rng(cfg.seed + 1000 * start_epoch + rank)
+    rng = np.random.default_rng(cfg.seed + 1000 * start_epoch + rank)  # augmentation draws
+    # Every rank must see the same permutation, or their shards overlap and miss utterances.
+    order_rng = np.random.default_rng(cfg.seed + 1000 * start_epoch)
     lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
     training_summary = {
         "prepared": str(prepared),
@@ -523,9 +525,13 @@ def train(
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         model.train()
-        order = rng.permutation(len(train_u))
+        order = order_rng.permutation(len(train_u))
         batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
-        batches = batches[rank::world]
+        if world > 1:
+            # DDP all-reduces every backward pass: ranks must run equally many batches, so the
+            # shards are padded with the epoch's first batches (as DistributedSampler pads).
+            batches += batches[: -len(batches) % world]
+            batches = batches[rank::world]
         sums = {"loss": 0.0, "land": 0.0, "phone": 0.0, "reg": 0.0}
         frames = 0
         pbar = tqdm(
