@@ -424,7 +424,8 @@ def _default() -> Checkpoint:
     return tiny_random()
 
 
-MODEL_NAMES = ("default", "tiny-random")
+FAST_MODEL_DIR = DATA_MODELS / "fast"  # the smaller GRID model: 3 x 128 channels, LSTM 128
+MODEL_NAMES = ("default", "fast", "tiny-random")
 
 
 def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") -> Checkpoint:
@@ -439,5 +440,7 @@ def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") ->
         return tiny_random()
     if path_or_name == "default":
         return _default()
+    if path_or_name == "fast":
+        return _load_folder(FAST_MODEL_DIR, "fast")
     path = Path(path_or_name)
     return _load_folder(path, path.name)

@@ -428,18 +428,22 @@ def _best_sigma(items, P, C) -> float:
 
 
 def latency(net, ckpt, frames: int = 200) -> dict:
-    """Algorithmic lookahead + measured compute per frame (streaming step, batch 1, one thread)."""
-    import torch
+    """Algorithmic lookahead + measured compute per frame: the median over ``frames`` steps of
+    the engine that inference runs (the numpy engine, batch 1), so a busy machine's stalls do
+    not masquerade as compute. ``net`` is unused (kept for callers)."""
+    from avalips.engine import Engine
 
-    x = torch.zeros(1, ckpt.config.n_features)
-    state = net.init_state(1)
-    with torch.no_grad():
-        for _ in range(10):
-            _, state = net.step(x, state)
+    engine = Engine(ckpt)
+    x = np.zeros((1, ckpt.config.n_features), np.float32)
+    state = engine.init_state(1)
+    for _ in range(10):
+        _, state = engine.step(x, state)
+    times = []
+    for _ in range(frames):
         t0 = time.perf_counter()
-        for _ in range(frames):
-            _, state = net.step(x, state)
-        per = (time.perf_counter() - t0) / frames
+        _, state = engine.step(x, state)
+        times.append(time.perf_counter() - t0)
+    per = float(np.median(times))
     return {
         "lookahead_ms": LOOKAHEAD_MS,
         "compute_ms": 1000 * per,
