@@ -183,7 +183,7 @@ def test_unreadable_files(tmp_path):
     with pytest.raises(AvalipsError, match=r"no such file or folder") as info:
         load_checkpoint(tmp_path / "nothing")
     assert str(tmp_path / "nothing") in str(info.value)
-    with pytest.raises(AvalipsError, match=r"model defualt: .*names: default, tiny-random"):
+    with pytest.raises(AvalipsError, match=r"model defualt: .*names: default, fast, tiny-random"):
         load_checkpoint("defualt")
     folder = _corrupt(tmp_path)
     (folder / CONFIG_FILE).write_text('{"format": "avalips.model", "vers')
