@@ -68,6 +68,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="BLAS threads (before numpy loads)")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--max-streams", type=int, default=1000)
+    ap.add_argument("--model", help="a model name or folder (default: the DESIGN-size default)")
     args = ap.parse_args()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
@@ -78,7 +79,12 @@ def main() -> None:
     from avalips.inference import BatchedStreamer, Streamer, animate
 
     tmp = Path(tempfile.mkdtemp(prefix="avalips-bench-"))
-    ckpt, label = _design_model(tmp)
+    if args.model:
+        from avalips.checkpoint import load_checkpoint
+
+        ckpt, label = load_checkpoint(args.model), args.model
+    else:
+        ckpt, label = _design_model(tmp)
     print(f"model: {label}, sha256 {ckpt.sha256[:12]}; BLAS threads: {args.threads}")
     x, rate = sf.read(LONG, dtype="float32", frames=int(args.seconds * 16000))
     clip = tmp / "clip.flac"
