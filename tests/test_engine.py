@@ -221,3 +221,59 @@ def test_engine_accepts_names_and_folders(design):
     _, ckpt = design
     assert Engine(ckpt.path).ckpt.sha256 == ckpt.sha256
     assert Engine("tiny-random").ckpt is load_checkpoint("tiny-random")
+
+
+@pytest.fixture(scope="module")
+def delayed(tmp_path_factory, speech):
+    """A random 3 x 32 model with delay_frames = 2 (50 ms lookahead) saved from torch."""
+    net = _random_net(ModelConfig(conv_layers=3, channels=32, lstm_hidden=24, delay_frames=2))
+    feats = speech[1]
+    ckpt = save_checkpoint(
+        tmp_path_factory.mktemp("ckpt") / "delayed",
+        net.cfg,
+        net.state_tensors(),
+        viseme_map=tiny_random().viseme_map,
+        feature_mean=feats.mean(0),
+        feature_std=feats.std(0) + 1e-3,
+    )
+    assert load_checkpoint(ckpt.path).config.delay_frames == 2
+    return net, ckpt
+
+
+def test_delayed_engine_equals_torch_offline_streaming_and_batched(delayed, speech):
+    net, ckpt = delayed
+    raw = speech[1]
+    want, want_p = _torch_alpha(net, ckpt, raw)
+    assert want.std(axis=0).max() > 0.005  # 500 x TOL: the match is not trivial
+    engine = Engine(ckpt)
+    assert engine.delay_frames == 2
+    got = engine.run(raw)
+    assert got.shape == want.shape and np.abs(got - want).max() <= TOL
+    assert np.abs(engine.phone_probs(raw) - want_p).max() <= TOL
+    # lead_in: frames 0 and 1, as torch's
+    lead, state = engine.lead_in(1)
+    t_lead, t_state = net.lead_in(1)
+    assert lead.shape == (1, 2, 15) and np.abs(lead[0] - want[:2]).max() <= TOL
+    assert np.abs(lead - t_lead.detach().numpy()).max() <= TOL
+    for a, b in zip(state, t_state, strict=True):
+        assert np.abs(a - b.detach().numpy()).max() <= TOL
+    # run_stream in chunks after the lead-in: feature frame j gives frame j + 2
+    parts, i = [lead[0]], 0
+    for n in (1, 7, 0, 30, 2, len(raw)):
+        alpha, state = engine.run_stream(raw[i : i + n], state)
+        parts.append(alpha)
+        i += n
+    assert np.abs(np.concatenate(parts)[: len(raw)] - want).max() <= TOL
+    # two streams in one batch, step by step
+    both = np.stack([raw, raw[::-1]], axis=1)
+    lead2, state2 = engine.lead_in(2)
+    out = [lead2[:, 0], lead2[:, 1]]
+    for frame in both[:-2]:
+        alpha, state2 = engine.step(frame, state2)
+        out.append(alpha)
+    out = np.array(out)
+    assert np.abs(out[:, 0] - want).max() <= TOL
+    assert np.abs(out[:, 1] - engine.run(raw[::-1].copy())).max() <= TOL
+    # and d = 0: lead_in is init_state with no frames
+    lead0, s0 = Engine(tiny_random()).lead_in(3)
+    assert lead0.shape == (3, 0, 15) and all(not s.any() for s in s0)

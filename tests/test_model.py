@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from avalips.checkpoint import ModelConfig
@@ -171,3 +173,62 @@ def test_state_tensors_round_trip():
     x = torch.randn(1, 9, 65)
     with torch.no_grad():
         torch.testing.assert_close(again(x)[0], net(x)[0], atol=0, rtol=0)
+
+
+DELAYED = ModelConfig(conv_layers=3, channels=24, lstm_hidden=20, delay_frames=2)
+
+
+def test_delay_config():
+    assert [ModelConfig(delay_frames=d).lookahead_ms for d in range(4)] == [130, 90, 50, 10]
+    cfg_dict = ModelConfig().to_dict()
+    del cfg_dict["delay_frames"]  # a checkpoint from before the option
+    assert ModelConfig.from_dict(cfg_dict).delay_frames == 0
+    with pytest.raises(AvalipsError, match="delay_frames must be a non-negative"):
+        ModelConfig(delay_frames=-1)
+    with pytest.raises(AvalipsError, match="delay_frames 4 exceeds the 130 ms lookahead"):
+        ModelConfig(delay_frames=4)
+
+
+def test_delayed_frame_t_sees_features_up_to_t_minus_d_only():
+    """With d = 2, alpha[t] is the d = 0 network's alpha[t - 2] on the same weights, after
+    two zero frames: it changes when x[t - 2] changes and not when x[t - 1] does."""
+    net = _random_net(DELAYED)
+    plain = AvalipsNet(dataclasses.replace(DELAYED, delay_frames=0))
+    plain.load_state_dict(net.state_dict())
+    plain.eval()
+    x = torch.randn(2, 30, 65)
+    with torch.no_grad():
+        alpha, logp = net(x)
+        assert alpha.shape == (2, 30, 15) and logp.shape == (2, 30, 15)
+        zeros = torch.zeros(2, 2, 65)
+        want, want_p = plain(torch.cat([zeros, x[:, :-2]], dim=1))
+        torch.testing.assert_close(alpha, want, atol=1e-6, rtol=0)
+        torch.testing.assert_close(logp, want_p, atol=1e-6, rtol=0)
+        for t in (3, 17):
+            x2 = x.clone()
+            x2[:, t - 1 :] = torch.randn_like(x2[:, t - 1 :]) * 10  # x[t-1] and later
+            torch.testing.assert_close(net(x2)[0][:, : t + 1], alpha[:, : t + 1], atol=1e-6, rtol=0)
+            x3 = x.clone()
+            x3[:, t - 2] += 5.0
+            assert (net(x3)[0][:, t] - alpha[:, t]).abs().max() > 1e-4
+        short = net(x[:, :1])[0]  # shorter than the delay: still T frames out
+        assert short.shape == (2, 1, 15)
+
+
+def test_delayed_step_after_lead_in_equals_forward():
+    """Streaming: lead_in gives frames 0..d-1; then consuming feature frame j gives j + d."""
+    net = _random_net(DELAYED, seed=2)
+    x = torch.randn(3, 25, 65) * 2
+    with torch.no_grad():
+        alpha, _ = net(x)
+        lead, state = net.lead_in(3)
+        assert lead.shape == (3, 2, 15)
+        outs = [lead[:, 0], lead[:, 1]]
+        for j in range(x.shape[1] - 2):
+            a, state = net.step(x[:, j], state)
+            outs.append(a)
+        plain_lead, plain_state = _random_net(SMALL).lead_in(3)
+        assert plain_lead.shape == (3, 0, 15)
+        assert all(torch.equal(s, torch.zeros_like(s)) for s in plain_state)
+    assert alpha.std(dim=1).mean() > 0.005
+    torch.testing.assert_close(torch.stack(outs, dim=1), alpha, atol=1e-5, rtol=0)

@@ -178,3 +178,15 @@ def test_two_process_ddp_on_cpu_with_uneven_batches(tmp_path):
     from avalips.checkpoint import load_checkpoint
 
     assert load_checkpoint(run / "best").training["utterances"]["train"] == 9
+
+
+def test_delay_frames_option_reaches_the_model_config():
+    cfg = T.parse_overrides(["--delay-frames=2", "--channels=16"])
+    assert cfg.delay_frames == 2
+    model_cfg = cfg.model_config(15)
+    assert model_cfg.delay_frames == 2 and model_cfg.lookahead_ms == 50
+    assert T.TrainConfig().model_config(15).delay_frames == 0
+    with pytest.raises(AvalipsError, match="--delay-frames must lie in"):
+        T.parse_overrides(["--delay-frames=4"])
+    with pytest.raises(AvalipsError, match="--delay-frames must lie in"):
+        T.parse_overrides(["--delay-frames=-1"])

@@ -35,7 +35,7 @@ import numpy as np
 
 from avalips.errors import AvalipsError
 from avalips.phonemes import DEFAULT_MAP, VisemeMap, load_viseme_map
-from avalips.timebase import LOOKAHEAD_MS
+from avalips.timebase import HOP_MS, LOOKAHEAD_MS
 
 FORMAT = "avalips.model"
 VERSION = 1
@@ -61,6 +61,9 @@ class ModelConfig:
     lstm_hidden: int = 256
     n_classes: int = 15  # N + 1 viseme classes, class 0 silence
     phoneme_head: bool = True
+    # Frame t is predicted from feature frames <= t - delay_frames only: each frame of delay
+    # buys one hop (40 ms) of latency off the 130 ms lookahead. 0 in checkpoints without it.
+    delay_frames: int = 0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -70,12 +73,22 @@ class ModelConfig:
                     raise AvalipsError(
                         f"model config: {f.name} must be true or false, not {value!r}"
                     )
+            elif f.name == "delay_frames":
+                if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                    raise AvalipsError(
+                        f"model config: delay_frames must be a non-negative integer, not {value!r}"
+                    )
             elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise AvalipsError(
                     f"model config: {f.name} must be a positive integer, not {value!r}"
                 )
         if self.n_classes < 2:
             raise AvalipsError(f"model config: n_classes must be at least 2, not {self.n_classes}")
+        if LOOKAHEAD_MS - HOP_MS * self.delay_frames < 0:
+            raise AvalipsError(
+                f"model config: delay_frames {self.delay_frames} exceeds the {LOOKAHEAD_MS} ms "
+                f"lookahead (at most {LOOKAHEAD_MS // HOP_MS} frames of {HOP_MS} ms)"
+            )
 
     @property
     def context_frames(self) -> int:
@@ -88,8 +101,9 @@ class ModelConfig:
 
     @property
     def lookahead_ms(self) -> int:
-        """Audio after a frame's time that its output depends on (the feature window's)."""
-        return LOOKAHEAD_MS
+        """Audio after a frame's time that its output depends on: the feature window's 130 ms
+        less one hop per frame of :attr:`delay_frames`."""
+        return LOOKAHEAD_MS - HOP_MS * self.delay_frames
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -425,7 +439,8 @@ def _default() -> Checkpoint:
 
 
 FAST_MODEL_DIR = DATA_MODELS / "fast"  # the smaller GRID model: 3 x 128 channels, LSTM 128
-MODEL_NAMES = ("default", "fast", "tiny-random")
+LOWLAT50_MODEL_DIR = DATA_MODELS / "lowlat50"  # "fast" trained with delay_frames=2: 50 ms
+MODEL_NAMES = ("default", "fast", "lowlat50", "tiny-random")
 
 
 def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") -> Checkpoint:
@@ -442,5 +457,7 @@ def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") ->
         return _default()
     if path_or_name == "fast":
         return _load_folder(FAST_MODEL_DIR, "fast")
+    if path_or_name == "lowlat50":
+        return _load_folder(LOWLAT50_MODEL_DIR, "lowlat50")
     path = Path(path_or_name)
     return _load_folder(path, path.name)

@@ -8,6 +8,12 @@ LSTM's input projection for all frames at once, so only the LSTM recurrence loop
 Streaming state: a tuple ``(conv_0, …, conv_{L-1}, h, c)`` of float32 arrays, batch first,
 laid out as the torch model's (``conv_l [B, k-1, in_l]`` oldest first, ``h, c [B, H]``), so
 streams can be stacked or split along axis 0.
+
+Delay (``delay_frames = d``, as ``model.AvalipsNet``): ``run`` gives output frame ``t`` from
+feature frames ``<= t - d``. In streaming, :meth:`Engine.lead_in` gives output frames
+``0 … d-1`` and the state after them (``d`` steps of the features' mean, the zero vector
+once normalised); from there ``step`` and ``run_stream`` consuming feature frame ``j`` yield
+output frame ``j + d``.
 """
 
 from __future__ import annotations
@@ -55,6 +61,7 @@ class Engine:
         t = self.ckpt.tensors
         self.config = cfg
         self.n_classes = cfg.n_classes
+        self.delay_frames = cfg.delay_frames
         self._k = cfg.kernel_size
         self._mean = self.ckpt.feature_mean.astype(np.float32)
         self._inv_std = (1.0 / self.ckpt.feature_std.astype(np.float64)).astype(np.float32)
@@ -166,8 +173,16 @@ class Engine:
 
     def run(self, raw_features: np.ndarray) -> np.ndarray:
         """raw_features [T, n_features] (unnormalised) → alpha [T, C] on the simplex."""
-        h, _ = self._sequence(raw_features, self.init_state(1), "Engine.run")
+        h, _ = self._sequence(self._delayed(raw_features), self.init_state(1), "Engine.run")
         return _softmax(h @ self._w_alpha + self._b_alpha)
+
+    def _delayed(self, raw: np.ndarray) -> np.ndarray:
+        """``raw`` shifted right by ``delay_frames`` (the mean in front), length kept."""
+        d = self.delay_frames
+        if not d:
+            return raw
+        raw = self._check_raw(raw, 2, "Engine.run")
+        return np.concatenate([np.broadcast_to(self._mean, (d, raw.shape[1])), raw])[: len(raw)]
 
     def run_stream(self, raw_features: np.ndarray, state: State) -> tuple[np.ndarray, State]:
         """Like ``run`` but continuing a one-stream ``state`` (batch 1): → (alpha [T, C],
@@ -187,7 +202,8 @@ class Engine:
         """raw_features [T, n_features] → the phoneme head's probabilities p [T, C]."""
         if self._w_phone is None:
             raise AvalipsError(f"model {self.ckpt.name}: has no phoneme head")
-        h, _ = self._sequence(raw_features, self.init_state(1), "Engine.phone_probs")
+        raw = self._delayed(raw_features)
+        h, _ = self._sequence(raw, self.init_state(1), "Engine.phone_probs")
         return _softmax(h @ self._w_phone + self._b_phone)
 
     # ---------------------------------------------------------------- streaming
@@ -197,6 +213,16 @@ class Engine:
         k, h = self._k, self._hidden
         bufs = [np.zeros((batch, k - 1, n), np.float32) for n in self._n_in]
         return (*bufs, np.zeros((batch, h), np.float32), np.zeros((batch, h), np.float32))
+
+    def lead_in(self, batch: int = 1) -> tuple[np.ndarray, State]:
+        """The first ``delay_frames`` outputs ``[B, d, C]`` of every stream and the state
+        after them: where a stream starts (``init_state`` when ``d = 0``)."""
+        state = self.init_state(batch)
+        alpha = np.empty((batch, self.delay_frames, self.n_classes), np.float32)
+        mean = np.broadcast_to(self._mean, (batch, self.config.n_features))
+        for i in range(self.delay_frames):
+            alpha[:, i], state = self.step(mean, state)
+        return alpha, state
 
     def step(self, raw: np.ndarray, state: State) -> tuple[np.ndarray, State]:
         """One frame per stream: raw [B, n_features] → (alpha [B, C], new state).

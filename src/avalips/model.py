@@ -8,6 +8,13 @@ same network with numpy from the same checkpoint.
 Streaming state: a tuple ``(conv_0, …, conv_{L-1}, h, c)``; ``conv_l [B, k-1, in_l]`` holds the
 last ``k-1`` inputs of conv layer ``l``, oldest first (zeros at the start, as the left padding
 of ``forward``); ``h, c [B, H]`` are the LSTM's.
+
+Delay (``cfg.delay_frames = d``, the low-latency models): output frame ``t`` sees feature
+frames ``<= t - d`` only. ``forward`` puts ``d`` zero frames (normalised space) in front of
+the input and drops its last ``d`` frames, so the output keeps the input's length. In
+streaming, :meth:`AvalipsNet.lead_in` gives output frames ``0 … d-1`` (``d`` steps of zero
+vectors) and the state after them; then consuming feature frame ``j`` yields output frame
+``j + d``.
 """
 
 from __future__ import annotations
@@ -43,6 +50,9 @@ class AvalipsNet(nn.Module):
 
     def _hidden(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, T, F] normalised features → LSTM outputs [B, T, H]."""
+        d = self.cfg.delay_frames
+        if d:
+            x = torch.cat([x.new_zeros(x.shape[0], d, x.shape[2]), x], dim=1)[:, : x.shape[1]]
         y = x.transpose(1, 2)
         for conv, bn in zip(self.conv, self.bn, strict=True):
             # Left padding only: frame t sees frames t-k+1..t, never later ones.
@@ -66,6 +76,19 @@ class AvalipsNet(nn.Module):
         n_in = [cfg.n_features] + [cfg.channels] * (cfg.conv_layers - 1)
         bufs = [p.new_zeros(batch, k - 1, i) for i in n_in]
         return (*bufs, p.new_zeros(batch, cfg.lstm_hidden), p.new_zeros(batch, cfg.lstm_hidden))
+
+    def lead_in(self, batch: int = 1) -> tuple[torch.Tensor, State]:
+        """The first ``delay_frames`` outputs ``[B, d, C]`` (``d`` steps of zero vectors, as
+        ``forward``'s delay padding) and the state after them; ``init_state`` when ``d = 0``."""
+        state = self.init_state(batch)
+        zero = self.alpha_head.weight.new_zeros(batch, self.cfg.n_features)
+        alphas = []
+        for _ in range(self.cfg.delay_frames):
+            alpha, state = self.step(zero, state)
+            alphas.append(alpha)
+        if not alphas:
+            return zero.new_zeros(batch, 0, self.cfg.n_classes), state
+        return torch.stack(alphas, dim=1), state
 
     def step(self, x: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
         """One frame: x [B, n_features] normalised, state → (alpha [B, C], new state).

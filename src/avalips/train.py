@@ -30,7 +30,7 @@ import numpy as np
 
 from avalips.errors import AvalipsError, require
 from avalips.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets
-from avalips.timebase import FPS
+from avalips.timebase import FPS, HOP_MS, LOOKAHEAD_MS
 
 MOUTH = slice(48, 68)  # 0-based mouth landmarks of the 68-point markup
 EYE_OUTER = (36, 45)  # outer eye corners, for the inter-ocular distance
@@ -65,6 +65,7 @@ class TrainConfig:
     kernel_size: int = 3
     channels: int = 256
     lstm_hidden: int = 256
+    delay_frames: int = 0  # predict frame t from feature frames <= t - d: lookahead 130 - 40 d ms
     # targets (DESIGN step 6)
     normalisation: str = "rest"
     align: str = "rigid"
@@ -96,6 +97,7 @@ class TrainConfig:
             lstm_hidden=self.lstm_hidden,
             n_classes=n_classes,
             phoneme_head=self.phoneme_reg,
+            delay_frames=self.delay_frames,
         )
 
 
@@ -142,6 +144,11 @@ def _check_config(cfg: TrainConfig) -> None:
     for name in ("lr", "batch_size", "epochs", "channels", "lstm_hidden", "conv_layers"):
         if getattr(cfg, name) <= 0:
             raise AvalipsError(f"--{name} must be positive")
+    if not 0 <= HOP_MS * cfg.delay_frames <= LOOKAHEAD_MS:
+        raise AvalipsError(
+            f"--delay-frames must lie in [0, {LOOKAHEAD_MS // HOP_MS}] "
+            f"(each frame takes {HOP_MS} ms off the {LOOKAHEAD_MS} ms lookahead)"
+        )
     if not (0 <= cfg.val_fraction < 1 and 0 <= cfg.test_fraction < 1):
         raise AvalipsError("--val-fraction and --test-fraction must lie in [0, 1)")
 
@@ -445,7 +452,8 @@ def train(
         diff = [
             k
             for k in resolved["train"]
-            if k not in RESUMABLE and old.get("train", {}).get(k) != resolved["train"][k]
+            if k not in RESUMABLE
+            and old.get("train", {}).get(k, getattr(TrainConfig(), k)) != resolved["train"][k]
         ]
         if diff:
             raise AvalipsError(f"{run_dir}: cannot resume with other options ({', '.join(diff)})")
