@@ -158,3 +158,31 @@ def test_cli_animate_default_is_the_packaged_sample(tmp_path):
     rows = out.read_text().splitlines()
     want = n_frames(len(audio_mod.load_audio(audio_mod.sample_path())))
     assert len(rows) == want + 1 and rows[0].startswith("time_s,viseme_sil,viseme_PP")
+
+
+def test_delayed_model_offline_equals_streaming_and_keeps_the_frame_count(speech_dir, tmp_path):
+    """The 50 ms model (delay_frames = 2) on real speech: streamed in random chunk sizes it
+    gives the offline weights, as many frames as the audio has, and records its lookahead."""
+    path = speech_dir / "arctic_a0009.wav"
+    x, rate = sf.read(path, dtype="float32")
+    kw = {"model": "lowlat50", "avatar": None, "smoothing_ms": 40.0}
+    offline = animate(path, **kw)
+    assert offline.n_frames == n_frames(len(audio_mod.load_audio(path)))
+    assert offline.lookahead_ms == 50
+    rng = np.random.default_rng(11)
+    for _ in range(2):
+        chunks = rng.integers(1, 4000, size=len(x) // 1500).tolist()
+        np.testing.assert_allclose(_stream(x, rate, chunks, **kw), offline.weights, atol=1e-5)
+    assert (offline.weights.std(axis=0) > 1e-2).any()  # a trained model moving with speech
+    # the network's frame t is the engine's: delayed by two frames against its features
+    x25 = audio_mod.load_audio(path)  # at 25 kHz: no resampler on the path
+    plain = animate(x25, model="lowlat50", avatar=None, silence_gate_db=None)
+    np.testing.assert_allclose(
+        plain.alpha(), Engine("lowlat50").run(audio_mod.features(x25)), atol=1e-5
+    )
+    out = offline.save(tmp_path / "a.json")
+    assert json.loads(out.read_text())["lookahead_ms"] == 50
+    for n in (1, 900, 2100):  # clips shorter than the delay: still n_frames(n) frames
+        clip = np.zeros(n, np.float32)
+        got = _stream(clip, 25000, [], model="lowlat50", avatar=None)
+        assert len(got) == n_frames(n) == animate(clip, model="lowlat50", avatar=None).n_frames

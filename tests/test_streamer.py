@@ -150,3 +150,51 @@ def test_batched_streams_equal_their_own_streamers(speech_dir):
     )
     with pytest.raises(AvalipsError, match="no such open stream"):
         bs.push(ids[0], clips[0][0])
+
+
+def test_delayed_model_frames_come_out_within_one_hop_of_its_shorter_lookahead(speech_dir):
+    """The 50 ms model: frame t comes out once the audio reaches t * 40 + 50 ms (lead-in
+    frames 0 and 1 included), at most a hop later; latency reports 50 ms."""
+    x = sf.read(speech_dir / "english.wav", dtype="float32")[0]
+    from avalips.audio import resample
+
+    x = resample(x, 8000, SAMPLE_RATE)
+    rng = np.random.default_rng(4)
+    s = Streamer(SAMPLE_RATE, model="lowlat50", avatar=None)
+    assert s.lookahead_ms == 50
+    frames, pushed_at, n = _push_all(s, x, rng.integers(1, HOP, size=len(x) // 400))
+    assert len(frames) > 50 and frames[0].index == 0
+    for f, at in zip(frames, pushed_at, strict=True):
+        need = f.index * HOP + LOOKAHEAD - 2 * HOP
+        assert need <= at < need + HOP, (f.index, at)
+    rest = s.flush()
+    pushed = min(n, len(x))
+    assert [f.index for f in frames + rest] == list(range(-(-pushed // HOP)))  # n_frames
+    lat = s.latency
+    assert lat.lookahead_ms == 50 and lat.buffering_ms == 0 and lat.compute_ms > 0
+    assert Streamer(SAMPLE_RATE, **KW).latency.lookahead_ms == 130
+
+
+def test_batched_delayed_streams_equal_their_own_streamers(speech_dir):
+    clips = [sf.read(speech_dir / f, dtype="float32") for f in ("jfk.wav", "english.wav")]
+    clips = [(x[: 2 * r], r) for x, r in clips]
+    kw = {"model": "lowlat50", "avatar": None}
+    bs = BatchedStreamer(16000, **kw)
+    ids = [bs.open(r) for _, r in clips]
+    got = {i: [] for i in ids}
+    rng = np.random.default_rng(6)
+    pos = [0, 0]
+    while any(p < len(x) for p, (x, _) in zip(pos, clips, strict=True)):
+        for k, (sid, (x, _)) in enumerate(zip(ids, clips, strict=True)):
+            n = int(rng.integers(100, 2500))
+            if pos[k] < len(x):
+                bs.push(sid, x[pos[k] : pos[k] + n])
+                pos[k] += n
+        for sid, frames in bs.step().items():
+            got[sid] += frames
+    for sid, (x, r) in zip(ids, clips, strict=True):
+        got[sid] += bs.flush(sid)
+        s = Streamer(r, **kw)
+        want = np.stack([f.weights for f in s.push(x) + s.flush()])
+        assert [f.index for f in got[sid]] == list(range(len(want)))
+        np.testing.assert_allclose(np.stack([f.weights for f in got[sid]]), want, atol=1e-5)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from avalips.errors import AvalipsError
-from avalips.timebase import HOP, LOOKAHEAD_MS, WINDOW
+from avalips.timebase import HOP, WINDOW
 
 MOUTH = np.arange(48, 68)
 EYE_OUTER = (36, 45)
@@ -428,7 +428,7 @@ def _best_sigma(items, P, C) -> float:
 
 
 def latency(net, ckpt, frames: int = 200) -> dict:
-    """Algorithmic lookahead + measured compute per frame: the median over ``frames`` steps of
+    """The model's lookahead + measured compute per frame: the median over ``frames`` steps of
     the engine that inference runs (the numpy engine, batch 1), so a busy machine's stalls do
     not masquerade as compute. ``net`` is unused (kept for callers)."""
     from avalips.engine import Engine
@@ -444,10 +444,11 @@ def latency(net, ckpt, frames: int = 200) -> dict:
         _, state = engine.step(x, state)
         times.append(time.perf_counter() - t0)
     per = float(np.median(times))
+    lookahead = ckpt.config.lookahead_ms  # 130 ms, less 40 ms per frame of delay_frames
     return {
-        "lookahead_ms": LOOKAHEAD_MS,
+        "lookahead_ms": lookahead,
         "compute_ms": 1000 * per,
-        "total_ms": LOOKAHEAD_MS + 1000 * per,
+        "total_ms": lookahead + 1000 * per,
     }
 
 

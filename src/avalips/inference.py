@@ -33,7 +33,7 @@ import numpy as np
 
 from avalips.errors import AvalipsError, require
 from avalips.postprocess import SILENCE_GATE_DB, PostProcess
-from avalips.timebase import FPS, LOOKAHEAD_MS, SAMPLE_RATE, frame_time
+from avalips.timebase import FPS, HOP, LOOKAHEAD, LOOKAHEAD_MS, SAMPLE_RATE, frame_time
 
 ENGINES = ("numpy", "torch")
 CHUNK_SECONDS = 30.0  # offline: audio decoded per piece (bounded memory)
@@ -157,6 +157,11 @@ class _TorchEngine:
     def init_state(self, batch: int = 1):
         return self.net.init_state(batch)
 
+    def lead_in(self, batch: int = 1):
+        with self.torch.no_grad():
+            alpha, state = self.net.lead_in(batch)
+        return alpha.numpy(), state
+
     def step(self, raw: np.ndarray, state):
         with self.torch.no_grad():
             alpha, state = self.net.step(self._norm(raw), state)
@@ -189,6 +194,13 @@ class _Runtime:
                 f"'{self.viseme_map.name}' (choose a model trained on '{viseme_set}')"
             )
         self.engine = _make_engine(self.ckpt, engine)
+        self.delay = self.ckpt.config.delay_frames
+        self.lookahead_ms = self.ckpt.config.lookahead_ms
+        if self.delay and not hasattr(self.engine, "lead_in"):
+            raise AvalipsError(
+                f"model {self.ckpt.name}: delays its output by {self.delay} frames; the engine "
+                f"{type(self.engine).__name__} has no lead_in to start its streams"
+            )
         self.avatar = _load_avatar(avatar)
         if self.avatar is None:  # no avatar: the Oculus/ReadyPlayerMe naming
             targets = [f"viseme_{c}" for c in self.classes[1:]]
@@ -216,6 +228,13 @@ class _Runtime:
                 )
             out[cls] = float(g)
         return out
+
+    def start(self, batch: int = 1) -> tuple[np.ndarray, Any]:
+        """Where a stream starts: the output frames before its first feature frame
+        (``[B, delay, C]``, the engine's ``lead_in``) and the state after them."""
+        if self.delay:
+            return self.engine.lead_in(batch)
+        return np.zeros((batch, 0, len(self.classes)), np.float32), self.engine.init_state(batch)
 
     def advance(self, raw: np.ndarray, state) -> tuple[np.ndarray, Any]:
         """``alpha [k, C]`` of ``k`` consecutive frames of one stream, continuing ``state``."""
@@ -268,7 +287,7 @@ def _runtime(model, avatar, viseme_set, engine) -> _Runtime:
     if isinstance(sha, str) and all(isinstance(k, (str, type(None))) for k in key[1:]):
         # a loaded Checkpoint: the same weights need not be folded again for every call
         norm = (np.asarray(model.feature_mean).tobytes(), np.asarray(model.feature_std).tobytes())
-        key = (sha, str(getattr(model, "path", "")), norm, *key[1:])
+        key = (sha, str(getattr(model, "path", "")), norm, str(model.config), *key[1:])
         if key not in _CKPT_RUNTIMES:
             if len(_CKPT_RUNTIMES) >= 8:
                 _CKPT_RUNTIMES.pop(next(iter(_CKPT_RUNTIMES)))
@@ -306,7 +325,15 @@ def _check_chunk(chunk) -> np.ndarray:
 
 
 class _Stream:
-    """One signal through resampler → features → engine → post-processing."""
+    """One signal through resampler → features → engine → post-processing.
+
+    A model with ``delay_frames = d`` gives output frame ``t`` from feature frame ``t - d``:
+    frames ``0 … d-1`` (the engine's lead-in) are released once the 25 kHz audio reaches
+    their time plus the model's lookahead, as every other frame is; the silence gate of
+    frame ``t`` reads the RMS of feature frame ``t - d`` (0, silence, for the lead-in), the
+    newest audio the frame may see. At the end the ``d`` surplus frames are dropped, so a
+    stream gives as many frames as its feature frames.
+    """
 
     def __init__(self, rt: _Runtime, sample_rate: int, post: dict) -> None:
         from avalips.audio import FeatureStream
@@ -326,7 +353,10 @@ class _Stream:
         )
         self.features.reset()
         self.post.reset()
-        self.state = self.rt.engine.init_state(1)
+        lead, self.state = self.rt.start(1)
+        self.lead = lead[0]  # [d, C] the frames before the first feature frame
+        self.lead_sent = 0
+        self.feature_frames = 0
         self.frames = 0
         self.samples_in = 0
         self.samples_out = 0
@@ -355,15 +385,37 @@ class _Stream:
         self.flushed = True
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
-    def finish(self, alpha: np.ndarray, rms: np.ndarray) -> np.ndarray:
-        """Post-process ``alpha [k, C]`` and pick the output columns: ``[k, K]``."""
+    def lead_ready(self, last: bool = False) -> int:
+        """Lead-in frames due now and not yet sent: frame ``t < d`` is due once the audio
+        reaches ``t * HOP + LOOKAHEAD - d * HOP`` samples (all of them at the ``last``)."""
+        d = len(self.lead)
+        if self.lead_sent == d:
+            return 0
+        if last:
+            return d - self.lead_sent
+        due = (self.samples_out - LOOKAHEAD + d * HOP) // HOP + 1
+        return int(min(max(due, self.lead_sent), d)) - self.lead_sent
+
+    def finish(self, alpha: np.ndarray, rms: np.ndarray, last: bool = False) -> np.ndarray:
+        """``alpha [k, C]`` of the ``k`` feature frames just run → the weights ``[m, K]`` of
+        the output frames now due: lead-in first, the surplus dropped when ``last`` (the
+        frames of :meth:`analyse_end`; not ``flushed``, which the analysis thread sets)."""
+        n_lead = self.lead_ready(last) if len(alpha) == 0 else len(self.lead) - self.lead_sent
+        if n_lead:
+            alpha = np.concatenate([self.lead[self.lead_sent : self.lead_sent + n_lead], alpha])
+            rms = np.concatenate([np.zeros(n_lead, np.float32), rms])
+            self.lead_sent += n_lead
+        self.feature_frames += len(alpha) - n_lead
+        if last:  # as many frames as feature frames
+            keep = max(0, self.feature_frames - self.frames)
+            alpha, rms = alpha[:keep], rms[:keep]
         w = self.post(alpha, rms)[:, self.rt.columns]
         self.frames += len(w)
         return w
 
-    def run(self, feats: np.ndarray, rms: np.ndarray) -> np.ndarray:
+    def run(self, feats: np.ndarray, rms: np.ndarray, last: bool = False) -> np.ndarray:
         alpha, self.state = self.rt.advance(feats, self.state)
-        return self.finish(alpha, rms)
+        return self.finish(alpha, rms, last)
 
 
 def _post_args(rt: _Runtime, smoothing_ms, silence_gate_db, gains, clamp=True) -> dict:
@@ -442,6 +494,7 @@ def animate(
     return Animation(
         weights=np.concatenate(weights).astype(np.float32),
         shapes=list(rt.shapes),
+        lookahead_ms=rt.lookahead_ms,
         viseme_set=rt.viseme_map.name,
         classes=rt.classes,
         model_info=rt.ckpt.info(),
@@ -475,7 +528,7 @@ def _pipeline(stream: _Stream, chunks: Iterable[np.ndarray], bar) -> list[np.nda
     end = pool.submit(stream.analyse_end)
     if pending is not None:
         weights.append(stream.run(*pending.result()))
-    weights.append(stream.run(*end.result()))
+    weights.append(stream.run(*end.result(), last=True))
     return weights
 
 
@@ -586,12 +639,17 @@ class Streamer:
         t0 = time.perf_counter()
         return self._emit(*self._stream.analyse(chunk), t0)
 
+    @property
+    def lookahead_ms(self) -> int:
+        """The model's lookahead: 130 ms, less 40 ms per frame of its ``delay_frames``."""
+        return self._rt.lookahead_ms
+
     def flush(self) -> list[Frame]:
         """End of stream: the remaining frames (the last windows padded with silence)."""
         if self._stream.flushed:
             return []
         t0 = time.perf_counter()
-        return self._emit(*self._stream.analyse_end(), t0)
+        return self._emit(*self._stream.analyse_end(), t0, last=True)
 
     def reset(self) -> None:
         """Forget everything: the next push starts a new stream at frame 0."""
@@ -599,17 +657,20 @@ class Streamer:
 
     @property
     def latency(self) -> Latency:
-        """Lookahead (130 ms), buffering (the resampler's worst hold-back so far: its ~2 ms
-        delay, 0 at 25 kHz) and the median measured compute per frame (resampling, features,
-        network, post-processing) of recent pushes."""
+        """Lookahead (the model's: 130 ms, less for a delayed model), buffering (the
+        resampler's worst hold-back so far: its ~2 ms delay, 0 at 25 kHz) and the median
+        measured compute per frame (resampling, features, network, post-processing) of
+        recent pushes."""
         compute = float(np.median(self._compute)) * 1000 if self._compute else 0.0
-        return Latency(LOOKAHEAD_MS, self._stream.held_ms, compute)
+        return Latency(self._rt.lookahead_ms, self._stream.held_ms, compute)
 
-    def _emit(self, feats: np.ndarray, rms: np.ndarray, t0: float) -> list[Frame]:
-        if len(feats) == 0:
+    def _emit(self, feats: np.ndarray, rms: np.ndarray, t0: float, last=False) -> list[Frame]:
+        if len(feats) == 0 and not self._stream.lead_ready(last):
             return []
         first = self._stream.frames
-        w = self._stream.run(feats, rms)
+        w = self._stream.run(feats, rms, last)
+        if len(w) == 0:
+            return []
         # compute per frame: resampling, features, network and post-processing of this push
         self._compute.append((time.perf_counter() - t0) / len(w))
         return [Frame(first + i, frame_time(first + i), w[i]) for i in range(len(w))]
@@ -723,6 +784,10 @@ class BatchedStreamer:
                     np.concatenate([p[1] for p in parts]),
                 )
                 self._pending[sid] = []
+        for sid, stream in self._streams.items():  # a delayed model's lead-in, when due
+            if sid not in queued and stream.lead_ready():
+                n_in = self._rt.ckpt.config.n_features
+                queued[sid] = (np.zeros((0, n_in), np.float32), np.zeros(0, np.float32))
         return self._run(queued)
 
     def flush(self, sid: int) -> list[Frame]:
@@ -732,7 +797,7 @@ class BatchedStreamer:
         self._pending[sid] = []
         feats = np.concatenate([p[0] for p in parts])
         rms = np.concatenate([p[1] for p in parts])
-        frames = self._run({sid: (feats, rms)}).get(sid, [])
+        frames = self._run({sid: (feats, rms)}, last=True).get(sid, [])
         self.close(sid)
         return frames
 
@@ -748,7 +813,8 @@ class BatchedStreamer:
         except KeyError:
             raise AvalipsError(f"stream {sid!r}: no such open stream") from None
 
-    def _run(self, queued: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict[int, list[Frame]]:
+    def _run(self, queued: dict, last: bool = False) -> dict[int, list[Frame]]:
+        """Step ``queued {stream id: (features, rms)}``; ``last``: they end their stream."""
         if not queued:
             return {}
         c = len(self._rt.classes)
@@ -771,7 +837,7 @@ class BatchedStreamer:
         for sid, (_, rms) in queued.items():
             stream = self._streams[sid]
             first = stream.frames
-            w = stream.finish(alphas[sid], rms)
+            w = stream.finish(alphas[sid], rms, last)
             out[sid] = [Frame(first + i, frame_time(first + i), w[i]) for i in range(len(w))]
         return out
 
