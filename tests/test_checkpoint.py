@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import subprocess
@@ -183,7 +184,9 @@ def test_unreadable_files(tmp_path):
     with pytest.raises(AvalipsError, match=r"no such file or folder") as info:
         load_checkpoint(tmp_path / "nothing")
     assert str(tmp_path / "nothing") in str(info.value)
-    with pytest.raises(AvalipsError, match=r"model defualt: .*names: default, fast, tiny-random"):
+    with pytest.raises(
+        AvalipsError, match=r"model defualt: .*names: default, fast, lowlat50, tiny-random"
+    ):
         load_checkpoint("defualt")
     folder = _corrupt(tmp_path)
     (folder / CONFIG_FILE).write_text('{"format": "avalips.model", "vers')
@@ -239,3 +242,12 @@ def test_default_loads_the_shipped_folder(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoint, "DEFAULT_MODEL_DIR", tmp_path / "default")
     ck = load_checkpoint("default")
     assert ck.sha256 == saved.sha256 and ck.name == "default"
+
+
+def test_lowlat50_is_the_fast_network_with_two_frames_of_delay():
+    low, fast = load_checkpoint("lowlat50"), load_checkpoint("fast")
+    assert low.config.delay_frames == 2 and low.config.lookahead_ms == 50
+    assert fast.config.delay_frames == 0 and fast.config.lookahead_ms == 130
+    assert dataclasses.replace(low.config, delay_frames=0) == fast.config
+    saved = json.loads((checkpoint.LOWLAT50_MODEL_DIR / "config.json").read_text())
+    assert saved["model"]["delay_frames"] == 2
