@@ -145,10 +145,15 @@ COMMANDS = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line (no usage block), exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="avalips", description="Animate any blendshape avatar from speech."
-    )
+    parser = _Parser(prog="avalips", description="Animate any blendshape avatar from speech.")
     parser.add_argument("--version", action="version", version=f"avalips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text, add) in COMMANDS.items():
