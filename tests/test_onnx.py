@@ -102,3 +102,32 @@ def test_cli_export_onnx(tmp_path, capsys):
     assert alpha.shape == (1, 15) and abs(alpha.sum() - 1) < 1e-5
     assert cli.main(["export-onnx", "tiny-random", "-o", str(tmp_path / "no" / "m.onnx")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_delayed_model_runs_with_its_lead_in(tmp_path, speech_dir):
+    """lowlat50 (delay 2 frames, 50 ms lookahead): the metadata says so, and d lead-in steps
+    fed the feature mean, then one step per feature frame, give the numpy engine's offline
+    output frame for frame."""
+    from avalips.audio import features, load_audio
+    from avalips.checkpoint import load_checkpoint
+    from avalips.engine import Engine
+
+    ckpt = load_checkpoint("lowlat50")
+    d = ckpt.config.delay_frames
+    assert d == 2
+    path = export_onnx(ckpt, tmp_path / "low.onnx")
+    meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert (meta["avalips.delay_frames"], meta["avalips.lookahead_ms"]) == ("2", "50")
+    raw = features(load_audio(speech_dir / "arctic_a0009.wav"))[:60]
+    expected = Engine(ckpt).run(raw)
+    sess = _session(path)
+    names = state_names(ckpt.config.conv_layers)
+    state = [np.zeros([1 if s == "batch" else s for s in i.shape], np.float32)
+             for i in sess.get_inputs()[1:]]  # fmt: skip
+    mean = ckpt.feature_mean.astype(np.float32)[None]
+    got = []
+    for x in [mean] * d + [f[None] for f in raw[: len(raw) - d]]:
+        out = sess.run(None, {"features": x, **dict(zip(names, state, strict=True))})
+        got.append(out[0][0])
+        state = out[1:]
+    np.testing.assert_allclose(np.array(got), expected, atol=1e-5)

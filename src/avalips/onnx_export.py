@@ -20,7 +20,7 @@ from pathlib import Path
 
 from avalips.checkpoint import Checkpoint, load_checkpoint
 from avalips.errors import AvalipsError, require
-from avalips.timebase import FPS, LOOKAHEAD_MS
+from avalips.timebase import FPS
 
 OPSET = 17
 
@@ -86,7 +86,10 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
             "avalips.sha256": ckpt.sha256,
             "avalips.classes": json.dumps(_classes(ckpt.viseme_map)),
             "avalips.fps": str(FPS),
-            "avalips.lookahead_ms": str(LOOKAHEAD_MS),
+            "avalips.lookahead_ms": str(ckpt.config.lookahead_ms),
+            # A model with delay d emits frame j + d for feature frame j: its first d frames
+            # come from d lead-in steps fed the feature mean (zero once normalised).
+            "avalips.delay_frames": str(ckpt.config.delay_frames),
             "avalips.state": json.dumps(names),
         }
         for key, value in meta.items():

@@ -398,7 +398,7 @@ class _Session:
                     "session": self.sid,
                     "shapes": shapes,
                     "fps": FPS,
-                    "lookahead_ms": LOOKAHEAD_MS,
+                    "lookahead_ms": getattr(self.streamer, "lookahead_ms", LOOKAHEAD_MS),
                     "sample_rate": int(rate),
                     "format": fmt,
                     "output": output,
