@@ -185,6 +185,18 @@ def test_formats_by_suffix_and_bad_outputs(tmp_path, anim, monkeypatch):
     with pytest.raises(AvalipsError, match="exploded"):
         anim.save(tmp_path / "b.arkit.csv")
     monkeypatch.setattr(export, "_glb_bytes", lambda *a: (_ for _ in ()).throw(OSError("disk")))
-    with pytest.raises(OSError):
+    with pytest.raises(AvalipsError, match=r"c\.glb: cannot write \(disk\)"):
         anim.save(tmp_path / "c.glb")
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing partial left
+
+
+def test_unwritable_output_folder_is_one_error_naming_the_output(tmp_path, anim, monkeypatch):
+    # an unwritable folder (root ignores chmod, so the OS's refusal is simulated)
+    def refuse(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(export.tempfile, "mkstemp", refuse)
+    for name in ("a.json", "a.csv", "a.tsv", "a.rhubarb.json"):
+        with pytest.raises(AvalipsError, match=rf"{name}: cannot write \(Permission denied\)"):
+            anim.save(tmp_path / name)
+    assert list(tmp_path.iterdir()) == []

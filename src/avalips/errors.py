@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+from pathlib import Path
 from types import ModuleType
 
 
@@ -29,3 +30,21 @@ def require(module: str, extra: str) -> ModuleType:
             f"this needs the Python package '{module.split('.')[0]}':"
             f" pip install 'avalips[{extra}]' ({exc})"
         ) from None
+
+
+def check_output(path) -> Path:
+    """``path`` as a Path when it can name a new output file: its folder exists and it is not
+    itself a folder; AvalipsError naming it otherwise. Call before any work is done."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise AvalipsError(f"{path}: output folder {parent} does not exist")
+    if path.is_dir():
+        raise AvalipsError(f"{path}: is a folder, expected an output file name")
+    return path
+
+
+def write_error(path, exc: OSError) -> AvalipsError:
+    """The one-line error for an output ``path`` that could not be written (raise it ``from
+    None``): the OS's reason, not the temporary file's name."""
+    return AvalipsError(f"{path}: cannot write ({exc.strerror or exc})")

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips import errors
 from avalips.errors import AvalipsError
 
 FORMATS = ("json", "csv", "arkit-csv", "glb", "rhubarb-tsv", "rhubarb-json")
@@ -100,13 +101,7 @@ def resolve_format(path, format: str | None = None) -> str:
 
 def check_output(path) -> Path:
     """Refuse an output whose folder does not exist (before any work is done)."""
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise AvalipsError(f"{path}: output folder {parent} does not exist")
-    if path.is_dir():
-        raise AvalipsError(f"{path}: is a folder, expected an output file name")
-    return path
+    return errors.check_output(path)
 
 
 def save(anim, path, format: str | None = None, avatar=None, audio_path=None) -> Path:
@@ -117,6 +112,14 @@ def save(anim, path, format: str | None = None, avatar=None, audio_path=None) ->
     """
     fmt = resolve_format(path, format)
     path = check_output(path)
+    try:
+        _save(anim, path, fmt, avatar, audio_path)
+    except OSError as exc:
+        raise errors.write_error(path, exc) from None
+    return path
+
+
+def _save(anim, path: Path, fmt: str, avatar, audio_path) -> None:
     if fmt == "json":
         _atomic_write(path, to_json(anim).encode())
     elif fmt == "csv":
@@ -130,7 +133,6 @@ def save(anim, path, format: str | None = None, avatar=None, audio_path=None) ->
         _atomic_write(path, to_rhubarb_json(anim, sound).encode())
     else:
         _save_glb(anim, path, avatar, audio_path)
-    return path
 
 
 def _umask_mode() -> int:
