@@ -255,6 +255,44 @@ def test_cli_render_refuses_bad_inputs(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.json", "bad.json"]
 
 
+@pytest.mark.parametrize(
+    "extra, named, fault",
+    [
+        (["-o", "{tmp}/missing/o.mp4"], "missing/o.mp4", "does not exist"),
+        (["-o", "{tmp}/o.mp4", "--sheet", "{tmp}/missing/s.png"], "s.png", "does not exist"),
+        (["-o", "{tmp}/o.mp4", "--size", "101"], "--size 101", "even"),
+        (["-o", "{tmp}/o.mp4", "--size", "0"], "--size 0", "16 to 4096"),
+        (["-o", "{tmp}/o.mp4", "--sheet", "{tmp}/s.png", "--sheet-frames", "99"], "99", "outside"),
+    ],
+)
+def test_cli_render_bad_outputs_fail_before_work_in_one_line(tmp_path, capsys, extra, named, fault):
+    from avalips.cli import main
+
+    anim = _anim(tmp_path / "anim.json", ["viseme_PP"], [[0.5], [0.0]])
+    argv = ["render", "--weights", str(anim)] + [a.format(tmp=tmp_path) for a in extra]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0] and fault in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.json"]
+
+
+def test_cli_render_unwritable_video_is_one_error(tmp_path, capsys, monkeypatch):
+    from avalips.cli import main
+
+    anim = _anim(tmp_path / "anim.json", ["viseme_PP"], [[0.5], [0.0]])
+    av = pytest.importorskip("av")
+
+    def refuse(*a, **k):
+        raise av.error.PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(av, "open", refuse)
+    out = tmp_path / "o.mp4"
+    assert main(["render", "--weights", str(anim), "-o", str(out), "--size", "32"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"avalips render: error: {out}: cannot write (Permission denied)"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.json"]
+
+
 @pytest.mark.slow
 def test_cli_render_audio_runs_the_model(tmp_path, speech_dir):
     """`avalips render AUDIO`: one video frame per audio frame (DESIGN step 1), audio muxed."""

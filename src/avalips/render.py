@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError, require
+from avalips.errors import AvalipsError, check_output, require, write_error
 from avalips.timebase import FPS
 
 SKIN = (0.80, 0.58, 0.47)  # linear RGB of a mesh that carries no colour of its own
@@ -480,6 +480,8 @@ def write_video(
                 _encode_audio(av, container, astream, samples, audio_done, len(samples))
                 container.mux(astream.encode())
         os.replace(tmp, path)
+    except OSError as exc:  # PyAV's errors are OSErrors too: a missing or unwritable folder
+        raise write_error(path, exc) from None
     finally:
         tmp.unlink(missing_ok=True)
     return n
@@ -545,6 +547,8 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
     try:
         pil.fromarray(np.ascontiguousarray(image)).save(tmp, format="PNG")
         os.replace(tmp, path)
+    except OSError as exc:
+        raise write_error(path, exc) from None
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -603,6 +607,16 @@ def cli_render(args) -> int:
     rendered on the avatar to H.264 with the audio muxed in, optionally a contact sheet."""
     from avalips.avatar import load_avatar
 
+    # Outputs first, so a typo fails before the model or the renderer runs.
+    if Path(args.output).suffix.lower() not in VIDEO_FORMATS:
+        raise AvalipsError(f"{args.output}: video must end in {', '.join(VIDEO_FORMATS)}")
+    check_output(args.output)
+    if args.sheet:
+        check_output(args.sheet)
+    if not 16 <= args.size <= 4096:
+        raise AvalipsError(f"--size {args.size}: must be 16 to 4096 pixels")
+    if args.size % 2:
+        raise AvalipsError(f"--size {args.size}: H.264 needs an even frame size")
     if args.weights:
         names, weights, fps = _read_animation(args.weights)
     elif args.audio:
@@ -617,6 +631,7 @@ def cli_render(args) -> int:
         names, weights, fps = list(anim.shapes), np.asarray(anim.weights), int(anim.fps)
     else:
         raise AvalipsError("give an AUDIO file to animate, or --weights anim.json")
+    chosen = _sheet_frames(args.sheet_frames, len(weights)) if args.sheet else []
     avatar = load_avatar(args.avatar)
     with Renderer(avatar, size=args.size) as renderer:
         try:
@@ -627,7 +642,6 @@ def cli_render(args) -> int:
             args.output, renderer.render_sequence(names, weights), fps=fps, audio=args.audio
         )
         if args.sheet:
-            chosen = _sheet_frames(args.sheet_frames, len(weights))
             frames = [renderer.render(dict(zip(names, weights[t], strict=True))) for t in chosen]
             labels = [
                 f"{t}  {t / fps:.2f} s  {names[int(np.argmax(weights[t]))]}"
@@ -635,6 +649,10 @@ def cli_render(args) -> int:
                 else f"{t}  {t / fps:.2f} s  neutral"
                 for t in chosen
             ]
-            contact_sheet(frames, labels, args.sheet, columns=min(4, len(frames)))
+            try:
+                contact_sheet(frames, labels, args.sheet, columns=min(4, len(frames)))
+            except BaseException:
+                Path(args.output).unlink(missing_ok=True)  # the command failed: no video either
+                raise
     print(f"{args.output}: {n} frames at {fps} fps ({n / fps:.2f} s)")
     return 0
