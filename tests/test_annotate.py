@@ -194,3 +194,34 @@ def test_cli_inspect_unknown_avatar(tmp_path):
     with pytest.raises(AvalipsError, match="nope.glb"):
         cli_avatar(args)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv, named",
+    [
+        (["avatar", "inspect", "default", "-o", "{tmp}/missing/g.png"], "missing/g.png"),
+        (["avatar", "annotate", "default", "-o", "{tmp}/missing/a.json"], "missing/a.json"),
+        (
+            ["avatar", "annotate", "default", "-o", "{tmp}/a.json", "--png", "{tmp}/no/a.png"],
+            "a.png",
+        ),
+    ],
+)
+def test_cli_avatar_missing_output_folder_fails_first_in_one_line(tmp_path, capsys, argv, named):
+    from avalips.cli import main
+
+    assert main([a.format(tmp=tmp_path) for a in argv]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0] and "does not exist" in err[0], err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_landmarks_unwritable_is_one_error(tmp_path, monkeypatch):
+    def refuse(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(Path, "write_text", refuse)
+    out = tmp_path / "face.landmarks.json"
+    with pytest.raises(AvalipsError, match=r"face\.landmarks\.json: cannot write \(Permission"):
+        write_landmarks(out, np.arange(68), "head")
+    assert list(tmp_path.iterdir()) == []

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError, require
+from avalips.errors import AvalipsError, check_output, require, write_error
 from avalips.render import Renderer, contact_sheet, frame_camera, landmark_mesh_index, save_png
 
 ANNOTATION_SIZE = 1024  # render size for dlib: the face fills ~600 px, well above its 80 px window
@@ -153,6 +153,8 @@ def write_landmarks(path: str | os.PathLike, indices: np.ndarray, mesh_name: str
     try:
         tmp.write_text(json.dumps(data, indent=1) + "\n")
         os.replace(tmp, path)
+    except OSError as exc:
+        raise write_error(path, exc) from None
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -190,6 +192,8 @@ def viseme_grid(avatar, viseme_set: str = "oculus15", *, size: int = 320) -> np.
 def _inspect(args) -> int:
     from avalips.avatar import load_avatar
 
+    out = args.output or f"{Path(str(args.avatar)).name.rsplit('.', 1)[0]}_visemes.png"
+    check_output(out)
     avatar = load_avatar(args.avatar)
     print(f"avatar {avatar.name}" + (f" ({avatar.source})" if avatar.source else ""))
     for i, m in enumerate(avatar.meshes):
@@ -218,7 +222,6 @@ def _inspect(args) -> int:
             f"landmarks: 68 vertices on mesh {avatar.meshes[avatar.landmark_mesh].name}, "
             f"rigid {list(avatar.rigid_landmarks)}"
         )
-    out = args.output or f"{Path(str(args.avatar)).name.rsplit('.', 1)[0]}_visemes.png"
     save_png(out, viseme_grid(avatar, args.viseme_set))
     print(f"viseme grid: {out}")
     return 0
@@ -246,11 +249,16 @@ def _annotate(args) -> int:
     from avalips.avatar import load_avatar
 
     avatar = load_avatar(args.avatar)
-    out = landmarks_output(avatar, args.output)
-    indices, picture = annotate(avatar)
+    out = check_output(landmarks_output(avatar, args.output))
     png = Path(args.png) if args.png else out.with_name(out.name.removesuffix(".json") + ".png")
+    check_output(png)
+    indices, picture = annotate(avatar)
     write_landmarks(out, indices, avatar.meshes[landmark_mesh_index(avatar)].name)
-    save_png(png, picture)
+    try:
+        save_png(png, picture)
+    except BaseException:
+        out.unlink(missing_ok=True)  # the command failed: no landmark JSON either
+        raise
     print(f"wrote {out.resolve()}: 68 landmark vertices on mesh "
           f"{avatar.meshes[landmark_mesh_index(avatar)].name}")  # fmt: skip
     print(f"wrote {png.resolve()}: the detected points (red) and chosen vertices (green)")
