@@ -87,3 +87,31 @@ def test_errors(tmp_path):
         open_store(tmp_path)
     with pytest.raises(AvalipsError, match="fractions"):
         open_store(_two(tmp_path)).split(fractions=(0.5, 0.1))
+
+
+@pytest.mark.parametrize(
+    "damage, fault",
+    [
+        (lambda root: (root / "store.json").write_text("{not json"), "not a readable"),
+        (lambda root: _edit_config(root, version=2), "newer avalips .store version 2"),
+        (lambda root: _edit_config(root, format="something"), "not a prepared store"),
+        (lambda root: (root / MANIFEST).write_text("{junk\n"), "corrupt manifest"),
+    ],
+)
+def test_damaged_store_is_one_error_naming_it(tmp_path, damage, fault):
+    _store(tmp_path, {"s1": 1})
+    damage(tmp_path)
+    with pytest.raises(AvalipsError, match=fault) as exc:
+        open_store(tmp_path)
+    assert str(tmp_path) in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_file_is_not_a_store(tmp_path):
+    (tmp_path / "x.wav").write_bytes(b"RIFF")
+    with pytest.raises(AvalipsError, match=r"x\.wav: not a prepared store \(a file"):
+        open_store(tmp_path / "x.wav")
+
+
+def _edit_config(root, **changes):
+    cfg = json.loads((root / "store.json").read_text())
+    (root / "store.json").write_text(json.dumps({**cfg, **changes}))

@@ -107,15 +107,34 @@ class Store:
 
 def open_store(path: str | Path, *, workers: int = 4) -> Store:
     """Load the store at ``path``: every ``ok`` utterance of its manifest, in manifest order."""
+    from avalips.prepare import MANIFEST, STORE_VERSION
+
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise AvalipsError(f"{path}: not a prepared store (a file, not a folder)")
     try:
         config = json.loads((path / "store.json").read_text(encoding="utf-8"))
-        lines = (path / "manifest.jsonl").read_text(encoding="utf-8").splitlines()
+        lines = (path / MANIFEST).read_text(encoding="utf-8").splitlines()
     except FileNotFoundError as exc:
         raise AvalipsError(f"{path}: not a prepared store (no {Path(exc.filename).name})") from None
-    manifest = [json.loads(line) for line in lines if line.strip()]
-    ok = [r for r in manifest if r["status"] == "ok"]
-    files = [path / "records" / r["speaker"] / f"{r['id']}.npz" for r in ok]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise AvalipsError(f"{path}: not a readable prepared store ({exc})") from None
+    if not isinstance(config, dict) or config.get("format") != "avalips.prepared":
+        raise AvalipsError(f"{path}/store.json: not a prepared store's description")
+    version = config.get("version")
+    if not isinstance(version, int) or version < 1:
+        raise AvalipsError(f"{path}/store.json: store version {version!r} is not valid")
+    if version > STORE_VERSION:
+        raise AvalipsError(
+            f"{path}/store.json: written by a newer avalips (store version {version}); "
+            f"this one reads version {STORE_VERSION}"
+        )
+    try:
+        manifest = [json.loads(line) for line in lines if line.strip()]
+        ok = [r for r in manifest if r["status"] == "ok"]
+        files = [path / "records" / r["speaker"] / f"{r['id']}.npz" for r in ok]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise AvalipsError(f"{path}/{MANIFEST}: corrupt manifest ({exc!r})") from None
     with ThreadPoolExecutor(workers) as pool:
         records = list(pool.map(load_record, files))
     return Store(path, config, manifest, records)
