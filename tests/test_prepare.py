@@ -214,6 +214,30 @@ def test_cli_exit_codes(corpus, tmp_path, capsys):
     assert "missing alignment" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize(
+    "extra, named",
+    [
+        (["--workers", "-1"], "--workers -1"),
+        (["--limit", "0"], "--limit 0"),
+        (["--limit", "-1"], "--limit -1"),  # was: every utterance but the last
+    ],
+)
+def test_cli_bad_parameters_fail_before_work(corpus, tmp_path, capsys, extra, named):
+    out = tmp_path / "o"
+    assert main(["prepare", str(corpus), "-o", str(out), "--no-progress", *extra]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0], err
+    assert not out.exists()
+
+
+def test_cli_output_that_is_a_file_is_one_error(corpus, tmp_path, capsys):
+    out = tmp_path / "store.txt"
+    out.write_text("not a folder")
+    assert main(["prepare", str(corpus), "-o", str(out), "--no-progress", "--limit", "1"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "store.txt: is a file" in err[0], err
+
+
 @pytest.mark.slow
 def test_process_pool_gives_the_same_records(prepared, corpus, tmp_path):
     out, _ = prepared

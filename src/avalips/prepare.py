@@ -250,11 +250,19 @@ def _done_rows(out: Path) -> dict[str, dict]:
 
 
 def _open_store(out: Path, aligner: str) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise AvalipsError(f"{out}: is a file, expected the prepared store's folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AvalipsError(f"{out}: cannot create the store folder ({exc.strerror})") from None
     cfg = store_config(aligner)
     path = out / "store.json"
     if path.is_file():
-        old = json.loads(path.read_text(encoding="utf-8"))
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise AvalipsError(f"{path}: unreadable ({exc}); use a new output folder") from None
         mine = {k: v for k, v in cfg.items() if k != "tools"}
         theirs = {k: v for k, v in old.items() if k != "tools"}
         if mine != theirs:
@@ -281,11 +289,20 @@ def _run_pool(todo, out, aligner, workers, bar, on_row):
             bar.update()
 
 
-def _run_ray(todo, out, aligner, address, bar, on_row):
+def _ray_connect(address: str):
+    """Join (or with "local" start) the Ray cluster; AvalipsError naming it when that fails."""
     ray = require("ray", "ray")
     if not ray.is_initialized():
-        ray.init(address=None if address == "local" else address, include_dashboard=False,
-                 log_to_driver=False)  # fmt: skip
+        try:
+            ray.init(address=None if address == "local" else address, include_dashboard=False,
+                     log_to_driver=False)  # fmt: skip
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise AvalipsError(f"--ray {address}: cannot join the cluster ({exc})") from None
+    return ray
+
+
+def _run_ray(todo, out, aligner, address, bar, on_row):
+    ray = _ray_connect(address)
     task = ray.remote(num_cpus=1)(prepare_utterance)
     pending = [task.remote(u, str(out), aligner) for u in todo]
     while pending:
@@ -310,10 +327,16 @@ def prepare_corpus(
     from tqdm import tqdm
 
     out = Path(out)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise AvalipsError(f"--workers {workers!r}: must be 0 (one per CPU) or more")
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise AvalipsError(f"--limit {limit!r}: must be 1 or more")
     get_aligner(aligner)  # fail on a bad name before any work
     utts = load_corpus(corpus, corpus_format)
     if limit is not None:
         utts = utts[:limit]
+    if ray:
+        _ray_connect(ray)  # before the store folder is made
     _open_store(out, aligner)
     done = _done_rows(out)
     keys = {u.key for u in utts}
