@@ -116,3 +116,19 @@ def test_evaluate_on_a_synthetic_store(tmp_path):
     assert len(res["ids"]) == 4 and best.exists()
     md = E.table(res)
     assert "| still face |" in md and "gap closed" in md
+
+
+def test_cli_report_that_is_a_file_fails_before_evaluating(tmp_path, capsys):
+    from avalips.cli import main
+
+    (tmp_path / "report.md").write_text("a file")
+    argv = [
+        "eval",
+        "tiny-random",
+        str(tmp_path / "no-store"),
+        "--report",
+        str(tmp_path / "report.md"),
+    ]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "report.md: is a file" in err[0], err

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError
+from avalips.errors import AvalipsError, write_error
 from avalips.timebase import HOP, WINDOW
 
 MOUTH = np.arange(48, 68)
@@ -539,6 +539,8 @@ def summary_dict(result: dict) -> dict:
 
 def cli_eval(args) -> int:
     compare = list(getattr(args, "compare", None) or [])
+    if args.report and Path(args.report).exists() and not Path(args.report).is_dir():
+        raise AvalipsError(f"--report {args.report}: is a file, expected a folder")
     result = evaluate(
         args.model,
         args.prepared,
@@ -558,7 +560,10 @@ def cli_eval(args) -> int:
     for k, v in result["perturbed"].items():
         print(f"model on {k}: {v:.3f} % IOD")
     if args.report:
-        path = write_report(result, args.report, video=not getattr(args, "no_video", False))
+        try:
+            path = write_report(result, args.report, video=not getattr(args, "no_video", False))
+        except OSError as exc:
+            raise write_error(args.report, exc) from None
         print(f"report: {path}")
     return 0
 
