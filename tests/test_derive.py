@@ -102,3 +102,20 @@ def test_refuses_too_many_classes():
     recs = _records(P0, lambda mix: rng.normal(0, 1e-3, (68, 2)), rng, n_utt=4)
     with pytest.raises(AvalipsError, match="cannot make 20 classes"):
         D.derive_map(recs, P0, 20)
+
+
+def test_derive_refuses_bad_output_and_foreign_store_naming_them(tmp_path):
+    from avalips.avatar import load_avatar
+    from avalips.errors import AvalipsError
+
+    with pytest.raises(AvalipsError, match=r"missing/map\.json: output folder .* does not exist"):
+        D.derive(tmp_path / "no-store", tmp_path / "missing" / "map.json")  # before the store
+    foreign = SimpleNamespace(records=[], config={"features": {"dim": 40}})
+    with pytest.raises(AvalipsError, match=r"^other-store: records carry 40 features"):
+        D.derive("other-store", tmp_path / "map.json", store=foreign)
+    rng = np.random.default_rng(2)
+    P0 = D.neutral_projection(load_avatar("default"))
+    few = SimpleNamespace(records=_records(P0, lambda mix: rng.normal(0, 1e-3, (68, 2)), rng, 4))
+    with pytest.raises(AvalipsError, match=r"^small-store: only \d+ phones"):
+        D.derive("small-store", tmp_path / "map.json", n_classes=40, store=few)
+    assert list(tmp_path.iterdir()) == []

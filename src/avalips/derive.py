@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError
+from avalips.errors import AvalipsError, check_output, write_error
 
 MOUTH = np.arange(48, 68)
 EYE_OUTER = (36, 45)
@@ -274,12 +274,21 @@ def neutral_projection(avatar) -> np.ndarray:
 
 def derive(prepared, output, n_classes: int = 12, avatar="default", store=None) -> dict:
     """Derive a map from a prepared store and write it (with class shapes) to ``output``."""
-    from avalips.train import _avatar, _open_store
+    from avalips.train import _avatar, _open_store, check_store
 
+    out = check_output(output)
+    if n_classes < 3:
+        raise AvalipsError(
+            f"--classes {n_classes}: need at least 3 (silence, a vowel, a consonant)"
+        )
     av = _avatar(avatar)
     store = store or _open_store(prepared)
+    check_store(store, prepared, av)
     P0 = neutral_projection(av)
-    vmap, info = derive_map(store.records, P0, n_classes, name=Path(output).stem)
+    try:
+        vmap, info = derive_map(store.records, P0, n_classes, name=Path(output).stem)
+    except AvalipsError as exc:
+        raise AvalipsError(f"{prepared}: {exc}") from None
     shapes, resid = fit_class_shapes(av, info["class_means"], vmap.classes)
     d = vmap.to_dict()
     d["shapes"] = shapes
@@ -291,10 +300,14 @@ def derive(prepared, output, n_classes: int = 12, avatar="default", store=None) 
         "frames_per_phone": info["frames_per_phone"],
         "shape_fit_residual_pct": {k: round(v, 2) for k, v in resid.items()},
     }
-    out = Path(output)
     tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(d, indent=1) + "\n")
-    os.replace(tmp, out)
+    try:
+        tmp.write_text(json.dumps(d, indent=1) + "\n")
+        os.replace(tmp, out)
+    except OSError as exc:
+        raise write_error(out, exc) from None
+    finally:
+        tmp.unlink(missing_ok=True)
     return d
 
 
