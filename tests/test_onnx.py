@@ -104,6 +104,25 @@ def test_cli_export_onnx(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+def test_cli_export_onnx_bad_outputs_are_one_line(tmp_path, capsys, monkeypatch):
+    from avalips import onnx_export
+
+    (tmp_path / "dir.onnx").mkdir()
+    assert cli.main(["export-onnx", "tiny-random", "-o", str(tmp_path / "dir.onnx")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "dir.onnx: is a folder" in err[0], err
+
+    def refuse(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(onnx_export.tempfile, "mkstemp", refuse)
+    out = tmp_path / "m.onnx"
+    assert cli.main(["export-onnx", "tiny-random", "-o", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"avalips export-onnx: error: {out}: cannot write (Permission denied)"]
+    assert [p.name for p in tmp_path.iterdir()] == ["dir.onnx"]
+
+
 def test_delayed_model_runs_with_its_lead_in(tmp_path, speech_dir):
     """lowlat50 (delay 2 frames, 50 ms lookahead): the metadata says so, and d lead-in steps
     fed the feature mean, then one step per feature frame, give the numpy engine's offline

@@ -19,7 +19,7 @@ import warnings
 from pathlib import Path
 
 from avalips.checkpoint import Checkpoint, load_checkpoint
-from avalips.errors import AvalipsError, require
+from avalips.errors import check_output, require, write_error
 from avalips.timebase import FPS
 
 OPSET = 17
@@ -40,10 +40,8 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
     onnx = require("onnx", "onnx")
     from avalips.model import AvalipsNet
 
+    output = check_output(output)
     ckpt = load_checkpoint(model)
-    output = Path(output)
-    if not output.parent.is_dir():
-        raise AvalipsError(f"{output}: folder {output.parent} does not exist")
     net = AvalipsNet.from_checkpoint(ckpt)
 
     class _Step(torch.nn.Module):
@@ -62,7 +60,10 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
     inputs = ["features", *names]
     outputs = ["alpha", *[n + "_out" for n in names]]
     args = (torch.zeros(1, ckpt.config.n_features), *net.init_state(1))
-    fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
+    except OSError as exc:
+        raise write_error(output, exc) from None
     os.close(fd)
     try:
         with warnings.catch_warnings(), torch.no_grad():
@@ -97,8 +98,10 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
             prop.key, prop.value = key, value
         onnx.save(proto, tmp)
         os.replace(tmp, output)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise write_error(output, exc) from None
         raise
     return output
 
