@@ -325,6 +325,17 @@ def test_truncated_flac_is_refused_or_read_whole(tmp_path):
         assert np.isfinite(x).all()
 
 
+@pytest.mark.parametrize("keep", [0.15, 0.5])
+def test_truncated_grid_video_is_refused_not_read_in_part(grid_dir, tmp_path, keep):
+    # a cut .mkv decodes without error up to the cut; its header still says 3 s
+    data = (grid_dir / GRID_CLIP).read_bytes()
+    path = tmp_path / "cut.mkv"
+    path.write_bytes(data[: int(len(data) * keep)])
+    for load in (load_audio, lambda p: list(iter_audio(p))):
+        with pytest.raises(AvalipsError, match=r"cut\.mkv: truncated or corrupt .* of the 3\.00 s"):
+            load(path)
+
+
 def test_check_samples():
     assert audio.check_samples(np.array([0, 16384, -32768], np.int16)).tolist() == [0, 0.5, -1]
     with pytest.raises(AvalipsError, match="mic: contains NaN"):

@@ -368,10 +368,22 @@ def _pyav_open(path: Path) -> tuple[int, Iterator[np.ndarray]]:
     return int(rate), _pyav_blocks(path, container, stream, int(rate))
 
 
+def _declared_seconds(container, stream) -> float | None:
+    """The audio's duration as the file's header states it (the stream's, else the
+    container's), or None where it states none."""
+    if stream.duration is not None and stream.time_base is not None:
+        return float(stream.duration * stream.time_base)
+    if container.duration is not None and container.duration > 0:
+        return container.duration / 1e6  # AV_TIME_BASE
+    return None
+
+
 def _pyav_blocks(path: Path, container, stream, rate: int) -> Iterator[np.ndarray]:
     import av
 
     with container:
+        declared = _declared_seconds(container, stream)
+        n = 0
         try:
             for frame in container.decode(stream):
                 if frame.sample_rate != rate:
@@ -379,9 +391,18 @@ def _pyav_blocks(path: Path, container, stream, rate: int) -> Iterator[np.ndarra
                         f"{path}: sample rate changes inside the stream"
                         f" ({rate} → {frame.sample_rate} Hz)"
                     )
-                yield _frame_mono(frame)
+                block = _frame_mono(frame)
+                n += len(block)
+                yield block
         except av.error.FFmpegError as exc:
             raise AvalipsError(f"{path}: corrupt audio ({_one_line(exc)})") from None
+        # A cut file decodes without complaint up to the cut: compare with its header. The
+        # margin allows for codec priming and headers that round (a real cut loses far more).
+        if declared is not None and n / rate < declared - max(0.5, 0.1 * declared):
+            raise AvalipsError(
+                f"{path}: truncated or corrupt (decoded {n / rate:.2f} s of the"
+                f" {declared:.2f} s its header declares)"
+            )
 
 
 def _frame_mono(frame) -> np.ndarray:
