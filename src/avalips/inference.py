@@ -189,6 +189,9 @@ class _Runtime:
         self.viseme_map = _viseme_map(self.ckpt.viseme_map)
         self.classes = tuple(self.viseme_map.classes)
         if viseme_set is not None and viseme_set != self.viseme_map.name:
+            from avalips.phonemes import load_viseme_map
+
+            load_viseme_map(viseme_set)  # an unknown name or a bad file says so first
             raise AvalipsError(
                 f"viseme set '{viseme_set}': model '{self.ckpt.name}' predicts the classes of "
                 f"'{self.viseme_map.name}' (choose a model trained on '{viseme_set}')"
