@@ -499,6 +499,24 @@ def test_cli_refuses_public_bind_without_token():
     assert run.returncode == 1 and "needs --token" in run.stderr and "Traceback" not in run.stderr
 
 
+@pytest.mark.parametrize(
+    "extra, named",
+    [
+        (["--port", "70000"], "--port 70000"),
+        (["--port", "-1"], "--port -1"),
+        (["--max-sessions", "0"], "--max-sessions 0"),
+        (["--idle-timeout", "-1"], "--idle-timeout -1"),
+        (["--workers", "-1"], "--workers -1"),  # was a ThreadPoolExecutor traceback
+    ],
+)
+def test_cli_bad_settings_are_one_line_before_serving(capsys, extra, named):
+    from avalips.cli import main
+
+    assert main(["serve", "--model", "tiny-random", *extra]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0], err
+
+
 def test_a_flooding_session_does_not_starve_a_small_one(jfk):
     """Sessions take turns per message: 1 s of audio finishes long before a 60 s flood does."""
     flood = np.tile(jfk, 20)

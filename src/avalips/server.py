@@ -93,6 +93,8 @@ class ServerConfig:
             raise AvalipsError(f"--max-sessions {self.max_sessions}: must be at least 1")
         if self.idle_timeout <= 0:
             raise AvalipsError(f"--idle-timeout {self.idle_timeout}: must be positive")
+        if self.workers < 0:
+            raise AvalipsError(f"--workers {self.workers}: must be 0 or more")
 
 
 class _SessionError(Exception):
