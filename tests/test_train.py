@@ -48,8 +48,14 @@ def test_overrides_parse_types_and_refuse_unknown():
     assert cfg.lr == 3e-4 and cfg.channels == 128 and cfg.aug_speed and not cfg.phoneme_reg
     with pytest.raises(AvalipsError, match="unknown training option"):
         T.parse_overrides(["--learning-rate=1"])
-    with pytest.raises(AvalipsError, match="not a int"):
+    with pytest.raises(AvalipsError, match="'--channels': 'many' is not an integer"):
         T.parse_overrides(["--channels=many"])
+    with pytest.raises(AvalipsError, match="'--lr': 'fast' is not a number"):
+        T.parse_overrides(["--lr=fast"])
+    with pytest.raises(AvalipsError, match="'--aug_speed': 'maybe' is not true or false"):
+        T.parse_overrides(["--aug_speed=maybe"])
+    with pytest.raises(AvalipsError, match="--epochs=-1: must be positive"):
+        T.parse_overrides(["--epochs=-1"])
 
 
 def test_split_is_seeded_and_disjoint():
@@ -125,7 +131,7 @@ def test_refuses_bad_data_before_training(tmp_path):
     store = make_store()
     for r in store.records:
         r.landmarks[:] = np.nan
-    with pytest.raises(AvalipsError, match="no valid landmark"):
+    with pytest.raises(AvalipsError, match="^synthetic: speaker 's1' has no valid landmark"):
         _run(tmp_path, store=store)
     store = make_store()
     for r in store.records:

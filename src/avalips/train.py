@@ -101,6 +101,9 @@ class TrainConfig:
         )
 
 
+_KINDS = {int: "an integer", float: "a number", bool: "true or false"}
+
+
 def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> TrainConfig:
     """``["--lr=3e-4", "--aug-speed", "--channels=128"]`` → a TrainConfig.
 
@@ -130,7 +133,7 @@ def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> Tr
             else:
                 parsed = kind(value)
         except ValueError:
-            raise AvalipsError(f"option '--{key}': '{value}' is not a {kind.__name__}") from None
+            raise AvalipsError(f"option '--{key}': '{value}' is not {_KINDS[kind]}") from None
         setattr(cfg, key, parsed)
     _check_config(cfg)
     return cfg
@@ -143,7 +146,7 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--align must be one of {', '.join(ALIGN_SUBSETS)}")
     for name in ("lr", "batch_size", "epochs", "channels", "lstm_hidden", "conv_layers"):
         if getattr(cfg, name) <= 0:
-            raise AvalipsError(f"--{name} must be positive")
+            raise AvalipsError(f"--{name}={getattr(cfg, name)}: must be positive")
     if not 0 <= HOP_MS * cfg.delay_frames <= LOOKAHEAD_MS:
         raise AvalipsError(
             f"--delay-frames must lie in [0, {LOOKAHEAD_MS // HOP_MS}] "
@@ -217,9 +220,12 @@ def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Uttera
         records = records[: cfg.limit]
     if not records:
         raise AvalipsError(f"{store.path}: the store holds no usable records")
-    targets, norms = make_targets(
-        records, neutral, normalisation=cfg.normalisation, subset=cfg.align
-    )
+    try:
+        targets, norms = make_targets(
+            records, neutral, normalisation=cfg.normalisation, subset=cfg.align
+        )
+    except AvalipsError as exc:  # e.g. a speaker without one valid landmark frame
+        raise AvalipsError(f"{store.path}: {exc}") from None
     out = []
     for r in records:
         t = targets[r.id]
