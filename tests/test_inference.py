@@ -111,6 +111,9 @@ def test_bad_input(tmp_path, speech_dir):
         animate(np.zeros(100, np.float32), sample_rate=0, model="tiny-random", avatar=None)
     with pytest.raises(AvalipsError, match="viseme set 'neti13': model 'tiny-random' predicts"):
         animate(speech_dir / "jfk.wav", model="tiny-random", avatar=None, viseme_set="neti13")
+    for bad in (-1.0, float("nan"), "2"):
+        with pytest.raises(AvalipsError, match=r"gain for 'viseme_aa' .*: must be a finite"):
+            animate(speech_dir / "jfk.wav", model="tiny-random", gains={"viseme_aa": bad})
     with pytest.raises(AvalipsError, match="viseme map 'other': no such map"):
         animate(speech_dir / "jfk.wav", model="tiny-random", avatar=None, viseme_set="other")
 

@@ -229,6 +229,8 @@ class _Runtime:
                 raise AvalipsError(
                     f"gain for '{name}': no such shape (shapes: {', '.join(self.shapes)})"
                 )
+            if not (isinstance(g, (int, float, np.number)) and math.isfinite(g) and g >= 0):
+                raise AvalipsError(f"gain for '{name}' {g!r}: must be a finite number >= 0")
             out[cls] = float(g)
         return out
 
