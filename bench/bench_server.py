@@ -34,6 +34,15 @@ LOOKAHEAD_S = 0.130
 FPS = 25
 
 
+def cpu_seconds(pid: int | None = None) -> float:
+    """User + system CPU time of process ``pid`` (default: this one), from /proc."""
+    if pid is None:
+        t = os.times()
+        return t.user + t.system
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def load_speech() -> np.ndarray:
     from avalips.audio import load_audio
 
@@ -99,6 +108,7 @@ def main() -> int:
     ap.add_argument("--tries", type=int, default=3, help="a level passes if one try does")
     ap.add_argument("--model", default="default")
     ap.add_argument("--workers", type=int, default=0, help="server compute threads (0: default)")
+    ap.add_argument("--min", type=int, default=1, help="first N to try")
     args = ap.parse_args()
 
     speech = load_speech()
@@ -112,17 +122,22 @@ def main() -> int:
         url = line.split("WebSocket ")[1].split()[0]
         rng = np.random.default_rng(0)
         sustained, best = 0, None
-        n = 1
+        n = args.min
         while n <= args.max:
             for _ in range(args.tries):
+                c0, s0, w0 = cpu_seconds(), cpu_seconds(server.pid), time.monotonic()
                 lat, failed = asyncio.run(level(url, speech, n, args.seconds, rng))
+                wall = time.monotonic() - w0
+                cpu_client = (cpu_seconds() - c0) / wall * 100
+                cpu_server = (cpu_seconds(server.pid) - s0) / wall * 100
                 ms = lat * 1000
                 on_time = float((ms <= args.deadline_ms).mean() * 100) if len(ms) else 0.0
                 p50, p99 = np.percentile(ms, [50, 99]) if len(ms) else (np.nan, np.nan)
                 print(
                     f"sessions {n:4d}: frames on time {on_time:6.2f} %  latency p50 {p50:6.1f} ms"
                     f"  p99 {p99:6.1f} ms  max {ms.max() if len(ms) else np.nan:7.1f} ms"
-                    f"  failed sessions {len(failed)}  load {os.getloadavg()[0]:.1f}",
+                    f"  failed sessions {len(failed)}  CPU server {cpu_server:3.0f} %"
+                    f" client {cpu_client:3.0f} %  load {os.getloadavg()[0]:.1f}",
                     flush=True,
                 )
                 ok = not failed and on_time == 100.0

@@ -352,7 +352,8 @@ def test_client_that_never_reads_is_dropped_and_others_are_served(jfk):
     with running(wide, send_queue=8, send_timeout=0.5) as srv:
         sock, proto = _raw_ws(srv.port)
         proto.send_text(START.encode())
-        audio = np.tile(jfk, 4).astype("<f4").tobytes()
+        # 36 s: 900 frames of ~16 KB, more than the kernel's socket buffers take in
+        audio = np.tile(jfk, 12).astype("<f4").tobytes()
         t0 = time.monotonic()
         try:
             for i in range(0, len(audio), 6400):

@@ -2,10 +2,13 @@
 
 One port serves both the WebSocket route ``/ws`` and, over plain HTTP, the browser viewer
 (``/``), its scripts and the avatar file (``/avatar.glb``). Each WebSocket session owns one
-:class:`avalips.inference.Streamer`; its compute runs in a thread pool, one push at a time
-per session, so a session streaming faster than real time queues behind the others instead
-of stalling the event loop. The protocol, the binary frame layout and the close codes are
-in docs/server.md; the numbers below are their defaults.
+stream of an :class:`avalips.inference.BatchedStreamer` on a compute thread (a
+:class:`_Lane`): each tick of that thread takes the one pending message of every session
+that has one, analyses them, and steps all their networks in one batched call, then hands
+the frames back to the event loop in one wake-up. A session has at most one message in
+flight, so a session streaming faster than real time takes turns with the others instead of
+stalling them. The protocol, the binary frame layout and the close codes are in
+docs/server.md; the numbers below are their defaults.
 """
 
 from __future__ import annotations
@@ -22,13 +25,12 @@ import json
 import logging
 import math
 import mimetypes
-import os
 import signal
 import struct
 import sys
+import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
@@ -77,7 +79,7 @@ class ServerConfig:
     idle_timeout: float = 30.0  # seconds without a message before the session is closed
     send_timeout: float = 5.0  # seconds a full send queue may stay full (client not reading)
     send_queue: int = 512  # frames queued per session before the sender is waited on
-    workers: int = 0  # compute threads (0: the CPU count, at most 8)
+    workers: int = 0  # compute threads (0: compute on the event loop, fastest under the GIL)
     close_timeout: float = 2.0  # seconds to wait for a closing handshake before dropping
     allowed_origins: list[str] = field(default_factory=list)  # besides this server's own
 
@@ -106,6 +108,189 @@ class _SessionError(Exception):
 
 
 StreamerFactory = Callable[[int], object]  # sample_rate -> object with push/flush/shapes
+
+
+class _Lane:
+    """One compute lane serving many sessions' streams, a tick at a time.
+
+    The event loop queues jobs (``open``, ``push``, ``flush``, ``close``; each session has at
+    most one in flight) and awaits their futures. Each tick runs every queued job, then, in
+    batched mode, one :meth:`BatchedStreamer.step` for all the streams pushed, and resolves
+    the tick's futures. A push is fed at most ``SLICE_S`` of audio per tick (the rest waits
+    for the next ticks), so one session's huge message cannot hold up the others' frames.
+    A job that raises fails only its own session (its stream is dropped); a failed batched
+    step fails the sessions of that tick. ``factory`` set: one streamer per session
+    instead, run one by one.
+
+    ``threaded`` False (the default): ticks run on the event loop itself, scheduled with
+    ``call_soon`` when a job arrives, so the jobs that arrive during one loop pass share a
+    tick, and no GIL handoff or cross-thread wake-up is paid per message. True: on a thread
+    of their own, results handed back with one ``call_soon_threadsafe`` per tick.
+    """
+
+    SLICE_S = 0.2
+
+    def __init__(
+        self,
+        loop,
+        batched=None,
+        factory: StreamerFactory | None = None,
+        info=None,
+        *,
+        threaded: bool = False,
+    ):
+        self._loop, self._batched, self._factory = loop, batched, factory
+        self._info = info  # (shapes, lookahead_ms) of the batched streams
+        self._jobs: list = []
+        self._wake = threading.Condition()
+        self._streams: dict[int, object] = {}  # key -> Streamer, or BatchedStreamer id
+        self._rates: dict[int, int] = {}
+        self._carry: dict[int, list] = {}  # frames not yet handed to their session
+        self._stopping = False
+        self._scheduled = False
+        self.sessions = 0  # sessions assigned (for picking the least loaded lane)
+        self._thread = None
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name="avalips-compute", daemon=True)
+            self._thread.start()
+
+    def call(self, kind: str, key: int, arg=None) -> asyncio.Future:
+        future = self._loop.create_future()
+        self.submit(kind, key, arg, future)
+        return future
+
+    def submit(self, kind: str, key: int, arg=None, future=None) -> None:
+        self._queue([(kind, key, arg, future)])
+
+    def _queue(self, jobs: list, first: bool = False) -> None:
+        if self._thread is None:
+            self._jobs = jobs + self._jobs if first else self._jobs + jobs
+            if not self._scheduled and not self._stopping:
+                self._scheduled = True
+                self._loop.call_soon(self._run_inline)
+            return
+        with self._wake:
+            self._jobs = jobs + self._jobs if first else self._jobs + jobs
+            self._wake.notify()
+
+    def stop(self) -> None:
+        with self._wake:
+            self._stopping = True
+            self._wake.notify()
+
+    def _run_inline(self) -> None:
+        self._scheduled = False
+        jobs, self._jobs = self._jobs, []
+        _resolve(self._tick(jobs))
+
+    def _run(self) -> None:
+        while True:
+            with self._wake:
+                while not self._jobs and not self._stopping:
+                    self._wake.wait()
+                if not self._jobs:
+                    return
+                jobs, self._jobs = self._jobs, []
+            results = self._tick(jobs)
+            try:
+                self._loop.call_soon_threadsafe(_resolve, results)
+            except RuntimeError:  # the loop is closed: nobody waits any more
+                return
+
+    def _tick(self, jobs: list) -> list:
+        """Run ``jobs``; returns ``[future, exception, value]`` of those that are done."""
+        results, pushed, later = [], {}, []
+        for kind, key, arg, future in jobs:
+            rest = None
+            if kind == "push" and key in self._rates:
+                n = int(self.SLICE_S * self._rates[key])
+                if len(arg) > n:
+                    arg, rest = arg[:n], arg[n:]
+            try:
+                value = getattr(self, "_" + kind)(key, arg)
+            except Exception as exc:
+                self._drop(key)
+                results.append([future, exc, None])
+                continue
+            if kind != "push":
+                results.append([future, None, value])
+                continue
+            self._carry.setdefault(key, []).extend(value)
+            pushed[key] = (future, rest)
+        if pushed and self._batched is not None:
+            try:
+                out = self._batched.step()
+            except Exception as exc:
+                for key, (future, _) in pushed.items():
+                    self._drop(key)
+                    results.append([future, exc, None])
+                pushed = {}
+            else:
+                keys = {bid: key for key, bid in self._streams.items()}
+                for bid, frames in out.items():
+                    self._carry.setdefault(keys[bid], []).extend(frames)
+        for key, (future, rest) in pushed.items():
+            if rest is None:
+                results.append([future, None, self._carry.pop(key, [])])
+            else:  # frames so far stay in _carry
+                later.append(("push", key, rest, future))
+        if later:
+            self._queue(later, first=True)
+        return results
+
+    def _open(self, key: int, rate: int):
+        self._rates[key] = rate
+        if self._batched is None:
+            streamer = self._factory(rate)
+            self._streams[key] = streamer
+            return shape_names(streamer), getattr(streamer, "lookahead_ms", LOOKAHEAD_MS)
+        self._streams[key] = self._batched.open(rate)
+        return self._info
+
+    def _push(self, key: int, samples):
+        if self._batched is None:
+            return self._streams[key].push(samples)
+        self._batched.push(self._streams[key], samples)
+        return []  # the tick's step gives the frames
+
+    def _flush(self, key: int, _=None):
+        stream = self._streams[key]
+        if self._batched is None:
+            frames = stream.flush()
+        else:
+            frames = self._batched.flush(stream)  # and closes it
+        frames = self._carry.pop(key, []) + frames
+        del self._streams[key], self._rates[key]
+        return frames
+
+    def _close(self, key: int, _=None) -> None:
+        self._drop(key)
+
+    def _drop(self, key: int) -> None:
+        stream = self._streams.pop(key, None)
+        self._carry.pop(key, None)
+        self._rates.pop(key, None)
+        if stream is not None and self._batched is not None:
+            with contextlib.suppress(Exception):
+                self._batched.close(stream)
+
+
+def _resolve(results: list) -> None:
+    for future, exc, value in results:
+        if future is None or future.done():
+            continue  # a close, or the session went away meanwhile
+        if exc is not None:
+            future.set_exception(exc)
+        else:
+            future.set_result(value)
+
+
+def _load_batched(model: str, avatar: str, n: int):
+    """``n`` BatchedStreamers and a probe Streamer of one model and avatar (loaded once)."""
+    from avalips import inference
+
+    probe = inference.Streamer(sample_rate=16_000, model=model, avatar=avatar)
+    return [inference.BatchedStreamer(model=model, avatar=avatar) for _ in range(n)], probe
 
 
 def default_streamer_factory(model: str = "default", avatar: str = "default") -> StreamerFactory:
@@ -142,9 +327,10 @@ class Server:
         self.config = config
         self._factory = factory
         self._server = None
-        self._pool: ThreadPoolExecutor | None = None
+        self._lanes: list[_Lane] = []
         self._sessions: set = set()
         self._ids = itertools.count(1)
+        self._keys = itertools.count(1)  # stream keys, unique across lanes
         self.closes: collections.Counter[int] = collections.Counter()  # close codes sent
         self._avatar_path = resolve_avatar_file(config.avatar)
         self.port = config.port
@@ -154,14 +340,20 @@ class Server:
 
     async def start(self) -> Server:
         ws_server = require("websockets.asyncio.server", "serve")
-        workers = self.config.workers or min(8, os.cpu_count() or 1)
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="avalips-stream")
+        threaded = self.config.workers > 0
+        workers = max(1, min(self.config.workers, 8))
         loop = asyncio.get_running_loop()
         if self._factory is None:
-            self._factory = await loop.run_in_executor(
-                self._pool, default_streamer_factory, self.config.model, self.config.avatar
+            batches, probe = await asyncio.to_thread(
+                _load_batched, self.config.model, self.config.avatar, workers
             )
-        probe = await loop.run_in_executor(self._pool, self._factory, 16_000)
+            info = (shape_names(probe), getattr(probe, "lookahead_ms", LOOKAHEAD_MS))
+            self._lanes = [_Lane(loop, batched=b, info=info, threaded=threaded) for b in batches]
+        else:
+            probe = await asyncio.to_thread(self._factory, 16_000)
+            self._lanes = [
+                _Lane(loop, factory=self._factory, threaded=threaded) for _ in range(workers)
+            ]
         self.shapes = shape_names(probe)
         try:
             self._server = await ws_server.serve(
@@ -171,6 +363,7 @@ class Server:
                 process_request=self._process_request,
                 max_size=self.config.max_message_bytes,
                 max_queue=4,
+                compression=None,  # PCM and weights barely compress; deflate cost ~10 % CPU
                 close_timeout=self.config.close_timeout,
                 ping_interval=20,
                 ping_timeout=20,
@@ -194,8 +387,8 @@ class Server:
                 )
             )
             await self._server.wait_closed()
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        for lane in self._lanes:
+            lane.stop()
 
     async def __aenter__(self) -> Server:
         return await self.start()
@@ -301,6 +494,7 @@ class Server:
                 self.closes[CLOSE_INTERNAL] += 1
                 await self._close_ws(ws, CLOSE_INTERNAL, f"internal error: {type(exc).__name__}")
         finally:
+            session.release()
             await session.stop_sender()
             self._sessions.discard(ws)
 
@@ -311,10 +505,9 @@ class Server:
         except (asyncio.TimeoutError, OSError):
             ws.transport.abort()
 
-    async def compute(self, fn, *args):
-        """Streamer work in the pool: the loop keeps serving the other sessions meanwhile;
-        each session has at most one push in flight, so the pool's FIFO makes them take turns."""
-        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+    def lane(self) -> _Lane:
+        """The compute lane with the fewest sessions."""
+        return min(self._lanes, key=lambda lane: lane.sessions)
 
 
 class _Session:
@@ -325,7 +518,9 @@ class _Session:
         self.cfg = server.config
         self.queue: asyncio.Queue = asyncio.Queue(maxsize=self.cfg.send_queue)
         self.sender: asyncio.Task | None = None
-        self.streamer = None
+        self.lane = server.lane()
+        self.lane.sessions += 1
+        self.stream: int | None = None  # the open stream's key in the lane
         self.dtype = None
         self.output = "json"
         self.frames_sent = 0
@@ -337,24 +532,24 @@ class _Session:
             if message is None:
                 return  # the client closed
             if isinstance(message, bytes):
-                if self.streamer is None:
+                if self.stream is None:
                     raise _SessionError(
                         CLOSE_AUDIO_BEFORE_START, "binary audio before the start message"
                     )
                 samples = self._decode(message)
-                frames = await self.server.compute(self.streamer.push, samples)
+                frames = await self.lane.call("push", self.stream, samples)
                 await self._emit(frames)
                 continue
             msg = _parse_control(message)
             if msg["type"] == "start":
                 await self._start(msg)
             elif msg["type"] == "end":
-                if self.streamer is None:
+                if self.stream is None:
                     raise _SessionError(CLOSE_BAD_MESSAGE, "end before the start message")
-                frames = await self.server.compute(self.streamer.flush)
+                key, self.stream = self.stream, None
+                frames = await self.lane.call("flush", key)
                 await self._emit(frames)
                 await self._put(json.dumps({"type": "end", "frames": self.frames_sent}))
-                self.streamer = None
             else:
                 raise _SessionError(CLOSE_BAD_MESSAGE, f"unknown message type {msg['type']!r}")
 
@@ -362,14 +557,15 @@ class _Session:
         from websockets.exceptions import ConnectionClosedOK
 
         try:
-            return await asyncio.wait_for(self.ws.recv(), self.cfg.idle_timeout)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(self.cfg.idle_timeout):
+                return await self.ws.recv()
+        except TimeoutError:
             raise _SessionError(CLOSE_IDLE, f"idle for {self.cfg.idle_timeout:g} s") from None
         except ConnectionClosedOK:
             return None
 
     async def _start(self, msg: dict) -> None:
-        if self.streamer is not None:
+        if self.stream is not None:
             raise _SessionError(CLOSE_BAD_MESSAGE, "start while streaming: send end first")
         if not self.server._token_ok(msg.get("token")):
             raise _SessionError(CLOSE_POLICY, "missing or wrong token")
@@ -390,9 +586,10 @@ class _Session:
         output = msg.get("output", "json")
         if output not in OUTPUTS:
             raise _SessionError(CLOSE_BAD_FORMAT, f"output {output!r}: need one of {list(OUTPUTS)}")
-        self.streamer = await self.server.compute(self.server._factory, int(rate))
+        key = next(self.server._keys)
+        self.stream = key  # set before awaiting: a session ending meanwhile closes it
+        shapes, lookahead_ms = await self.lane.call("open", key, int(rate))
         self.dtype, self.output, self.frames_sent = FORMATS[fmt], output, 0
-        shapes = shape_names(self.streamer)
         await self._put(
             json.dumps(
                 {
@@ -400,7 +597,7 @@ class _Session:
                     "session": self.sid,
                     "shapes": shapes,
                     "fps": FPS,
-                    "lookahead_ms": getattr(self.streamer, "lookahead_ms", LOOKAHEAD_MS),
+                    "lookahead_ms": lookahead_ms,
                     "sample_rate": int(rate),
                     "format": fmt,
                     "output": output,
@@ -446,9 +643,13 @@ class _Session:
     async def _put(self, msg) -> None:
         if self.sender is not None and self.sender.done():
             self.sender.result()  # re-raise why the sender stopped (connection lost)
+        if not self.queue.full():
+            self.queue.put_nowait(msg)
+            return
         try:
-            await asyncio.wait_for(self.queue.put(msg), self.cfg.send_timeout)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(self.cfg.send_timeout):
+                await self.queue.put(msg)
+        except TimeoutError:
             raise _SessionError(
                 CLOSE_SLOW_READER,
                 f"client not reading: {self.cfg.send_queue} frames unsent for "
@@ -459,6 +660,13 @@ class _Session:
         while True:
             msg = await self.queue.get()
             await self.ws.send(msg)
+
+    def release(self) -> None:
+        """Close this session's open stream, if any, and leave the lane."""
+        if self.stream is not None:
+            self.lane.submit("close", self.stream)
+            self.stream = None
+        self.lane.sessions -= 1
 
     async def stop_sender(self) -> None:
         """Let queued frames go out (briefly) after a normal end, then stop the sender."""
