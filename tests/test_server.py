@@ -439,14 +439,20 @@ def test_sessions_beyond_the_limit_get_1013(jfk):
 # ------------------------------------------------------------------------ the real streamer
 
 
-def test_real_streamer_through_server_equals_streamer(jfk):
-    """The packaged model and default avatar behind the server: same frames as Streamer."""
+@pytest.mark.parametrize(
+    "chunk, workers",
+    [(320, 0), (48000, 0), (320, 2)],
+    ids=["20ms-on-loop", "one-3s-message-sliced", "20ms-two-threads"],
+)
+def test_real_streamer_through_server_equals_streamer(jfk, chunk, workers):
+    """The packaged model and default avatar behind the server (batched across sessions, a
+    big message fed in slices, or compute threads): same frames as a Streamer of its own."""
     from avalips.inference import Streamer
 
     direct = Streamer(sample_rate=16000, model="tiny-random", avatar="default")
     want = [f for c in chunks(jfk, 4000) for f in direct.push(c)] + direct.flush()
-    with running(model="tiny-random", avatar="default", factory=None) as srv:
-        ready, frames, end = stream_sync(ws_url(srv), jfk, 16000, output="binary", chunk=320)
+    with running(model="tiny-random", avatar="default", factory=None, workers=workers) as srv:
+        ready, frames, end = stream_sync(ws_url(srv), jfk, 16000, output="binary", chunk=chunk)
         assert srv._avatar_path.name == "default.glb"
     assert ready["shapes"] == direct.shapes and ready["shapes"][0] == "viseme_sil"
     assert end["frames"] == len(want) == 75
@@ -554,3 +560,43 @@ def test_a_flooding_session_does_not_starve_a_small_one(jfk):
 
         n, flood_finished_first = asyncio.run(main())
     assert n == 25 and not flood_finished_first
+
+
+def test_concurrent_sessions_share_batched_ticks_and_each_equals_its_own_streamer(jfk):
+    """Six sessions at once (two sample rates, different audio, chunks interleaved in the
+    same ticks): each gets exactly its own Streamer's frames, none leaks into another."""
+    import soxr
+
+    from avalips.inference import Streamer
+
+    x22 = soxr.resample(jfk, 16000, 22050).astype(np.float32)
+    jobs = [(jfk[i * 4000 : i * 4000 + 24000], 16000) for i in range(3)]
+    jobs += [(x22[i * 5000 : i * 5000 + 33075], 22050) for i in range(3)]
+
+    async def one(url, x, sr, chunk):
+        async with ws_async.connect(url) as ws:
+            await ws.send(json.dumps({"type": "start", "sample_rate": sr, "output": "binary"}))
+            await ws.recv()
+            for c in chunks(x, chunk):
+                await ws.send(c.tobytes())
+                await asyncio.sleep(0)  # let the other sessions interleave
+            await ws.send(json.dumps({"type": "end"}))
+            frames = []
+            while isinstance(msg := await ws.recv(), bytes):
+                frames.append(np.frombuffer(msg[8:], "<f4"))
+            return np.stack(frames)
+
+    with running(model="tiny-random", avatar="default", factory=None) as srv:
+
+        async def main():
+            return await asyncio.gather(
+                *(one(ws_url(srv), x, sr, 320 + 37 * i) for i, (x, sr) in enumerate(jobs))
+            )
+
+        got = asyncio.run(main())
+    for (x, sr), frames in zip(jobs, got, strict=True):
+        s = Streamer(sample_rate=sr, model="tiny-random", avatar="default")
+        want = [f.weights for c in chunks(x, 1000) for f in s.push(c)] + [
+            f.weights for f in s.flush()
+        ]
+        np.testing.assert_allclose(frames, want, atol=1e-5)
