@@ -8,9 +8,11 @@ completed its 130 ms lookahead was sent to the frame's arrival (so it holds the 
 resampler hold-back, compute, queueing and transport, not the lookahead itself). A level is
 sustained when every frame of every session arrives within the deadline.
 
-    .venv/bin/python bench/bench_server.py [--seconds 6] [--deadline-ms 150] [--max 256]
+    .venv/bin/python bench/bench_server.py [--seconds 6] [--deadline-ms 150] [--max 256] [--min 1]
 
-Prints one line per level and the figures: sustained sessions, p50/p99 latency.
+Prints one line per level (with the server's and this load generator's CPU use, read from
+/proc, so a saturated client can be told from a saturated server) and the figures:
+sustained sessions, p50/p99 latency.
 """
 
 from __future__ import annotations

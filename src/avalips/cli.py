@@ -127,7 +127,7 @@ def _add_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avatar", default="default")
     p.add_argument("--max-sessions", type=int, default=200)
     p.add_argument("--idle-timeout", type=float, help="seconds without a message (default 30)")
-    p.add_argument("--workers", type=int, help="compute threads (default: CPU count, at most 8)")
+    p.add_argument("--workers", type=int, help="compute threads (default 0: on the event loop)")
     p.add_argument("--allow-origin", action="append", metavar="URL", help="extra browser origin")
 
 
