@@ -132,3 +132,25 @@ def test_cli_report_that_is_a_file_fails_before_evaluating(tmp_path, capsys):
     assert main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "report.md: is a file" in err[0], err
+
+
+def test_report_states_the_regularisation_result_plainly():
+    from avalips.evaluate import MethodResult, _regularisation_lines
+
+    nan = np.nan
+    frames_with = {"u1": np.array([1.0, 3.0]), "u2": np.array([2.0, nan])}  # 2.0 overall
+    frames_without = {"u1": np.array([2.0, 2.0]), "u2": np.array([1.0, nan])}  # 5/3 overall
+    result = {
+        "ids": ["u1", "u2"],
+        "methods": [
+            MethodResult("model m (with phoneme regularisation)", frames_with, {}, kind="model"),
+            MethodResult(
+                "model n (without phoneme regularisation)", frames_without, {}, kind="model"
+            ),  # fmt: skip
+        ],
+    }
+    (line, _) = _regularisation_lines(result)
+    # per utterance: u1 2.0 vs 2.0 (not lower), u2 2.0 vs 1.0 -> lower on 0 of 2
+    assert "does not beat" in line and "2.000 against 1.667" in line
+    assert "-0.333 points" in line and "lower on 0 of 2" in line
+    assert _regularisation_lines({"ids": [], "methods": result["methods"][:1]}) == []

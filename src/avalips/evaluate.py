@@ -399,6 +399,27 @@ def evaluate(
     }
 
 
+def _regularisation_lines(result: dict) -> list[str]:
+    """A plain sentence on the phoneme head's effect, when both models were evaluated."""
+    models = [m for m in result["methods"] if m.kind == "model"]
+    with_ = [m for m in models if "(with phoneme" in m.name]
+    without = [m for m in models if "without phoneme" in m.name]
+    if not (with_ and without):
+        return []
+    a, b = with_[0], without[0]
+    ids = result["ids"]
+    ea, eb = a.overall(ids), b.overall(ids)
+    ua, ub = a.per_utterance(), b.per_utterance()
+    better = sum(ua[i] < ub[i] for i in ids if i in ua and i in ub)
+    verdict = "beats" if ea < eb else "does not beat"
+    return [
+        f"Phoneme regularisation: the model with it {verdict} the one without on lip error, "
+        f"{ea:.3f} against {eb:.3f} % IOD ({eb - ea:+.3f} points; lower on {better} of "
+        f"{len(ids)} utterances).",
+        "",
+    ]
+
+
 def _vmap(ckpt):
     from avalips.phonemes import VisemeMap
 
@@ -610,6 +631,7 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
         "compute "
         f"per frame (streaming step, batch 1) = {lat['total_ms']:.1f} ms.",
         "",
+        *_regularisation_lines(result),
     ]
     if result["perturbed"]:
         model = next(m for m in result["methods"] if m.kind == "model")
