@@ -220,7 +220,9 @@ def test_write_landmarks_unwritable_is_one_error(tmp_path, monkeypatch):
     def refuse(*a, **k):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(Path, "write_text", refuse)
+    import os
+
+    monkeypatch.setattr(os, "replace", refuse)  # the rename that publishes the file fails
     out = tmp_path / "face.landmarks.json"
     with pytest.raises(AvalipsError, match=r"face\.landmarks\.json: cannot write \(Permission"):
         write_landmarks(out, np.arange(68), "head")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError, check_output, require, write_error
+from avalips.errors import AvalipsError, check_output, require, write_atomic
 from avalips.render import Renderer, contact_sheet, frame_camera, landmark_mesh_index, save_png
 
 ANNOTATION_SIZE = 1024  # render size for dlib: the face fills ~600 px, well above its 80 px window
@@ -149,14 +149,7 @@ def write_landmarks(path: str | os.PathLike, indices: np.ndarray, mesh_name: str
         "rigid": list(RIGID_LANDMARKS),
         "mesh": mesh_name,
     }
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    try:
-        tmp.write_text(json.dumps(data, indent=1) + "\n")
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise write_error(path, exc) from None
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomic(path, (json.dumps(data, indent=1) + "\n").encode())
 
 
 def supported_viseme_sets(avatar) -> dict[str, list[str]]:

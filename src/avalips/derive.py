@@ -20,12 +20,11 @@ Harvey: phonemes whose aligned mouth shapes are visually confusable share a clas
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError, check_output, write_error
+from avalips.errors import AvalipsError, check_output, write_atomic
 
 MOUTH = np.arange(48, 68)
 EYE_OUTER = (36, 45)
@@ -300,14 +299,7 @@ def derive(prepared, output, n_classes: int = 12, avatar="default", store=None) 
         "frames_per_phone": info["frames_per_phone"],
         "shape_fit_residual_pct": {k: round(v, 2) for k, v in resid.items()},
     }
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(d, indent=1) + "\n")
-        os.replace(tmp, out)
-    except OSError as exc:
-        raise write_error(out, exc) from None
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomic(out, (json.dumps(d, indent=1) + "\n").encode())
     return d
 
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+import tempfile
 from pathlib import Path
 from types import ModuleType
 
@@ -48,3 +50,30 @@ def write_error(path, exc: OSError) -> AvalipsError:
     """The one-line error for an output ``path`` that could not be written (raise it ``from
     None``): the OS's reason, not the temporary file's name."""
     return AvalipsError(f"{path}: cannot write ({exc.strerror or exc})")
+
+
+def output_mode() -> int:
+    """The permission bits of an ordinary new file under the current umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def write_atomic(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file beside it and a rename, so a reader
+    sees the old file or the whole new one, never a part; a failure leaves nothing behind and
+    is :func:`write_error` naming ``path``."""
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise write_error(path, exc) from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, output_mode())  # mkstemp makes 0600; an output is an ordinary file
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise write_error(path, exc) from None
+    finally:
+        Path(tmp).unlink(missing_ok=True)

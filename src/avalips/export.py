@@ -121,36 +121,18 @@ def save(anim, path, format: str | None = None, avatar=None, audio_path=None) ->
 
 def _save(anim, path: Path, fmt: str, avatar, audio_path) -> None:
     if fmt == "json":
-        _atomic_write(path, to_json(anim).encode())
+        errors.write_atomic(path, to_json(anim).encode())
     elif fmt == "csv":
-        _atomic_write(path, to_csv(anim).encode())
+        errors.write_atomic(path, to_csv(anim).encode())
     elif fmt == "arkit-csv":
-        _atomic_write(path, to_arkit_csv(anim).encode())
+        errors.write_atomic(path, to_arkit_csv(anim).encode())
     elif fmt == "rhubarb-tsv":
-        _atomic_write(path, to_rhubarb_tsv(anim).encode())
+        errors.write_atomic(path, to_rhubarb_tsv(anim).encode())
     elif fmt == "rhubarb-json":
         sound = audio_path or anim.source.get("audio")
-        _atomic_write(path, to_rhubarb_json(anim, sound).encode())
+        errors.write_atomic(path, to_rhubarb_json(anim, sound).encode())
     else:
         _save_glb(anim, path, avatar, audio_path)
-
-
-def _umask_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, _umask_mode())  # mkstemp makes 0600; an output is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # --------------------------------------------------------------------------- json / csv
@@ -461,7 +443,7 @@ def _save_glb(anim, path: Path, avatar, audio_path) -> None:
     try:
         if audio_path:
             tmp_wav = _write_wav_tmp(Path(audio_path), wav)
-        _atomic_write(path, data)
+        errors.write_atomic(path, data)
         if tmp_wav is not None:
             os.replace(tmp_wav, wav)
             tmp_wav = None
@@ -485,7 +467,7 @@ def _write_wav_tmp(audio_path: Path, wav: Path) -> str:
         ) as f:
             for chunk in iter_audio(audio_path):
                 f.write(chunk)
-        os.chmod(tmp, _umask_mode())
+        os.chmod(tmp, errors.output_mode())
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
