@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError
+from avalips.errors import AvalipsError, MissingExtraError, require
 from avalips.timebase import HISTORY, HOP, HOP_MS, LOOKAHEAD, SAMPLE_RATE, WINDOW, n_frames
 
 N_MFCC = 13  # cepstra kept; c0 replaced by the log frame energy
@@ -351,8 +351,13 @@ def _soundfile_blocks(path: Path, f, block_frames: int) -> Iterator[np.ndarray]:
 
 
 def _pyav_open(path: Path) -> tuple[int, Iterator[np.ndarray]]:
-    import av
-
+    try:
+        av = require("av", "video")
+    except MissingExtraError:
+        raise MissingExtraError(
+            f"{path}: reading audio from this format needs PyAV: pip install 'avalips[video]'"
+            f" (without it: {', '.join(sorted(_SOUNDFILE_SUFFIXES))})"
+        ) from None
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError, UnicodeDecodeError) as exc:
