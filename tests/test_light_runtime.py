@@ -1,8 +1,9 @@
 """The light runtime (issue 10): `avalips animate` writes every format with no extra installed.
 
-Each run is a fresh interpreter in which the heavy extras cannot be imported (torch, dlib,
-pocketsphinx, moderngl, websockets, onnx): if any code path of animate or an exporter reached
-for one, the command would fail here.
+Each run is a fresh interpreter in which the extras cannot be imported (torch, dlib,
+pocketsphinx, moderngl, websockets, onnx, and PyAV, which is the [video] extra): if any code
+path of animate or an exporter reached for one, the command would fail here. Audio inside a
+video file needs PyAV: without it the command says so in one line naming `avalips[video]`.
 """
 
 from __future__ import annotations
@@ -13,19 +14,23 @@ import sys
 
 import pytest
 
-_BLOCKED = ("torch", "dlib", "pocketsphinx", "moderngl", "websockets", "onnx", "onnxruntime")
-_RUN = (
-    "import sys\n"
-    f"for m in {_BLOCKED!r}: sys.modules[m] = None\n"
-    "from avalips.cli import main\n"
-    "code = main(sys.argv[1:])\n"
-    f"assert not [m for m in {_BLOCKED!r} if sys.modules.get(m) is not None]\n"
-    "raise SystemExit(code)\n"
-)
+_EXTRAS = ("torch", "dlib", "pocketsphinx", "moderngl", "websockets", "onnx", "onnxruntime")
+_BLOCKED = (*_EXTRAS, "av")  # the light runtime: `pip install avalips`, no extra
 
 
-def _animate(*args: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-c", _RUN, "animate", *args, "--no-progress"]
+def _run(blocked: tuple[str, ...]) -> str:
+    return (
+        "import sys\n"
+        f"for m in {blocked!r}: sys.modules[m] = None\n"
+        "from avalips.cli import main\n"
+        "code = main(sys.argv[1:])\n"
+        f"assert not [m for m in {blocked!r} if sys.modules.get(m) is not None]\n"
+        "raise SystemExit(code)\n"
+    )
+
+
+def _animate(*args: str, blocked: tuple[str, ...] = _BLOCKED) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-c", _run(blocked), "animate", *args, "--no-progress"]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
@@ -55,8 +60,44 @@ def test_every_format_without_the_extras(tmp_path, speech_dir, name, extra):
         assert len(anim["weights"]) == n_frames(len(samples))  # the time base: ceil(N / 1000)
 
 
-def test_video_audio_without_the_extras(tmp_path, grid_dir):
+def test_video_audio_with_only_the_video_extra(tmp_path, grid_dir):
     out = tmp_path / "grid.json"
-    proc = _animate(str(grid_dir / "s1" / "bbaf2n.mkv"), "-o", str(out))
+    proc = _animate(str(grid_dir / "s1" / "bbaf2n.mkv"), "-o", str(out), blocked=_EXTRAS)
     assert proc.returncode == 0, proc.stderr
-    assert len(json.loads(out.read_text())["weights"]) == 75
+    assert len(json.loads(out.read_text())["weights"]) == 75  # 3 s of GRID video at 25 fps
+
+
+def _m4a(path, seconds: float = 0.5):
+    """A short AAC tone in an .m4a (a format soundfile cannot read), written with PyAV."""
+    import av
+    import numpy as np
+
+    rate = 16000
+    t = np.arange(int(seconds * rate)) / rate
+    tone = (0.3 * np.sin(2 * np.pi * 220 * t)).astype(np.float32)
+    with av.open(str(path), "w", format="mp4") as c:
+        s = c.add_stream("aac", rate=rate, layout="mono")
+        for i in range(0, len(tone), 1024):
+            frame = av.AudioFrame.from_ndarray(
+                tone[None, i : i + 1024], format="flt", layout="mono"
+            )
+            frame.sample_rate = rate
+            for pkt in s.encode(frame):
+                c.mux(pkt)
+        for pkt in s.encode(None):
+            c.mux(pkt)
+    return path
+
+
+@pytest.mark.parametrize("source", ["grid.mkv", "tone.m4a"])
+def test_video_audio_without_the_video_extra_names_it(tmp_path, grid_dir, source):
+    src = grid_dir / "s1" / "bbaf2n.mkv" if source == "grid.mkv" else _m4a(tmp_path / source)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    proc = _animate(str(src), "-o", str(out_dir / "a.json"))
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(src) in lines[0] and "pip install 'avalips[video]'" in lines[0]
+    assert not list(out_dir.iterdir())  # no output file, no temporary left
