@@ -444,7 +444,7 @@ def features(x: np.ndarray) -> np.ndarray:
     x = check_samples(x)
     t = n_frames(len(x))
     padded = _padded(x, t)
-    return _frames_features(padded, t)[0]
+    return frames_features(padded, t)[0]
 
 
 def frame_rms(x: np.ndarray) -> np.ndarray:
@@ -486,26 +486,35 @@ class FeatureStream:
 
     def push(self, x: np.ndarray) -> np.ndarray:
         """Add samples (any count, even 0); ``[k, 65]`` features of the frames now complete."""
+        return self._compute(self.push_job(x))
+
+    def flush(self) -> np.ndarray:
+        """``[k, 65]`` features of the frames left, zero-padded past the end of the signal."""
+        return self._compute(self.flush_job())
+
+    def push_job(self, x: np.ndarray) -> tuple[np.ndarray, int]:
+        """:meth:`push` without the arithmetic: ``(samples, k)``, the windows of the ``k``
+        frames now complete (a copy) for :func:`frames_features`, which gives what ``push``
+        would have returned. For computing the features elsewhere (another process)."""
         if self._flushed:
             raise RuntimeError("FeatureStream.push after flush: call reset() first")
         x = check_samples(x, "audio chunk")
         self._append(x)
         ready = (self._total - LOOKAHEAD) // HOP + 1 if self._total >= LOOKAHEAD else 0
-        return self._emit(ready)
+        return self._cut(ready)
 
-    def flush(self) -> np.ndarray:
-        """``[k, 65]`` features of the frames left, zero-padded past the end of the signal."""
+    def flush_job(self) -> tuple[np.ndarray, int]:
+        """:meth:`flush` as a job, as :meth:`push_job`."""
         if self._flushed:
-            self.last_rms = np.zeros(0, np.float32)
-            return np.zeros((0, FEATURE_DIM), np.float32)
+            return np.zeros(0, np.float32), 0
         t = n_frames(self._total)
         k = t - self.frames_emitted
         need = (k - 1) * HOP + WINDOW - self._fill
         if k > 0 and need > 0:
             self._append(np.zeros(need, np.float32), count=False)
-        out = self._emit(t)
+        job = self._cut(t)
         self._flushed = True
-        return out
+        return job
 
     def _append(self, x: np.ndarray, count: bool = True) -> None:
         end = self._fill + len(x)
@@ -518,21 +527,24 @@ class FeatureStream:
         if count:
             self._total += len(x)
 
-    def _emit(self, upto: int) -> np.ndarray:
+    def _cut(self, upto: int) -> tuple[np.ndarray, int]:
         k = upto - self.frames_emitted
         if k <= 0:
-            self.last_rms = np.zeros(0, np.float32)
-            return np.zeros((0, FEATURE_DIM), np.float32)
-        feats, self.last_rms = _frames_features(self._buf[: self._fill], k, self._work)
+            return np.zeros(0, np.float32), 0
+        samples = self._buf[: (k - 1) * HOP + WINDOW].copy()
         rest = self._fill - k * HOP
         self._buf[:rest] = self._buf[k * HOP : self._fill]  # memmove: the rest to the front
         self._fill = rest
         self.frames_emitted = upto
+        return samples, k
+
+    def _compute(self, job: tuple[np.ndarray, int]) -> np.ndarray:
+        feats, self.last_rms = frames_features(*job, self._work)
         return feats
 
 
 class _Workspace:
-    """FFT input and output buffers of :func:`_frames_features`, kept by a stream between
+    """FFT input and output buffers of :func:`frames_features`, kept by a stream between
     calls (the input's zero padding past the window stays zero)."""
 
     def __init__(self) -> None:
@@ -562,10 +574,11 @@ def _padded(x: np.ndarray, t: int) -> np.ndarray:
     return padded
 
 
-def _frames_features(
+def frames_features(
     padded: np.ndarray, t: int, work: _Workspace | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Features and RMS of the ``t`` windows ``padded[j*HOP : j*HOP + WINDOW]``."""
+    """Features ``[t, 65]`` and window RMS ``[t]`` of the ``t`` windows
+    ``padded[j*HOP : j*HOP + WINDOW]`` (the jobs of :meth:`FeatureStream.push_job`)."""
     out = np.empty((t, FEATURE_DIM), np.float32)
     if t == 0:
         return out, np.zeros(0, np.float32)

@@ -36,8 +36,9 @@ from avalips.postprocess import SILENCE_GATE_DB, PostProcess
 from avalips.timebase import FPS, HOP, LOOKAHEAD, LOOKAHEAD_MS, SAMPLE_RATE, frame_time
 
 ENGINES = ("numpy", "torch")
-CHUNK_SECONDS = 30.0  # offline: audio decoded per piece (bounded memory)
+CHUNK_SECONDS = 4.0  # offline: audio decoded per piece (bounded memory; both cores kept busy)
 PIPELINE_SECONDS = 4.0  # offline: analysis of one piece overlaps the network on the one before
+WORKER_SECONDS = 10.0  # offline: audio this long has its features computed in a child process
 _GENERIC_SIL = "viseme_sil"
 
 
@@ -368,8 +369,8 @@ class _Stream:
         self.held_ms = 0.0
         self.flushed = False
 
-    def analyse(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Features ``[k, 65]`` and window RMS ``[k]`` of the frames ``x`` completes."""
+    def resample(self, x: np.ndarray) -> np.ndarray:
+        """The 25 kHz samples ``x`` completes (the resampler's delay held back)."""
         y = self.resampler.push(x) if self.resampler is not None else x
         self.samples_in += len(x)
         self.samples_out += len(y)
@@ -377,17 +378,29 @@ class _Stream:
             self.held_ms,
             1000.0 * (self.samples_in / self.sample_rate - self.samples_out / SAMPLE_RATE),
         )
-        return self.features.push(y), self.features.last_rms
+        return y
 
-    def analyse_end(self) -> tuple[np.ndarray, np.ndarray]:
-        """Features and RMS of every frame left at the end of the signal."""
-        parts = []
+    def analyse(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Features ``[k, 65]`` and window RMS ``[k]`` of the frames ``x`` completes."""
+        return self.features.push(self.resample(x)), self.features.last_rms
+
+    def end_jobs(self) -> list[tuple[np.ndarray, int]]:
+        """The feature jobs (:meth:`audio.FeatureStream.push_job`) of every frame left at
+        the end of the signal."""
+        jobs = []
         if self.resampler is not None:
             tail = self.resampler.flush()
             self.samples_out += len(tail)
-            parts.append((self.features.push(tail), self.features.last_rms))
-        parts.append((self.features.flush(), self.features.last_rms))
+            jobs.append(self.features.push_job(tail))
+        jobs.append(self.features.flush_job())
         self.flushed = True
+        return jobs
+
+    def analyse_end(self) -> tuple[np.ndarray, np.ndarray]:
+        """Features and RMS of every frame left at the end of the signal."""
+        from avalips.audio import frames_features
+
+        parts = [frames_features(*job) for job in self.end_jobs()]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def lead_ready(self, last: bool = False) -> int:
@@ -490,7 +503,7 @@ def animate(
         total = len(x) / rate
     bar = _progress(total, progress)
     try:
-        weights = _pipeline(stream, chunks, bar)
+        weights = _pipeline(stream, chunks, bar, total)
     finally:
         if bar is not None:
             bar.close()
@@ -508,15 +521,62 @@ def animate(
     )
 
 
-def _pipeline(stream: _Stream, chunks: Iterable[np.ndarray], bar) -> list[np.ndarray]:
+def _pipeline(
+    stream: _Stream, chunks: Iterable[np.ndarray], bar, seconds: float | None
+) -> list[np.ndarray]:
     """Push ``chunks`` through ``stream`` to the end: the weights of every frame, in pieces.
 
-    Two stages overlap on two cores: a worker thread analyses piece ``k + 1`` (resampling,
-    features) while this thread runs piece ``k`` through the network and post-processing.
-    Each stage keeps its own order, so the result is the sequential one, bit for bit. The
-    overlap is partial: BLAS and numpy's large loops release the GIL, numpy's FFT does not
-    (measured: two threads of rfft run no faster than one).
-    """
+    Audio of :data:`WORKER_SECONDS` or more (or of unknown length) has its features computed
+    by :mod:`avalips.parallel`'s child process while this one resamples and runs the
+    network; shorter audio, or where there is no child to have, by a thread."""
+    if seconds is None or seconds >= WORKER_SECONDS:
+        from avalips.parallel import feature_worker
+
+        worker = feature_worker()
+        if worker is not None:
+            try:
+                return _pipeline_worker(stream, chunks, bar, worker)
+            finally:
+                worker.drain()
+                worker.lock.release()
+    return _pipeline_thread(stream, chunks, bar)
+
+
+def _pipeline_worker(stream: _Stream, chunks: Iterable[np.ndarray], bar, worker):
+    """:func:`_pipeline` with the features in the worker process: this process cuts each
+    piece's windows (:meth:`audio.FeatureStream.push_job`) into a slot and runs the network
+    on the oldest piece whenever every slot is full. Pieces are computed in order, so the
+    result is the sequential one, bit for bit."""
+    from avalips.parallel import SLOTS
+
+    weights: list[np.ndarray] = []
+    step = max(1, int(PIPELINE_SECONDS * stream.sample_rate))
+    for chunk in chunks:
+        for i in range(0, len(chunk), step):
+            piece = chunk[i : i + step]
+            job = stream.features.push_job(stream.resample(piece))
+            if len(worker) == SLOTS:
+                weights.append(stream.run(*worker.result()))
+            worker.submit(*job)
+            if bar is not None:
+                bar.update(len(piece) / stream.sample_rate)
+    end = stream.end_jobs()
+    while len(worker):
+        weights.append(stream.run(*worker.result()))
+    for job in end:
+        worker.submit(*job)
+    parts = [worker.result() for _ in end]
+    feats = np.concatenate([p[0] for p in parts])
+    weights.append(stream.run(feats, np.concatenate([p[1] for p in parts]), last=True))
+    return weights
+
+
+def _pipeline_thread(stream: _Stream, chunks: Iterable[np.ndarray], bar) -> list[np.ndarray]:
+    """:func:`_pipeline` in one process: a worker thread analyses piece ``k + 1``
+    (resampling, features) while this thread runs piece ``k`` through the network and
+    post-processing. Each stage keeps its own order, so the result is the sequential one,
+    bit for bit. The overlap is partial: the network's many small numpy calls and the
+    features' hand the GIL to each other (see :mod:`avalips.parallel`)."""
     pool = _analysis_pool()
     weights: list[np.ndarray] = []
     pending = None  # the analysis of the piece before this one
