@@ -76,9 +76,7 @@ class FeatureWorker:
         self._samples_buf = mmap.mmap(-1, SLOTS * _MAX_SAMPLES * 4)  # shared with the child
         self._out_buf = mmap.mmap(-1, SLOTS * JOB_FRAMES * _OUT_COLS * 4)
         self._samples = np.frombuffer(self._samples_buf, np.float32).reshape(SLOTS, _MAX_SAMPLES)
-        self._out = np.frombuffer(self._out_buf, np.float32).reshape(
-            SLOTS, JOB_FRAMES, _OUT_COLS
-        )
+        self._out = np.frombuffer(self._out_buf, np.float32).reshape(SLOTS, JOB_FRAMES, _OUT_COLS)
         self._conn, child_conn = ctx.Pipe()
         self._proc = ctx.Process(
             target=_serve,
