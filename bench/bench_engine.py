@@ -154,7 +154,10 @@ def main() -> None:
         print(f"streaming step, numpy vs onnxruntime: {med_ort / med_np:.2f}x faster")
 
     # --- offline, the whole 60 s at once
+    os.environ["AVALIPS_ENGINE_THREADS"] = "1"
     t_np, c_np = _best_of(lambda: engine.run(feats), args.repeats)
+    del os.environ["AVALIPS_ENGINE_THREADS"]  # the default: convolutions a block ahead
+    t_np2, c_np2 = _best_of(lambda: engine.run(feats), args.repeats)
     x = torch.from_numpy((feats - ckpt.feature_mean) / ckpt.feature_std).float()[None]
     with torch.inference_mode():
         t_torch, c_torch = _best_of(lambda: net(x), args.repeats)
@@ -163,6 +166,7 @@ def main() -> None:
         torch.set_num_threads(1)
     for label, wall, cpu in (
         ("numpy engine, 1 thread", t_np, c_np),
+        ("numpy engine, 2 threads (convolutions a block ahead; its default)", t_np2, c_np2),
         ("torch, 1 thread", t_torch, c_torch),
         ("torch, 2 threads", t_torch2, c_torch2),
     ):
@@ -173,6 +177,10 @@ def main() -> None:
     print(
         f"offline, numpy vs torch at 1 thread: {t_torch / t_np:.2f}x faster (wall), "
         f"{c_torch / c_np:.2f}x (CPU)"
+    )
+    print(
+        f"offline, numpy vs torch at 2 threads: {t_torch2 / t_np2:.2f}x faster (wall), "
+        f"{c_torch2 / c_np2:.2f}x (CPU)"
     )
     if med_ort is not None:
         # onnxruntime has the step graph only: offline is the step run over every frame.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -80,6 +81,31 @@ def test_offline_equals_torch_on_real_speech(design, speech):
     assert got.dtype == np.float32 and got.shape == want.shape
     assert np.abs(got - want).max() <= TOL
     assert np.abs(engine.phone_probs(raw) - want_p).max() <= TOL
+
+
+def test_long_offline_run_convolves_ahead_with_the_same_numbers(design, speech_dir, monkeypatch):
+    """Past 2 blocks of frames a second thread convolves ahead of the recurrence: the
+    result is the one-thread result bit for bit, and torch's within TOL."""
+    from avalips import engine as engine_mod
+
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: the engine keeps to one thread")
+    net, ckpt = design
+    raw = features(load_audio(speech_dir / "jfk.wav"))
+    raw = np.concatenate([raw, raw[::-1]])  # 550 frames: three blocks
+    assert len(raw) > 2 * engine_mod._AHEAD_FRAMES
+    engine = Engine(ckpt)
+    calls = []
+    block = engine._conv_block
+    monkeypatch.setattr(engine, "_conv_block", lambda r, b: calls.append(len(r)) or block(r, b))
+    two = engine.run(raw)
+    assert calls == [250, 250, 50]  # blocks, in order
+    monkeypatch.setenv("AVALIPS_ENGINE_THREADS", "1")
+    calls.clear()
+    one = engine.run(raw)
+    assert calls == [550]
+    np.testing.assert_array_equal(two, one)
+    assert np.abs(two - _torch_alpha(net, ckpt, raw)[0]).max() <= TOL
 
 
 def test_streaming_equals_torch_in_random_chunks(design, speech):

@@ -28,6 +28,38 @@ from avalips.errors import AvalipsError
 State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
 
 _STEP_FRAMES = 2  # run_stream of at most this many frames goes frame by frame
+_AHEAD_FRAMES = 250  # offline: frames per block convolved ahead of the recurrence
+_POOL = None
+
+
+def _conv_pool():
+    """The thread that convolves ahead of the recurrence, where a second core exists
+    (``AVALIPS_ENGINE_THREADS=1`` keeps the engine to one thread)."""
+    global _POOL
+    threads = os.environ.get("AVALIPS_ENGINE_THREADS")
+    if (os.cpu_count() or 1) < 2 or threads == "1":
+        return None
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(1, thread_name_prefix="avalips-conv")
+    return _POOL
+
+
+def _aligned(a: np.ndarray, order: str = "C") -> np.ndarray:
+    """A float32 copy of ``a`` starting on a page boundary. numpy's large arrays start 16
+    bytes into a page, off the 64-byte cache lines, and OpenBLAS's matrix-vector products
+    then run ~40 % slower (measured: 13.3 vs 9.4 µs for the LSTM's [1024, 256] product)."""
+    a = np.asarray(a, dtype=np.float32)
+    buf = np.empty(a.nbytes + 4096, np.uint8)
+    start = -buf.ctypes.data % 4096
+    flat = buf[start : start + a.nbytes].view(np.float32)
+    if order == "F":
+        out = flat.reshape(a.shape[::-1]).T
+    else:
+        out = flat.reshape(a.shape)
+    out[...] = a
+    return out
 
 
 def _fold_conv(t: dict[str, np.ndarray], layer: int) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +75,7 @@ def _fold_conv(t: dict[str, np.ndarray], layer: int) -> tuple[np.ndarray, np.nda
     b = beta - mean * scale
     c_out, c_in, k = w.shape
     wm = w.transpose(2, 1, 0).reshape(k * c_in, c_out)
-    return np.ascontiguousarray(wm, dtype=np.float32), b.astype(np.float32)
+    return _aligned(wm), b.astype(np.float32)
 
 
 class Engine:
@@ -76,18 +108,19 @@ class Engine:
         w_ih = t["lstm.weight_ih_l0"].astype(np.float64)[order] * half[:, None]
         w_hh = t["lstm.weight_hh_l0"].astype(np.float64)[order] * half[:, None]
         b = (t["lstm.bias_ih_l0"].astype(np.float64) + t["lstm.bias_hh_l0"])[order] * half
-        self._w_ih = np.ascontiguousarray(w_ih.T, dtype=np.float32)  # [channels, 4H]
-        # [4H, H] as torch has it: W @ h is ~20 % faster than h @ W.T for one vector here.
-        self._w_hh_rows = np.ascontiguousarray(w_hh, dtype=np.float32)
+        self._w_ih = _aligned(w_ih.T)  # [channels, 4H]
+        # [4H, H] in column-major order: OpenBLAS's W @ h is then ~15 % faster than from
+        # the row-major [4H, H] or with h @ W.T (measured: 11.8 vs 14.1 and 13.5 µs at H=256).
+        self._w_hh_rows = _aligned(w_hh, "F")
         self._half = np.full(3 * h, 0.5, np.float32)
         # Streaming does the input and recurrent products in one: [x, h] @ [W_ih; W_hh].
-        self._w_xh = np.ascontiguousarray(np.concatenate([w_ih.T, w_hh.T]), dtype=np.float32)
+        self._w_xh = _aligned(np.concatenate([w_ih.T, w_hh.T]))
         self._b_lstm = b.astype(np.float32)
-        self._w_alpha = np.ascontiguousarray(t["alpha_head.weight"].T)
+        self._w_alpha = _aligned(t["alpha_head.weight"].T)
         self._b_alpha = t["alpha_head.bias"].copy()
         self._w_phone = None
         if cfg.phoneme_head:
-            self._w_phone = np.ascontiguousarray(t["phone_head.weight"].T)
+            self._w_phone = _aligned(t["phone_head.weight"].T)
             self._b_phone = t["phone_head.bias"].copy()
 
     # ------------------------------------------------------------------ offline
@@ -103,20 +136,34 @@ class Engine:
     def _sequence(self, raw: np.ndarray, state: State, name: str) -> tuple[np.ndarray, State]:
         """raw [T, F] of one stream, its state → (LSTM outputs [T, H], state after frame T-1).
 
-        The convolutions and the LSTM's input products run over all frames at once; only
-        the recurrence loops frame by frame. (Measured: cutting the frames into blocks, or
-        convolving ahead in a second thread, made it no faster.)
+        The convolutions and the LSTM's input products run over all frames at once (over
+        blocks of :data:`_AHEAD_FRAMES`, one block ahead in a second thread, when there are
+        two blocks or more and a second core: 33 vs 46 ms for 60 s); only the recurrence
+        loops frame by frame.
         """
         raw = self._check_raw(raw, 2, name)
         if state[-1].shape[0] != 1:
             raise ValueError(f"{name} runs one stream; the state holds {state[-1].shape[0]}")
         n_t = raw.shape[0]
         conv_bufs = [buf[0] for buf in state[:-2]]  # the last k-1 inputs of each layer
-        gates_x = self._conv_block(raw, conv_bufs)
         out = np.empty((n_t + 1, self._hidden), np.float32)  # row 0: h before the first frame
         out[0] = state[-2][0]
         cell = state[-1][0].copy()
-        self._recurrence(gates_x, out, cell)
+        pool = _conv_pool() if n_t >= 2 * _AHEAD_FRAMES else None
+        if pool is None:
+            self._recurrence(self._conv_block(raw, conv_bufs), out, cell)
+        else:
+            # Blocks of frames: a second thread convolves block j + 1 while this one runs
+            # the recurrence over block j. The convolutions are a few large BLAS products,
+            # which release the GIL; the numbers are the one-thread ones, bit for bit.
+            starts = range(0, n_t, _AHEAD_FRAMES)
+            ahead = pool.submit(self._conv_block, raw[:_AHEAD_FRAMES], conv_bufs)
+            for s in starts:
+                gates_x = ahead.result()
+                if s + _AHEAD_FRAMES < n_t:
+                    nxt = raw[s + _AHEAD_FRAMES : s + 2 * _AHEAD_FRAMES]
+                    ahead = pool.submit(self._conv_block, nxt, conv_bufs)
+                self._recurrence(gates_x, out[s : s + len(gates_x) + 1], cell)
         new_state = [buf[None].copy() for buf in conv_bufs]
         new_state += [out[n_t][None].copy(), cell[None]]
         return out[1:], tuple(new_state)
@@ -159,16 +206,17 @@ class Engine:
         half = self._half
         w_hh = self._w_hh_rows
         dot, add, tanh, mul = np.dot, np.add, np.tanh, np.multiply
+        # Outputs are passed by position: a keyword ``out=`` costs ~0.25 µs more per call.
         for gx, h_prev, h_next in zip(gates_x, h[:-1], h[1:], strict=True):
-            dot(w_hh, h_prev, out=gates)
-            add(gates, gx, out=gates)
-            tanh(gates, out=gates)
-            mul(sig, half, out=sig)  # sigmoid(z) = 0.5 * tanh(z / 2) + 0.5
-            add(sig, half, out=sig)
-            mul(i_f, g_c, out=prod)  # [i * g, f * c]
-            add(p_i, p_f, out=c)
-            tanh(c, out=tc)
-            mul(o, tc, out=h_next)
+            dot(w_hh, h_prev, gates)
+            add(gates, gx, gates)
+            tanh(gates, gates)
+            mul(sig, half, sig)  # sigmoid(z) = 0.5 * tanh(z / 2) + 0.5
+            add(sig, half, sig)
+            mul(i_f, g_c, prod)  # [i * g, f * c]
+            add(p_i, p_f, c)
+            tanh(c, tc)
+            mul(o, tc, h_next)
         cell[:] = c
 
     def run(self, raw_features: np.ndarray) -> np.ndarray:

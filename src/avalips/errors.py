@@ -26,12 +26,19 @@ def require(module: str, extra: str) -> ModuleType:
         # renderer) in one process. avalips never uses torch.compile: keep triton out.
         sys.modules.setdefault("triton", None)
     try:
-        return importlib.import_module(module)
+        mod = importlib.import_module(module)
     except ImportError as exc:
-        raise MissingExtraError(
-            f"this needs the Python package '{module.split('.')[0]}':"
-            f" pip install 'avalips[{extra}]' ({exc})"
-        ) from None
+        reason = str(exc)
+    else:
+        if getattr(mod, "__file__", None) is not None:
+            return mod
+        # a folder of that name on the path (an implicit namespace package), not the package
+        reason = f"'{module}' found only as the folder {list(mod.__path__)[0]}"
+        del sys.modules[module]
+    raise MissingExtraError(
+        f"this needs the Python package '{module.split('.')[0]}':"
+        f" pip install 'avalips[{extra}]' ({reason})"
+    )
 
 
 def check_output(path) -> Path:
