@@ -157,15 +157,9 @@ class StreamResampler:
                 # rows[q] = the group's inputs of period b0 + q: whole periods of the input
                 # side by side (a view when the group reads less than one period)
                 first = b0 * fir.down + lo - self._start
-                nb = -(-len(w) // fir.down)
-                x = buf[first : first + (nq + nb - 1) * fir.down].reshape(-1, fir.down)
-                if nb == 1:
-                    rows = x
-                else:
-                    rows = np.empty((nq, nb * fir.down))
-                    for c in range(nb):
-                        rows[:, c * fir.down : (c + 1) * fir.down] = x[c : c + nq]
-                np.matmul(rows[:, : len(w)], w, out=out[:, p0:p1])
+                # rows[q] = buf[first + q*down :][: len(w)], side by side (one copy)
+                rows = np.ascontiguousarray(_frames_view(buf[first:], nq, len(w), fir.down))
+                np.matmul(rows, w, out=out[:, p0:p1])
             pieces.append(out.astype(np.float32).reshape(-1))
         y = np.concatenate(pieces)[j0 - q0 * fir.up : upto - q0 * fir.up]
         self._n_out = upto
@@ -622,16 +616,20 @@ def _spectrum_features(spec: np.ndarray) -> np.ndarray:
     b = len(spec)
     sq = spec.view(np.float64).reshape(b, -1)
     np.square(sq, out=sq)  # [B, 2*4097]: re^2, im^2 of each bin
-    bands, combine = _band_filters()
-    parts = np.empty((b, len(combine)))
-    for lo, hi, c0, c1, w in bands:
-        np.matmul(sq[:, lo:hi], w, out=parts[:, c0:c1])
-    parts[:, -1] = sq[:, :2].sum(axis=1) + sq[:, -2:].sum(axis=1)  # bins in no band
-    sums = parts @ combine  # [B, 53]: filter energies, Hz-weighted sums, frame energy
-    energy = sums[:, -1]
-    mel = sums[:, :N_FILT]
+    if b <= _SEGMENT_ROWS:
+        mel, num, energy = _segment_sums(sq)
+    else:
+        bands, combine = _band_filters()
+        parts = np.empty((b, len(combine)))
+        for lo, hi, c0, c1, w in bands:
+            np.matmul(sq[:, lo:hi], w, out=parts[:, c0:c1])
+        parts[:, -1] = sq[:, :2].sum(axis=1) + sq[:, -2:].sum(axis=1)  # bins in no band
+        sums = parts @ combine  # [B, 53]: filter energies, Hz-weighted sums, frame energy
+        energy = sums[:, -1]
+        mel = sums[:, :N_FILT]
+        num = sums[:, N_FILT : 2 * N_FILT]
     with np.errstate(divide="ignore", invalid="ignore"):  # zero rows are redone just below
-        ssc = sums[:, N_FILT : 2 * N_FILT] / mel
+        ssc = num / mel
     # psf's ssc puts eps in every zero bin (its fbank only in zero filter sums). An FFT bin
     # of real audio is exactly zero essentially only in all-zero windows; look closer only
     # when some component is zero (the rfft's DC and Nyquist imaginary parts always are).
@@ -651,6 +649,46 @@ def _spectrum_features(spec: np.ndarray) -> np.ndarray:
     mfcc = logmel @ _filters()[2]
     mfcc[:, 0] = np.log(energy)
     return np.concatenate([mfcc, logmel, ssc], axis=1).astype(np.float32)
+
+
+_SEGMENT_ROWS = 2  # spectra this few at a time take _segment_sums (a live stream's one frame)
+
+
+def _segment_sums(sq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Filter energies ``[B, 26]``, Hz-weighted filter sums ``[B, 26]`` and frame energy
+    ``[B]`` of the interleaved squared spectrum ``sq [B, 2*4097]`` by sums over mel segments.
+
+    psf's filter ``j`` rises over bins ``[e_j, e_j+1)`` with weight ``r = (k - e_j) /
+    (e_j+1 - e_j)`` and falls over ``[e_j+1, e_j+2)`` with weight ``1 - r`` of that segment,
+    so with per-segment sums ``S(P)`` and ``S(P r)`` its energy is ``S_j(P r) + S_j+1(P) -
+    S_j+1(P r)``. For one spectrum this reads 4 × 4097 weights where the band products of
+    :func:`_band_filters` read ~5 × 2 × 4097 (measured: 39 vs 55 µs a frame, more once a
+    network step has pushed them out of cache); for many the band products are faster. The
+    two agree to float64 rounding (the features, float32, came out identical on 400 frames
+    of speech)."""
+    edges, weights = _segments()
+    p = sq[:, 0::2] + sq[:, 1::2]  # |X|^2 of each bin
+    q = p[:, None, :] * weights  # [B, 4, 4097]: P, P r, P f, P f r (f: psf's bin Hz)
+    seg = np.add.reduceat(q[:, :, : edges[-1]], edges[:-1], axis=2)  # [B, 4, 27]
+    sums = seg[:, 1::2, :-1] + seg[:, 0::2, 1:]
+    sums -= seg[:, 1::2, 1:]  # [B, 2, 26]: rising part, then falling
+    sums /= NFFT
+    return sums[:, 0], sums[:, 1], p.sum(axis=1) / NFFT
+
+
+@functools.cache
+def _segments() -> tuple[np.ndarray, np.ndarray]:
+    """psf's filter edges ``e_0 … e_27`` (bins) and the weights ``[4, 4097]`` of
+    :func:`_segment_sums`: 1, r, bin Hz, bin Hz · r."""
+    mel = np.linspace(_hz2mel(LOW_HZ), _hz2mel(HIGH_HZ), N_FILT + 2)
+    edges = np.floor((NFFT + 1) * _mel2hz(mel) / SAMPLE_RATE).astype(np.intp)
+    assert (np.diff(edges) > 0).all() and edges[-1] == NFFT // 2  # reduceat needs this
+    k = np.arange(NFFT // 2 + 1)
+    seg = np.clip(np.searchsorted(edges, k, side="right") - 1, 0, N_FILT)
+    r = (k - edges[seg]) / (edges[seg + 1] - edges[seg])
+    r[-1] = 0.0  # the Nyquist bin is in no filter
+    bin_hz = np.linspace(1, SAMPLE_RATE / 2, NFFT // 2 + 1)  # psf's ssc frequency axis
+    return edges, np.stack([np.ones_like(r), r, bin_hz, bin_hz * r])
 
 
 @functools.cache

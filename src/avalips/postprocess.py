@@ -33,6 +33,7 @@ HYSTERESIS_DB = 6.0  # the gate closes this far below where it opens
 ATTACK_MS = 40.0  # open fully within one frame: onsets must not be late
 RELEASE_MS = 120.0  # close over three frames: no snapping shut between words
 _FLOOR = 1e-10  # RMS of digital silence, in place of log(0)
+_ZERO, _ONE = np.float32(0.0), np.float32(1.0)
 
 
 class PostProcess:
@@ -144,11 +145,14 @@ class PostProcess:
 def clamp_simplex(alpha: np.ndarray) -> np.ndarray:
     """Rows of ``[T, C]`` onto the simplex: visemes (classes >= 1) into [0, 1], their sum capped
     at 1 (scaled down when over), class 0 the rest."""
-    out = np.clip(np.asarray(alpha, dtype=np.float32), 0.0, 1.0)
+    # ufuncs, not np.clip: its Python wrapper costs more than the work on a streamed frame
+    out = np.maximum(np.asarray(alpha, dtype=np.float32), _ZERO)
+    np.minimum(out, _ONE, out=out)
     s = out[:, 1:].sum(axis=1)
-    over = s > 1.0
-    if over.any():
+    if s.max(initial=0.0) > 1.0:
+        over = s > 1.0
         out[over, 1:] /= s[over, None]
-        s = np.minimum(s, 1.0)
-    out[:, 0] = np.maximum(1.0 - s, 0.0)
+        s = np.minimum(s, _ONE)
+    np.subtract(_ONE, s, out=out[:, 0])
+    np.maximum(out[:, 0], _ZERO, out=out[:, 0])
     return out
