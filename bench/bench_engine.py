@@ -182,6 +182,28 @@ def main() -> None:
         f"offline, numpy vs torch at 2 threads: {t_torch2 / t_np2:.2f}x faster (wall), "
         f"{c_torch2 / c_np2:.2f}x (CPU)"
     )
+    # --- the product's two paths end to end: animate() a 60 s file with either engine
+    import soundfile as sf
+
+    from avalips.inference import animate
+
+    x, rate = sf.read(SPEECH, dtype="float32", frames=int(SECONDS * 16000))
+    clip = tmp / "clip.flac"
+    sf.write(clip, x, rate)
+    torch.set_num_threads(os.cpu_count() or 1)  # torch's own default
+    e2e = {}
+    for name in ("numpy", "torch"):
+        e2e[name] = _best_of(lambda n=name: animate(clip, model=ckpt, avatar=None, engine=n), 3)
+        wall, cpu = e2e[name]
+        print(
+            f"offline end to end (animate, {len(x) / rate:.0f} s file, --engine {name}): "
+            f"{wall * 1e3:.0f} ms wall ({len(x) / rate / wall:.0f}x real time), "
+            f"{cpu * 1e3:.0f} ms CPU"
+        )
+    print(
+        f"offline end to end, numpy vs torch engine: {e2e['torch'][0] / e2e['numpy'][0]:.2f}x "
+        "faster (wall)"
+    )
     if med_ort is not None:
         # onnxruntime has the step graph only: offline is the step run over every frame.
         print(

@@ -191,3 +191,20 @@ def test_delayed_model_offline_equals_streaming_and_keeps_the_frame_count(speech
         clip = np.zeros(n, np.float32)
         got = _stream(clip, 25000, [], model="lowlat50", avatar=None)
         assert len(got) == n_frames(n) == animate(clip, model="lowlat50", avatar=None).n_frames
+
+
+@pytest.mark.parametrize("model", ["default", "lowlat50"])
+def test_torch_engine_gives_the_numpy_engine_numbers(speech_dir, model):
+    """The reference path (``engine="torch"``): offline in pieces (its run_stream) and
+    streamed frame by frame, both within 1e-5 of the light engine."""
+    pytest.importorskip("torch")
+    path = speech_dir / "jfk.wav"
+    kw = {"model": model, "avatar": None}
+    light = animate(path, **kw)
+    ref = animate(path, engine="torch", **kw)
+    assert ref.n_frames == light.n_frames == 275
+    np.testing.assert_allclose(ref.weights, light.weights, atol=1e-5)
+    x, rate = sf.read(path, dtype="float32")
+    chunks = np.random.default_rng(3).integers(200, 3000, size=len(x) // 800).tolist()
+    streamed = _stream(x, rate, chunks, engine="torch", **kw)
+    np.testing.assert_allclose(streamed, light.weights, atol=1e-5)

@@ -168,6 +168,29 @@ class _TorchEngine:
             alpha, state = self.net.step(self._norm(raw), state)
         return alpha.numpy(), state
 
+    def run_stream(self, raw: np.ndarray, state):
+        """``raw [T, F]`` continuing a one-stream ``state``: (alpha [T, C], state), equal to
+        ``step`` frame by frame, at ``forward``'s speed (the convolutions left-padded with
+        the state's buffers, the LSTM started from its h and c)."""
+        if len(raw) <= 2:
+            out = np.empty((len(raw), self.net.cfg.n_classes), np.float32)
+            for i in range(len(raw)):
+                a, state = self.step(raw[i : i + 1], state)
+                out[i] = a[0]
+            return out, state
+        torch, net = self.torch, self.net
+        *bufs, h, c = state
+        with torch.no_grad():
+            y = self._norm(raw)[None].transpose(1, 2)  # [1, F, T]
+            new_bufs = []
+            for conv, bn, buf in zip(net.conv, net.bn, bufs, strict=True):
+                padded = torch.cat([buf.transpose(1, 2), y], dim=2)  # the last k-1 inputs first
+                new_bufs.append(padded[:, :, padded.shape[2] - buf.shape[1] :].transpose(1, 2))
+                y = torch.relu(bn(conv(padded)))
+            out, (h, c) = net.lstm(y.transpose(1, 2), (h[None], c[None]))
+            alpha = torch.softmax(net.alpha_head(out[0]), dim=-1)
+        return alpha.numpy(), (*[b.contiguous() for b in new_bufs], h[0], c[0])
+
 
 def _viseme_map(vm) -> Any:
     # checkpoint.py keeps a plain dict until phonemes.VisemeMap is importable
