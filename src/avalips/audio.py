@@ -490,9 +490,12 @@ class FeatureStream:
         """:meth:`push` without the arithmetic: ``(samples, k)``, the windows of the ``k``
         frames now complete (a copy) for :func:`frames_features`, which gives what ``push``
         would have returned. For computing the features elsewhere (another process)."""
+        return self._push_job(check_samples(x, "audio chunk"))
+
+    def _push_job(self, x: np.ndarray) -> tuple[np.ndarray, int]:
+        """:meth:`push_job` of samples already checked (1-D float32, finite)."""
         if self._flushed:
             raise RuntimeError("FeatureStream.push after flush: call reset() first")
-        x = check_samples(x, "audio chunk")
         self._append(x)
         ready = (self._total - LOOKAHEAD) // HOP + 1 if self._total >= LOOKAHEAD else 0
         return self._cut(ready)
@@ -533,8 +536,17 @@ class FeatureStream:
         return samples, k
 
     def _compute(self, job: tuple[np.ndarray, int]) -> np.ndarray:
+        if job[1] == 0:  # most pushes of a live stream complete no frame
+            self.last_rms = _NO_RMS
+            return _NO_FEATURES
         feats, self.last_rms = frames_features(*job, self._work)
         return feats
+
+
+_NO_FEATURES = np.zeros((0, FEATURE_DIM), np.float32)
+_NO_FEATURES.flags.writeable = False
+_NO_RMS = np.zeros(0, np.float32)
+_NO_RMS.flags.writeable = False
 
 
 class _Workspace:

@@ -405,7 +405,9 @@ class _Stream:
 
     def analyse(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Features ``[k, 65]`` and window RMS ``[k]`` of the frames ``x`` completes."""
-        return self.features.push(self.resample(x)), self.features.last_rms
+        # the chunk was checked (_check_chunk), and what the resampler makes of it is finite
+        feats = self.features._compute(self.features._push_job(self.resample(x)))
+        return feats, self.features.last_rms
 
     def end_jobs(self) -> list[tuple[np.ndarray, int]]:
         """The feature jobs (:meth:`audio.FeatureStream.push_job`) of every frame left at
@@ -577,7 +579,7 @@ def _pipeline_worker(stream: _Stream, chunks: Iterable[np.ndarray], bar, worker)
     for chunk in chunks:
         for i in range(0, len(chunk), step):
             piece = chunk[i : i + step]
-            job = stream.features.push_job(stream.resample(piece))
+            job = stream.features._push_job(stream.resample(piece))  # checked by the decoder
             if len(worker) == SLOTS:
                 weights.append(stream.run(*worker.result()))
             worker.submit(*job)
