@@ -385,3 +385,25 @@ def test_compressed_stereo_44k_files_load_as_the_mean_tone(tmp_path, fmt):
     coef, *_ = np.linalg.lstsq(ref, mid, rcond=None)
     assert np.hypot(*coef) == pytest.approx(0.4, rel=0.03)
     assert np.abs(mid - ref @ coef).max() < 0.05  # codec noise; (L+R)/√2 would be 0.57
+
+
+def test_features_of_many_jobs_batched_equal_each_job_alone(speech_dir):
+    """frames_features_many (a BatchedStreamer's tick): jobs of 0 to 38 frames from
+    two clips, FFT blocks spanning jobs, the same features and RMS as one job at a time."""
+    from avalips.audio import frames_features, frames_features_many
+
+    jobs = []
+    for name, sizes in (("jfk.wav", [1000, 40_000, 3000]), ("english.wav", [5000, 200, 1000])):
+        fs = FeatureStream()
+        x = load_audio(speech_dir / name)
+        pos = 0
+        for n in sizes:
+            jobs.append(fs.push_job(x[pos : pos + n]))
+            pos += n
+    ks = [k for _, k in jobs]
+    assert 0 in ks and 1 in ks and max(ks) >= 38 and sum(ks) > 16  # blocks span jobs
+    for (feats, rms), job in zip(frames_features_many(jobs), jobs, strict=True):
+        want_feats, want_rms = frames_features(*job)
+        assert feats.shape == want_feats.shape == (job[1], FEATURE_DIM)
+        np.testing.assert_allclose(feats, want_feats, rtol=1e-6, atol=1e-5)
+        np.testing.assert_array_equal(rms, want_rms)

@@ -604,6 +604,45 @@ def frames_features(
     return out, rms
 
 
+def frames_features_many(
+    jobs: list[tuple[np.ndarray, int]], work: _Workspace | None = None
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`frames_features` of each job (the jobs of many streams), their FFTs and filter
+    sums batched across jobs: a live stream's one frame costs what it costs in a file."""
+    out_all = np.empty((sum(k for _, k in jobs), FEATURE_DIM), np.float32)
+    block, spec = (work or _Workspace()).get(min(len(out_all), _BLOCK_FRAMES))
+    rms_all, views = [], []
+    for samples, k in jobs:
+        raw = samples[: (k - 1) * HOP + WINDOW].astype(np.float64) if k else samples
+        rms_all.append(_window_rms(raw, k) if k else np.zeros(0, np.float32))
+        views.append(_frames_view(raw, k, WINDOW, HOP) if k else None)
+    done = filled = 0  # rows of out_all computed; rows of block filled
+
+    def run(n: int) -> None:
+        np.fft.rfft(block[:n], out=spec[:n])
+        out_all[done : done + n] = _spectrum_features(spec[:n])
+
+    for w in views:
+        i = 0
+        while w is not None and i < len(w):
+            take = min(len(w) - i, _BLOCK_FRAMES - filled)
+            e, src = block[filled : filled + take], w[i : i + take]
+            np.multiply(src[:, :-1], -PREEMPH, out=e[:, 1:WINDOW])  # as frames_features
+            e[:, 1:WINDOW] += src[:, 1:]
+            e[:, 0] = src[:, 0]
+            filled, i = filled + take, i + take
+            if filled == _BLOCK_FRAMES:
+                run(filled)
+                done, filled = done + filled, 0
+    if filled:
+        run(filled)
+    results, row = [], 0
+    for (_, k), rms in zip(jobs, rms_all, strict=True):
+        results.append((out_all[row : row + k], rms))
+        row += k
+    return results
+
+
 def _window_rms(raw: np.ndarray, t: int) -> np.ndarray:
     """RMS of the ``t`` windows of ``raw`` (contiguous float64, from frame 0's window on).
 

@@ -828,10 +828,13 @@ class BatchedStreamer:
         self._streams: dict[int, _Stream] = {}
         self._slot: dict[int, int] = {}  # stream id -> row of the batched state
         self._free: list[int] = []
-        self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._pending: dict[int, list[tuple[np.ndarray, int]]] = {}  # feature jobs
         self._state = None  # batched engine state, one row per slot
         self._rows = 0
         self._next_id = 0
+        from avalips.audio import _Workspace
+
+        self._work = _Workspace()  # the FFT buffers of the batched features
 
     @property
     def shapes(self) -> list[str]:
@@ -857,23 +860,33 @@ class BatchedStreamer:
         return sid
 
     def push(self, sid: int, chunk: np.ndarray) -> None:
-        """Analyse a chunk of stream ``sid``; its frames come out of the next :meth:`step`."""
+        """Add a chunk of stream ``sid`` (resampled now); its frames come out of the next
+        :meth:`step`, which computes the features of every stream's new frames at once."""
         stream = self._get(sid)
-        feats, rms = stream.analyse(_check_chunk(chunk))
-        if len(feats):
-            self._pending[sid].append((feats, rms))
+        job = stream.features._push_job(stream.resample(_check_chunk(chunk)))
+        if job[1]:
+            self._pending[sid].append(job)
+
+    def _features(self, jobs: dict[int, list]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """``{stream id: feature jobs}`` (never an empty list) → ``{stream id: (features,
+        rms)}``, the FFTs of all streams batched."""
+        from avalips.audio import frames_features_many
+
+        flat = [job for parts in jobs.values() for job in parts]
+        results = iter(frames_features_many(flat, self._work))
+        out = {}
+        for sid, parts in jobs.items():
+            got = [next(results) for _ in parts]
+            out[sid] = (np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got]))
+        return out
 
     def step(self) -> dict[int, list[Frame]]:
         """Run every queued frame: tick ``j`` steps the ``j``-th queued frame of all streams
         that have one, in one batched engine call. Returns ``{stream id: [Frame, ...]}``."""
-        queued = {}
-        for sid, parts in self._pending.items():
-            if parts:
-                queued[sid] = (
-                    np.concatenate([p[0] for p in parts]),
-                    np.concatenate([p[1] for p in parts]),
-                )
-                self._pending[sid] = []
+        jobs = {sid: parts for sid, parts in self._pending.items() if parts}
+        for sid in jobs:
+            self._pending[sid] = []
+        queued = self._features(jobs)
         for sid, stream in self._streams.items():  # a delayed model's lead-in, when due
             if sid not in queued and stream.lead_ready():
                 n_in = self._rt.ckpt.config.n_features
@@ -883,11 +896,9 @@ class BatchedStreamer:
     def flush(self, sid: int) -> list[Frame]:
         """End stream ``sid``: its queued and remaining frames. The stream is then closed."""
         stream = self._get(sid)
-        parts = self._pending[sid] + [stream.analyse_end()]
+        jobs = {sid: self._pending[sid] + stream.end_jobs()}
         self._pending[sid] = []
-        feats = np.concatenate([p[0] for p in parts])
-        rms = np.concatenate([p[1] for p in parts])
-        frames = self._run({sid: (feats, rms)}, last=True).get(sid, [])
+        frames = self._run(self._features(jobs), last=True).get(sid, [])
         self.close(sid)
         return frames
 
