@@ -526,10 +526,14 @@ def animate(
         stream = _Stream(rt, rate, post)
         source = {"audio": None, "sample_rate": rate}
         total = len(x) / rate
+    worker = _feature_worker(total)  # before the progress bar's monitor thread starts
     bar = _progress(total, progress)
     try:
-        weights = _pipeline(stream, chunks, bar, total)
+        weights = _pipeline(stream, chunks, bar, worker)
     finally:
+        if worker is not None:
+            worker.drain()
+            worker.lock.release()
         if bar is not None:
             bar.close()
     n_in = stream.samples_in
@@ -546,24 +550,23 @@ def animate(
     )
 
 
-def _pipeline(
-    stream: _Stream, chunks: Iterable[np.ndarray], bar, seconds: float | None
-) -> list[np.ndarray]:
-    """Push ``chunks`` through ``stream`` to the end: the weights of every frame, in pieces.
+def _feature_worker(seconds: float | None):
+    """The feature worker process (held: release its lock when done) for audio of
+    :data:`WORKER_SECONDS` or more, or of unknown length; None for shorter audio or where
+    there is none to have."""
+    if seconds is not None and seconds < WORKER_SECONDS:
+        return None
+    from avalips.parallel import feature_worker
 
-    Audio of :data:`WORKER_SECONDS` or more (or of unknown length) has its features computed
-    by :mod:`avalips.parallel`'s child process while this one resamples and runs the
-    network; shorter audio, or where there is no child to have, by a thread."""
-    if seconds is None or seconds >= WORKER_SECONDS:
-        from avalips.parallel import feature_worker
+    return feature_worker()
 
-        worker = feature_worker()
-        if worker is not None:
-            try:
-                return _pipeline_worker(stream, chunks, bar, worker)
-            finally:
-                worker.drain()
-                worker.lock.release()
+
+def _pipeline(stream: _Stream, chunks: Iterable[np.ndarray], bar, worker) -> list[np.ndarray]:
+    """Push ``chunks`` through ``stream`` to the end: the weights of every frame, in pieces:
+    the features computed by ``worker`` (:mod:`avalips.parallel`'s child process) while
+    this process resamples and runs the network, or without one by a thread."""
+    if worker is not None:
+        return _pipeline_worker(stream, chunks, bar, worker)
     return _pipeline_thread(stream, chunks, bar)
 
 

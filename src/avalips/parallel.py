@@ -25,6 +25,7 @@ import os
 import signal
 import sys
 import threading
+import warnings
 
 import numpy as np
 
@@ -84,7 +85,12 @@ class FeatureWorker:
             name="avalips-features",
             daemon=True,
         )
-        self._proc.start()
+        with warnings.catch_warnings():
+            # Python 3.12+ warns of fork() in a process with threads (the engine's and the
+            # progress bar's): a lock another thread held would stay locked in the child.
+            # The child runs only _serve: numpy on its own buffers, no lock of the parent's.
+            warnings.filterwarnings("ignore", ".*multi-threaded.*fork", DeprecationWarning)
+            self._proc.start()
         child_conn.close()
         self._pending: collections.deque = collections.deque()  # (slot, samples, k)
         self._next = 0
