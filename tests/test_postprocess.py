@@ -44,6 +44,26 @@ def test_gate_state_carries_across_calls():
     assert np.allclose(whole.sum(axis=1), 1, atol=1e-5) and (whole >= 0).all()
 
 
+@pytest.mark.parametrize("gate_db", [-40.0, None])
+def test_frame_by_frame_equals_whole(gate_db):
+    """A live stream's one frame a call (the one-frame path) gives the whole clip's numbers;
+    the hand-computed gate holds frame by frame too."""
+    rng = np.random.default_rng(1)
+    alpha = rng.dirichlet(np.ones(6), 300).astype(np.float32)
+    alpha[::7] *= 1.5  # rows off the simplex: the clamp has work to do
+    rms = _db(rng.uniform(-70, -20, 300))
+    whole = PostProcess(silence_gate_db=gate_db)(alpha, rms)
+    pp = PostProcess(silence_gate_db=gate_db)
+    frames = np.concatenate([pp(alpha[i : i + 1], rms[i : i + 1]) for i in range(300)])
+    np.testing.assert_array_equal(frames, whole)
+    levels = [-60, -30, -30, -43, -43, -50, -50, -50, -50, -44, -39]
+    want = [0, 1, 1, 1, 1, 2 / 3, 1 / 3, 0, 0, 0, 1]
+    pp = PostProcess()
+    one = _onehot(1, 4, 3)
+    got = [pp(one, _db([db]))[0, 3] for db in levels]
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+
 def test_smoothing_is_a_one_pole_from_rest():
     tau = 100.0
     out = PostProcess(silence_gate_db=None, smoothing_ms=tau)(_onehot(10, 3, 2), np.ones(10))

@@ -238,6 +238,7 @@ class _Runtime:
         self.shapes = ([sil] if sil else []) + targets
         # column k of the output carries class columns[k]
         self.columns = np.arange(0 if sil else 1, len(self.classes))
+        self.column_slice = slice(0 if sil else 1, None)  # the same columns, as a view
 
     def gains(self, gains: Mapping[str, float] | None) -> np.ndarray | None:
         """Per-class gains from ``{shape or class name: gain}``."""
@@ -452,7 +453,7 @@ class _Stream:
         if last:  # as many frames as feature frames
             keep = max(0, self.feature_frames - self.frames)
             alpha, rms = alpha[:keep], rms[:keep]
-        w = self.post(alpha, rms)[:, self.rt.columns]
+        w = self.post(alpha, rms)[:, self.rt.column_slice]
         self.frames += len(w)
         return w
 

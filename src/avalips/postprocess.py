@@ -94,6 +94,8 @@ class PostProcess:
             raise ValueError(f"rms shape {rms.shape} does not match alpha {alpha.shape}")
         if t == 0:
             return alpha.copy()
+        if t == 1 and self._a == 0 and self.gains is None and self.clamp:
+            return self._one(alpha, float(rms[0]))
         out = alpha.copy()
         if self.silence_gate_db is not None:
             g = self._gate(rms)
@@ -111,6 +113,28 @@ class PostProcess:
         if self.clamp:
             out = clamp_simplex(out)
         return out
+
+    def _one(self, alpha: np.ndarray, rms: float) -> np.ndarray:
+        """:meth:`__call__` of one frame without smoothing or gains (a live stream's): the
+        same arithmetic on Python floats where the array calls would cost more."""
+        if self.silence_gate_db is None:
+            out = alpha.copy()
+        else:
+            g = self._gate_level(20.0 * math.log10(max(rms, _FLOOR)))
+            g32 = np.float32(g)
+            out = alpha * g32
+            out[0, 0] += _ONE - g32
+        return clamp_simplex(out)
+
+    def _gate_level(self, db: float) -> float:
+        """One step of the gate's recurrence (as :meth:`_gate`): its openness after a frame
+        at ``db``."""
+        if self._open and db < self.silence_gate_db - self.hysteresis_db:
+            self._open = False
+        elif not self._open and db >= self.silence_gate_db:
+            self._open = True
+        self._g = min(1.0, self._g + self._up) if self._open else max(0.0, self._g - self._down)
+        return self._g
 
     def _gate(self, rms: np.ndarray) -> np.ndarray:
         open_db = self.silence_gate_db
