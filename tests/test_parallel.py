@@ -8,8 +8,9 @@ import sys
 
 import numpy as np
 import pytest
+import soundfile as sf
 
-from avalips import parallel
+from avalips import AvalipsError, parallel
 from avalips.audio import FeatureStream, frames_features, load_audio
 from avalips.inference import animate
 
@@ -97,3 +98,28 @@ def test_a_dead_process_worker_is_restarted_and_a_busy_one_not_shared(speech_dir
     second = parallel.feature_worker()
     assert second is not None and second is not first and second._proc.is_alive()
     second.lock.release()
+
+
+def test_a_file_that_fails_midway_leaves_the_worker_in_step(tmp_path, speech_dir):
+    """A long file corrupt in its middle fails with one error while the worker has jobs in
+    flight; the next call gets the worker back, in step, and the right numbers."""
+    x, rate = sf.read(speech_dir / "speech_long.flac", dtype="float32", frames=20 * 16000)
+    bad = tmp_path / "bad.flac"
+    sf.write(bad, x, rate)
+    data = bytearray(bad.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 4000] = bytes(4000)  # a run of zeros: FLAC frames that fail to decode
+    bad.write_bytes(bytes(data))
+    with pytest.raises(AvalipsError, match="bad.flac"):
+        animate(bad, model="tiny-random", avatar=None)
+    worker = parallel.feature_worker()
+    assert worker is not None and len(worker) == 0  # released, nothing left in flight
+    worker.lock.release()
+    good = speech_dir / "jfk.wav"
+    again = animate(good, model="tiny-random", avatar=None)
+    os.environ["AVALIPS_FEATURE_WORKER"] = "0"
+    try:
+        alone = animate(good, model="tiny-random", avatar=None)
+    finally:
+        del os.environ["AVALIPS_FEATURE_WORKER"]
+    np.testing.assert_array_equal(again.weights, alone.weights)
