@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -123,3 +126,87 @@ def test_a_file_that_fails_midway_leaves_the_worker_in_step(tmp_path, speech_dir
     finally:
         del os.environ["AVALIPS_FEATURE_WORKER"]
     np.testing.assert_array_equal(again.weights, alone.weights)
+
+
+_FORKS = """
+import multiprocessing, os, sys
+import numpy as np
+from avalips import parallel
+from avalips.engine import Engine
+from avalips.inference import animate
+from avalips.audio import features, load_audio
+
+clip = sys.argv[1]
+def run():
+    os.environ.pop("AVALIPS_FEATURE_WORKER", None)
+    a = animate(clip, model="tiny-random", avatar=None)  # the worker process
+    os.environ["AVALIPS_FEATURE_WORKER"] = "0"
+    b = animate(clip, model="tiny-random", avatar=None)  # the analysis thread
+    os.environ.pop("AVALIPS_FEATURE_WORKER")
+    raw = features(load_audio(clip))
+    c = Engine("tiny-random").run(np.concatenate([raw, raw]))  # the conv-ahead thread
+    return a.weights, b.weights, c
+
+want = run()
+worker = parallel._WORKER
+pid = os.fork()  # a prefork server's worker
+if pid == 0:
+    got = run()
+    ok = all(np.array_equal(g, w) for g, w in zip(got, want))
+    print("forked child:", "same" if ok else "DIFFERENT", flush=True)
+    sys.exit(0)  # atexit runs: it must leave the parent's worker alone
+os.waitpid(pid, 0)
+print("parent's worker after the child's exit:", "alive" if worker._proc.is_alive() else "DEAD")
+with multiprocessing.get_context("fork").Pool(1) as pool:  # daemonic: may not fork
+    got = pool.apply(run)
+ok = all(np.array_equal(g, w) for g, w in zip(got, want))
+print("pool worker:", "same" if ok else "DIFFERENT", flush=True)
+"""
+
+
+def test_forked_processes_and_pool_workers_start_afresh(speech_dir):
+    """After a fork (a prefork server, a multiprocessing pool) the child has the parent's
+    worker and thread pools but none of their processes or threads: it must start its own
+    (or compute itself) and get the same numbers, and its exit must not stop the parent's
+    worker."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _FORKS, str(speech_dir / "jfk.wav")],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == [
+        "forked child: same",
+        "parent's worker after the child's exit: alive",
+        "pool worker: same",
+    ]
+    assert "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_the_worker_ends_when_its_parent_is_killed(speech_dir):
+    """SIGKILL leaves no atexit to stop the child: it must see the pipe close and exit."""
+    script = (
+        "import sys\n"
+        "from avalips import parallel\n"
+        "w = parallel.FeatureWorker()\n"
+        "print(w._proc.pid, flush=True)\n"
+        "sys.stdin.read()\n"
+    )
+    parent = subprocess.Popen(
+        [sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    child = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait(10)
+    for _ in range(100):  # up to 10 s
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        if Path(f"/proc/{child}/stat").read_text().split(") ")[1].startswith("Z"):
+            break  # exited, waiting for init to reap it
+        time.sleep(0.1)
+    else:
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the feature worker outlived its killed parent")

@@ -46,6 +46,16 @@ def _conv_pool():
     return _POOL
 
 
+def _forget_pool() -> None:
+    """A forked child has the pool but not its thread: work sent to it would never run."""
+    global _POOL
+    _POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
 def _aligned(a: np.ndarray, order: str = "C") -> np.ndarray:
     """A float32 copy of ``a`` starting on a page boundary. numpy's large arrays start 16
     bytes into a page, off the 64-byte cache lines, and OpenBLAS's matrix-vector products

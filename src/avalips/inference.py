@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import os
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -637,6 +638,16 @@ def _analysis_pool():
 
         _POOL = ThreadPoolExecutor(1, thread_name_prefix="avalips-analysis")
     return _POOL
+
+
+def _forget_pool() -> None:
+    """A forked child has the pool but not its thread: work sent to it would never run."""
+    global _POOL
+    _POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def _native_rate(path: Path) -> int | None:

@@ -38,8 +38,11 @@ _MAX_SAMPLES = (JOB_FRAMES - 1) * HOP + WINDOW
 _OUT_COLS = FEATURE_DIM + 1  # the features, then the window RMS
 
 
-def _serve(conn, samples_buf, out_buf) -> None:
-    """The child: compute each job ``(slot, n_samples, k)`` into its output slot."""
+def _serve(conn, parent_end, samples_buf, out_buf) -> None:
+    """The child: compute each job ``(slot, n_samples, k)`` into its output slot, until the
+    parent says stop or is gone (its end of the pipe closed: this copy of it is closed
+    first, or the child would keep its own pipe open and wait for ever)."""
+    parent_end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     samples = np.frombuffer(samples_buf, np.float32).reshape(SLOTS, _MAX_SAMPLES)
     out = np.frombuffer(out_buf, np.float32).reshape(SLOTS, JOB_FRAMES, _OUT_COLS)
@@ -81,7 +84,7 @@ class FeatureWorker:
         self._conn, child_conn = ctx.Pipe()
         self._proc = ctx.Process(
             target=_serve,
-            args=(child_conn, self._samples_buf, self._out_buf),
+            args=(child_conn, self._conn, self._samples_buf, self._out_buf),
             name="avalips-features",
             daemon=True,
         )
@@ -157,15 +160,37 @@ def feature_worker() -> FeatureWorker | None:
     global _WORKER
     if not sys.platform.startswith("linux") or os.environ.get("AVALIPS_FEATURE_WORKER") == "0":
         return None
+    import multiprocessing
+
+    if multiprocessing.current_process().daemon:  # e.g. a Pool's worker: may not fork
+        return None
     with _WORKER_LOCK:
         if _WORKER is not None and not (_WORKER.alive and _WORKER._proc.is_alive()):
             _WORKER = None  # it died: start another
         if _WORKER is None:
             try:
                 _WORKER = FeatureWorker()
-            except (OSError, ValueError, RuntimeError):
+            except Exception:  # no fork, no memory, no processes left: compute here
                 return None
         worker = _WORKER
     if not worker.lock.acquire(blocking=False):
         return None
     return worker
+
+
+def _forget_in_child() -> None:
+    """In a process forked from this one (a prefork server's worker, a multiprocessing
+    child): the worker and its lock are the parent's, so start afresh."""
+    global _WORKER, _WORKER_LOCK
+    if _WORKER is not None:
+        # multiprocessing lists it among this process's children: left there, this
+        # process's exit would terminate and join the parent's worker
+        from multiprocessing import process
+
+        process._children.discard(_WORKER._proc)
+    _WORKER = None
+    _WORKER_LOCK = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_in_child)
