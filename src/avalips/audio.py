@@ -595,13 +595,18 @@ def frames_features(
     for i in range(0, t, _BLOCK_FRAMES):
         w = windows[i : i + _BLOCK_FRAMES]
         e = block[: len(w)]
-        # psf's pre-emphasis of each window, its first sample kept: w[1:] - 0.97 * w[:-1]
-        np.multiply(w[:, :-1], -PREEMPH, out=e[:, 1:WINDOW])
-        e[:, 1:WINDOW] += w[:, 1:]
-        e[:, 0] = w[:, 0]
+        _preemphasise(w, e)
         np.fft.rfft(e, out=spec[: len(w)])
         out[i : i + len(w)] = _spectrum_features(spec[: len(w)])
     return out, rms
+
+
+def _preemphasise(windows: np.ndarray, out: np.ndarray) -> None:
+    """psf's pre-emphasis of each window into the FFT rows ``out`` (their zero padding past
+    WINDOW untouched), its first sample kept: ``w[1:] - 0.97 * w[:-1]``."""
+    np.multiply(windows[:, :-1], -PREEMPH, out=out[:, 1:WINDOW])
+    out[:, 1:WINDOW] += windows[:, 1:]
+    out[:, 0] = windows[:, 0]
 
 
 def frames_features_many(
@@ -626,10 +631,7 @@ def frames_features_many(
         i = 0
         while w is not None and i < len(w):
             take = min(len(w) - i, _BLOCK_FRAMES - filled)
-            e, src = block[filled : filled + take], w[i : i + take]
-            np.multiply(src[:, :-1], -PREEMPH, out=e[:, 1:WINDOW])  # as frames_features
-            e[:, 1:WINDOW] += src[:, 1:]
-            e[:, 0] = src[:, 0]
+            _preemphasise(w[i : i + take], block[filled : filled + take])
             filled, i = filled + take, i + take
             if filled == _BLOCK_FRAMES:
                 run(filled)

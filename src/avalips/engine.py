@@ -29,31 +29,16 @@ State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
 
 _STEP_FRAMES = 2  # run_stream of at most this many frames goes frame by frame
 _AHEAD_FRAMES = 250  # offline: frames per block convolved ahead of the recurrence
-_POOL = None
 
 
 def _conv_pool():
     """The thread that convolves ahead of the recurrence, where a second core exists
     (``AVALIPS_ENGINE_THREADS=1`` keeps the engine to one thread)."""
-    global _POOL
-    threads = os.environ.get("AVALIPS_ENGINE_THREADS")
-    if (os.cpu_count() or 1) < 2 or threads == "1":
+    if (os.cpu_count() or 1) < 2 or os.environ.get("AVALIPS_ENGINE_THREADS") == "1":
         return None
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
+    from avalips.parallel import thread_pool
 
-        _POOL = ThreadPoolExecutor(1, thread_name_prefix="avalips-conv")
-    return _POOL
-
-
-def _forget_pool() -> None:
-    """A forked child has the pool but not its thread: work sent to it would never run."""
-    global _POOL
-    _POOL = None
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool)
+    return thread_pool("avalips-conv")
 
 
 def _aligned(a: np.ndarray, order: str = "C") -> np.ndarray:

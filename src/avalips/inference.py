@@ -22,7 +22,6 @@ from __future__ import annotations
 import collections
 import functools
 import math
-import os
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -627,27 +626,11 @@ def _pipeline_thread(stream: _Stream, chunks: Iterable[np.ndarray], bar) -> list
     return weights
 
 
-_POOL = None
-
-
 def _analysis_pool():
-    """The worker thread of :func:`_pipeline`."""
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
+    """The worker thread of :func:`_pipeline_thread`."""
+    from avalips.parallel import thread_pool
 
-        _POOL = ThreadPoolExecutor(1, thread_name_prefix="avalips-analysis")
-    return _POOL
-
-
-def _forget_pool() -> None:
-    """A forked child has the pool but not its thread: work sent to it would never run."""
-    global _POOL
-    _POOL = None
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool)
+    return thread_pool("avalips-analysis")
 
 
 def _native_rate(path: Path) -> int | None:

@@ -178,10 +178,26 @@ def feature_worker() -> FeatureWorker | None:
     return worker
 
 
+_POOLS: dict = {}  # name -> the one-thread executor of that name
+
+
+def thread_pool(name: str):
+    """A one-thread executor of this process by ``name`` (made on first use), for the
+    overlapping stages of the engine and the pipeline."""
+    pool = _POOLS.get(name)
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = _POOLS.setdefault(name, ThreadPoolExecutor(1, thread_name_prefix=name))
+    return pool
+
+
 def _forget_in_child() -> None:
     """In a process forked from this one (a prefork server's worker, a multiprocessing
-    child): the worker and its lock are the parent's, so start afresh."""
+    child): the worker and its lock are the parent's, and the thread pools have no thread
+    (work sent to them would never run), so start afresh."""
     global _WORKER, _WORKER_LOCK
+    _POOLS.clear()
     if _WORKER is not None:
         # multiprocessing lists it among this process's children: left there, this
         # process's exit would terminate and join the parent's worker
