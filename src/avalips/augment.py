@@ -115,16 +115,224 @@ def formant_shift(x: np.ndarray, factor: float) -> np.ndarray:
     return _istft(Y, len(x)).astype(np.float32)
 
 
-def add_noise(x: np.ndarray, snr_db: float, rng: np.random.Generator) -> np.ndarray:
-    """White Gaussian noise at ``snr_db`` below the clip's mean power."""
+def coloured_noise(n: int, rng: np.random.Generator, colour: str = "white") -> np.ndarray:
+    """``n`` samples of unit-power Gaussian noise, ``white``, ``pink`` (power ∝ 1/f, the
+    slope of most room and street noise) or ``brown`` (∝ 1/f², traffic, wind)."""
+    w = rng.normal(0.0, 1.0, n)
+    if colour == "white":
+        # scaled to exactly unit power, so the SNR asked for is the SNR delivered
+        return w / (np.sqrt(np.mean(w**2)) or 1.0)
+    slope = {"pink": 0.5, "brown": 1.0}.get(colour)
+    if slope is None:
+        raise AvalipsError(f"unknown noise colour '{colour}' (white, pink, brown)")
+    W = np.fft.rfft(w)
+    f = np.arange(len(W), dtype=np.float64)
+    f[0] = 1.0  # the DC bin keeps the first bin's weight instead of dividing by zero
+    y = np.fft.irfft(W / f**slope, n=n)
+    return y / (np.sqrt(np.mean(y**2)) or 1.0)
+
+
+def add_noise(
+    x: np.ndarray, snr_db: float, rng: np.random.Generator, colour: str = "white"
+) -> np.ndarray:
+    """Gaussian noise (``colour`` as in :func:`coloured_noise`) at ``snr_db`` below the
+    clip's mean power."""
     power = float(np.mean(np.asarray(x, np.float64) ** 2)) or 1e-10
     sigma = np.sqrt(power / 10 ** (snr_db / 10))
-    return (x + rng.normal(0, sigma, len(x))).astype(np.float32)
+    return (x + sigma * coloured_noise(len(x), rng, colour)).astype(np.float32)
+
+
+# ---------------------------------------------------------------- channels: band, EQ, room, codec
+
+
+def band_limit(x: np.ndarray, rate: float, highpass_hz: float = 0.0) -> np.ndarray:
+    """The clip as a channel sampled at ``rate`` Hz delivers it (8000: a phone, 16000: VoIP):
+    resampled down (soxr's anti-alias low-pass removes everything above ``rate / 2``) and
+    back to 25 kHz, same length. ``highpass_hz`` > 0 also removes the band below it, as a
+    phone's 300 Hz high-pass does (a 4th-order Butterworth magnitude)."""
+    y = _fit_length(_resample(_resample(x, SAMPLE_RATE, rate), rate, SAMPLE_RATE), len(x))
+    if highpass_hz > 0:
+        y = _fft_filter(y, lambda f: 1.0 / np.sqrt(1.0 + (highpass_hz / np.maximum(f, 1e-3)) ** 8))
+    return y.astype(np.float32)
+
+
+def _fft_filter(x: np.ndarray, response, pad: int = SAMPLE_RATE // 2) -> np.ndarray:
+    """``x`` through the linear filter whose frequency response at ``f`` Hz is
+    ``response(f)`` (complex or real), by one FFT over the clip padded with ``pad`` zeros so
+    that the impulse response's tail does not wrap around onto the start."""
+    n = len(x) + pad
+    n_fft = 1 << int(np.ceil(np.log2(max(n, 2))))
+    f = np.fft.rfftfreq(n_fft, 1.0 / SAMPLE_RATE)
+    y = np.fft.irfft(np.fft.rfft(np.asarray(x, np.float64), n_fft) * response(f), n_fft)
+    return y[: len(x)]
+
+
+def biquad_peaking(f0: float, gain_db: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """RBJ Audio-EQ-Cookbook peaking filter at 25 kHz: ``(b, a)``, gain ``gain_db`` at ``f0``
+    Hz, bandwidth ``f0 / q``."""
+    A = 10 ** (gain_db / 40)
+    w0 = 2 * np.pi * f0 / SAMPLE_RATE
+    alpha = np.sin(w0) / (2 * q)
+    b = np.array([1 + alpha * A, -2 * np.cos(w0), 1 - alpha * A])
+    a = np.array([1 + alpha / A, -2 * np.cos(w0), 1 - alpha / A])
+    return b / a[0], a / a[0]
+
+
+def biquad_shelf(f0: float, gain_db: float, high: bool) -> tuple[np.ndarray, np.ndarray]:
+    """RBJ low (``high=False``) or high shelf at 25 kHz, slope 1: ``gain_db`` beyond ``f0``
+    Hz, half of it (in dB) at ``f0``."""
+    A = 10 ** (gain_db / 40)
+    w0 = 2 * np.pi * f0 / SAMPLE_RATE
+    c, alpha = np.cos(w0), np.sin(w0) / np.sqrt(2)
+    s = 1 if high else -1
+    sq = 2 * np.sqrt(A) * alpha
+    b = A * np.array([(A + 1) + s * (A - 1) * c + sq, -2 * s * ((A - 1) + s * (A + 1) * c)])
+    b = np.append(b, A * ((A + 1) + s * (A - 1) * c - sq))
+    a = np.array([(A + 1) - s * (A - 1) * c + sq, 2 * s * ((A - 1) - s * (A + 1) * c)])
+    a = np.append(a, (A + 1) - s * (A - 1) * c - sq)
+    return b / a[0], a / a[0]
+
+
+def biquad_response(b: np.ndarray, a: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Complex frequency response of one biquad at ``f`` Hz (25 kHz sampling)."""
+    z = np.exp(-2j * np.pi * np.asarray(f, np.float64) / SAMPLE_RATE)
+    return (b[0] + b[1] * z + b[2] * z**2) / (a[0] + a[1] * z + a[2] * z**2)
+
+
+def random_eq(rng: np.random.Generator, max_db: float = 10.0, n_peaks: int = 3) -> list:
+    """A random microphone / device colouring: ``n_peaks`` peaking biquads (centres log-uniform
+    in 150–8000 Hz, Q 0.7–3, gains uniform in ±``max_db``) and a low and a high shelf (±
+    ``max_db`` / 2 at 80–400 Hz and 3–9 kHz). Returns the ``(b, a)`` sections."""
+    secs = [
+        biquad_peaking(
+            float(np.exp(rng.uniform(np.log(150), np.log(8000)))),
+            float(rng.uniform(-max_db, max_db)),
+            float(rng.uniform(0.7, 3.0)),
+        )
+        for _ in range(n_peaks)
+    ]
+    secs.append(
+        biquad_shelf(float(rng.uniform(80, 400)), float(rng.uniform(-1, 1)) * max_db / 2, False)
+    )
+    secs.append(
+        biquad_shelf(float(rng.uniform(3000, 9000)), float(rng.uniform(-1, 1)) * max_db / 2, True)
+    )
+    return secs
+
+
+def mic_eq(x: np.ndarray, sections: list) -> np.ndarray:
+    """``x`` through the cascade of biquad ``sections`` (``(b, a)`` pairs, e.g. from
+    :func:`random_eq`), the causal IIR filter applied exactly by FFT with a padded tail."""
+
+    def response(f):
+        h = np.ones(len(f), complex)
+        for b, a in sections:
+            h *= biquad_response(b, a, f)
+        return h
+
+    return _fft_filter(x, response).astype(np.float32)
+
+
+def room_impulse_response(rt60: float, rng: np.random.Generator, drr_db: float = 0.0) -> np.ndarray:
+    """A synthetic room impulse response at 25 kHz: a unit direct path at sample 0, then
+    Gaussian noise from 2.5 ms on whose energy decays by 60 dB in ``rt60`` seconds (the
+    statistical model of a diffuse late field, Polack's), scaled so that the direct sound is
+    ``drr_db`` above the reverberant energy. Length: until the decay reaches −80 dB."""
+    if rt60 <= 0:
+        raise AvalipsError(f"reverberation time must be positive, got {rt60}")
+    n = max(int(rt60 * 80 / 60 * SAMPLE_RATE), 2)
+    t = np.arange(n) / SAMPLE_RATE
+    tail = rng.normal(0.0, 1.0, n) * np.exp(-3 * np.log(10) * t / rt60)
+    tail[: int(0.0025 * SAMPLE_RATE)] = 0.0
+    tail *= np.sqrt(10 ** (-drr_db / 10) / max(float(np.sum(tail**2)), 1e-20))
+    tail[0] = 1.0
+    return tail
+
+
+def reverb(x: np.ndarray, rt60: float, rng: np.random.Generator, drr_db: float = 0.0) -> np.ndarray:
+    """``x`` in a room (:func:`room_impulse_response`), the direct path kept at time 0 so
+    frames still line up with their labels; same length, same mean power as ``x``."""
+    h = room_impulse_response(rt60, rng, drr_db)
+    n_fft = 1 << int(np.ceil(np.log2(len(x) + len(h))))
+    y = np.fft.irfft(np.fft.rfft(np.asarray(x, np.float64), n_fft) * np.fft.rfft(h, n_fft), n_fft)
+    y = y[: len(x)]
+    p_in, p_out = float(np.mean(np.square(x, dtype=np.float64))), float(np.mean(y**2))
+    return (y * np.sqrt(p_in / p_out) if p_out > 0 else y).astype(np.float32)
+
+
+MU = 255.0
+
+
+def mulaw(x: np.ndarray, rate: float = 8000) -> np.ndarray:
+    """G.711 µ-law telephony: band-limited to ``rate`` Hz, companded to 8 bits (µ = 255)
+    and expanded back, at 25 kHz. The clip is scaled to peak 1 for the quantiser and back."""
+    y = band_limit(x, rate).astype(np.float64)
+    peak = float(np.max(np.abs(y))) or 1.0
+    c = np.sign(y) * np.log1p(MU * np.abs(y / peak)) / np.log1p(MU)
+    q = np.round(c * 127.5 - 0.5) + 0.5  # 256 levels, mid-rise
+    c = np.clip(q / 127.5, -1, 1)
+    return (np.sign(c) * np.expm1(np.abs(c) * np.log1p(MU)) / MU * peak).astype(np.float32)
+
+
+def codec(x: np.ndarray, name: str, kbps: float) -> np.ndarray:
+    """``x`` encoded and decoded by a lossy codec through PyAV: ``opus`` (libopus at 16 kHz,
+    VoIP's wideband mode) or ``mp3`` (LAME at 24 kHz), at ``kbps`` kbit/s. The codec's delay
+    is removed by cross-correlation so frames still line up with their labels."""
+    try:
+        import av
+    except ImportError as e:
+        raise AvalipsError("the codec perturbation needs PyAV: pip install 'avalips[video]'") from e
+    codecs = {"opus": ("libopus", 16000, "ogg"), "mp3": ("libmp3lame", 24000, "mp3")}
+    if name not in codecs:
+        raise AvalipsError(f"unknown codec '{name}' (opus, mp3)")
+    lib, rate, fmt = codecs[name]
+    import io
+
+    y = _resample(x, SAMPLE_RATE, rate)
+    peak = float(np.max(np.abs(y))) or 1.0
+    buf = io.BytesIO()
+    with av.open(buf, "w", format=fmt) as out:
+        st = out.add_stream(lib, rate=rate)
+        st.bit_rate = int(kbps * 1000)
+        st.layout = "mono"
+        frame_n = 960 if name == "opus" else 1152
+        pcm = np.clip(y / peak, -1, 1).astype(np.float32)
+        pcm = np.pad(pcm, (0, -len(pcm) % frame_n + frame_n))
+        for i in range(0, len(pcm), frame_n):
+            fr = av.AudioFrame.from_ndarray(pcm[None, i : i + frame_n], format="flt", layout="mono")
+            fr.sample_rate, fr.pts = rate, i
+            for pkt in st.encode(fr):
+                out.mux(pkt)
+        for pkt in st.encode(None):
+            out.mux(pkt)
+    buf.seek(0)
+    with av.open(buf, "r") as inp:
+        dec = list(inp.decode(audio=0))
+    if not dec:
+        return np.zeros(len(x), np.float32)
+    # FFmpeg's Opus decoder always returns 48 kHz, whatever rate was encoded.
+    z = np.concatenate([f.to_ndarray().astype(np.float32).reshape(-1) for f in dec]) * peak
+    z = _resample(z, dec[0].sample_rate, SAMPLE_RATE)
+    return _fit_length(z[_delay(x, z) :], len(x)).astype(np.float32)
+
+
+def _delay(x: np.ndarray, y: np.ndarray, max_s: float = 0.2) -> int:
+    """The lag in samples (0 … ``max_s``) at which ``y`` best matches ``x``."""
+    n = len(x) + len(y)
+    n_fft = 1 << int(np.ceil(np.log2(max(n, 2))))
+    xc = np.fft.irfft(np.fft.rfft(y, n_fft) * np.conj(np.fft.rfft(x, n_fft)), n_fft)
+    return int(np.argmax(xc[: int(max_s * SAMPLE_RATE) + 1]))
+
+
+KINDS = ("pitch", "formant", "noise", "speed", "band", "eq", "reverb", "mulaw", "opus", "mp3")
 
 
 def perturb(x: np.ndarray, kind: str, amount: float, rng: np.random.Generator) -> np.ndarray:
-    """One perturbation by name: ``pitch`` (semitones), ``formant`` (factor), ``noise`` (SNR dB),
-    ``speed`` (factor)."""
+    """One perturbation by name and amount: ``pitch`` (semitones), ``formant`` (factor),
+    ``noise`` (white, SNR dB), ``speed`` (factor), ``band`` (channel sample rate Hz: 8000,
+    16000), ``eq`` (largest peak gain dB; the filters drawn from ``rng``), ``reverb`` (RT60
+    s, direct-to-reverberant 0 dB, the room drawn from ``rng``), ``mulaw`` (sample rate Hz),
+    ``opus`` / ``mp3`` (kbit/s, needs PyAV)."""
     if kind == "pitch":
         return pitch_shift(x, amount)
     if kind == "formant":
@@ -133,7 +341,17 @@ def perturb(x: np.ndarray, kind: str, amount: float, rng: np.random.Generator) -
         return add_noise(x, amount, rng)
     if kind == "speed":
         return speed(x, amount)
-    raise AvalipsError(f"unknown perturbation '{kind}'")
+    if kind == "band":
+        return band_limit(x, amount)
+    if kind == "eq":
+        return mic_eq(x, random_eq(rng, amount))
+    if kind == "reverb":
+        return reverb(x, amount, rng)
+    if kind == "mulaw":
+        return mulaw(x, amount)
+    if kind in ("opus", "mp3"):
+        return codec(x, kind, amount)
+    raise AvalipsError(f"unknown perturbation '{kind}' ({', '.join(KINDS)})")
 
 
 def _fit_length(y: np.ndarray, n: int) -> np.ndarray:
