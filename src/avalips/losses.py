@@ -46,10 +46,14 @@ def _utterance_mean(per_frame: torch.Tensor, keep: torch.Tensor) -> torch.Tensor
     return (sums[has] / counts[has]).mean()
 
 
-def land_loss(alpha: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, P) -> torch.Tensor:
-    """``L_land = (1/|V|) Σ_{t∈V} ‖g(α^t) − l^t‖₂`` over the 136 flattened values.
+def land_loss(
+    alpha: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, P, iod: float = 1.0
+) -> torch.Tensor:
+    """``L_land = (1/|V|) Σ_{t∈V} ‖g(α^t) − l^t‖₂ / IOD`` over the 136 flattened values.
 
-    ``valid`` must be False on padding; an utterance with no valid frame contributes nothing.
+    ``iod`` is the avatar's inter-ocular distance ``‖Pr(B_0)_36 − Pr(B_0)_45‖`` (DESIGN step 8:
+    the loss in IOD units means the same on every avatar); 1 leaves avatar units. ``valid`` must
+    be False on padding; an utterance with no valid frame contributes nothing.
     """
     pred = g(alpha, P)
     # Invalid targets may be NaN: replace them before the difference so that no NaN reaches
@@ -57,7 +61,7 @@ def land_loss(alpha: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, P)
     tgt = torch.where(valid[..., None, None], target.to(pred.dtype), pred.detach())
     # vector_norm's gradient at 0 is 0 (a plain sqrt's would be infinite).
     dist = torch.linalg.vector_norm((pred - tgt).flatten(start_dim=-2), dim=-1)
-    return _utterance_mean(dist, valid)
+    return _utterance_mean(dist, valid) / iod
 
 
 def phone_loss(logp: torch.Tensor, classes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -84,6 +88,7 @@ def total_loss(
     *,
     lambda1: float = 1.0,
     lambda2: float = 1.0,
+    iod: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
@@ -91,7 +96,7 @@ def total_loss(
     with a phoneme head) and ``total``.
     """
     valid = valid & mask
-    land = land_loss(alpha, target, valid, P)
+    land = land_loss(alpha, target, valid, P, iod)
     parts = {"land": land.detach()}
     total = land
     if logp is not None:

@@ -54,12 +54,11 @@ class TrainConfig:
     grad_clip: float = 0.0  # 0: off
     # losses
     phoneme_reg: bool = True
-    # DESIGN step 8 says 1.0 and 1.0 "to be tuned on validation". L_land is in avatar units
-    # (metres for the default avatar: IOD 0.089) and L_ph in nats, so at 1.0 the phoneme terms
-    # outweigh the landmarks ~100:1 and training stalls at 2.15 % IOD on GRID s1 validation.
-    # 0.001 evaluated best on validation (docs/report/experiments.md); it is the default.
-    lambda1: float = 1e-3
-    lambda2: float = 1e-3
+    # DESIGN step 8: L_land is in units of the avatar's inter-ocular distance (a lip error of
+    # 2 % IOD is ~0.2 of L_land: the 136-value norm sums 68 points), L_ph and L_reg in nats.
+    # Tuned on validation against lip error and viseme agreement (docs/report/voices.md).
+    lambda1: float = 0.1
+    lambda2: float = 0.1
     # network (DESIGN step 7)
     conv_layers: int = 4
     kernel_size: int = 3
@@ -74,6 +73,12 @@ class TrainConfig:
     val_fraction: float = 0.1  # of utterances, when there is one speaker
     test_fraction: float = 0.1
     limit: int = 0  # use only the first N utterances (0: all)
+    # several stores: "grid=1,speechocean762=0.5" weighs each source's share of an epoch's
+    # draws (a source not named weighs 1); speakers are drawn uniformly within a source
+    source_weights: str = ""
+    balance_speakers: bool = True
+    epoch_utterances: int = 0  # draws per epoch (0: the number of training utterances)
+    val_speakers: float = 0.1  # share of a corpus's own train speakers kept for validation
     threads: int = 2
     # augmentation (augment.py): each switchable
     aug_speed: bool = False
@@ -211,25 +216,51 @@ class Utterance:
     classes: np.ndarray  # [T] int64 viseme class of the aligned phone
     source: str | None = None
     extra: dict = field(default_factory=dict)
+    corpus: str = "grid"  # the store's corpus: sampling weights and per-source validation
+    video: bool = True  # False: an audio-only record (its frames feed L_ph and L_reg only)
+
+
+def record_corpus(record) -> str:
+    """The corpus a record comes from: meta ``corpus``, else ``grid`` (the first stores)."""
+    name = record_meta(record).get("corpus")
+    return name if isinstance(name, str) and name else "grid"
+
+
+def is_audio_only(record) -> bool:
+    """True for a record made without video (meta ``video`` false, or no landmark frame)."""
+    meta = record_meta(record)
+    if meta.get("video") is False:
+        return True
+    return not bool(np.asarray(record.valid, bool).any())
 
 
 def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Utterance], dict]:
-    """Records of a store → Utterances with DESIGN step 6 targets, and the speaker norms."""
+    """Records of a store → Utterances with DESIGN step 6 targets, and the speaker norms.
+
+    Audio-only records get no targets (NaN, every frame invalid) and no speaker norm.
+    """
     records = list(store.records)
     if cfg.limit:
         records = records[: cfg.limit]
     if not records:
         raise AvalipsError(f"{store.path}: the store holds no usable records")
-    try:
-        targets, norms = make_targets(
-            records, neutral, normalisation=cfg.normalisation, subset=cfg.align
-        )
-    except AvalipsError as exc:  # e.g. a speaker without one valid landmark frame
-        raise AvalipsError(f"{store.path}: {exc}") from None
+    video = [r for r in records if not is_audio_only(r)]
+    targets, norms = {}, {}
+    if video:
+        try:
+            targets, norms = make_targets(
+                video, neutral, normalisation=cfg.normalisation, subset=cfg.align
+            )
+        except AvalipsError as exc:  # e.g. a speaker without one valid landmark frame
+            raise AvalipsError(f"{store.path}: {exc}") from None
     out = []
     for r in records:
-        t = targets[r.id]
+        n = len(r.phones)
+        t = targets.get(r.id)
+        if t is None:
+            t = np.full((n, 68, 2), np.nan, np.float32)
         valid = np.asarray(r.valid, bool) & np.isfinite(t).all(axis=(1, 2))
+        meta = record_meta(r)
         out.append(
             Utterance(
                 id=r.id,
@@ -239,9 +270,87 @@ def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Uttera
                 valid=valid,
                 classes=vmap.phone_ids_to_classes(np.asarray(r.phones)).astype(np.int64),
                 source=_record_source(r),
+                extra={k: meta[k] for k in ("corpus_split", "gender", "age") if k in meta},
+                corpus=record_corpus(r),
+                video=r.id in targets,
             )
         )
     return out, norms
+
+
+def split_sources(utts: list[Utterance], cfg: TrainConfig) -> dict[str, list[str]]:
+    """The train / val / test ids of utterances from one or more corpora.
+
+    Each corpus is split on its own, so adding a corpus leaves the others' splits as they
+    were: a corpus that ships its own split (records' ``corpus_split``: train / test, by
+    speaker) keeps it, its test speakers never trained on and ``val_speakers`` of its train
+    speakers (seeded) held for validation; any other corpus gets :func:`split_ids`.
+    """
+    out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    for corpus in sorted({u.corpus for u in utts}):
+        mine = [u for u in utts if u.corpus == corpus]
+        if all("corpus_split" in u.extra for u in mine):
+            speakers = sorted({u.speaker for u in mine if u.extra["corpus_split"] != "test"})
+            rng = np.random.default_rng(cfg.seed)
+            n_val = int(round(len(speakers) * cfg.val_speakers)) if len(speakers) > 1 else 0
+            held = {speakers[i] for i in rng.permutation(len(speakers))[:n_val]}
+            for u in sorted(mine, key=lambda u: u.id):
+                if u.extra["corpus_split"] == "test":
+                    out["test"].append(u.id)
+                else:
+                    out["val" if u.speaker in held else "train"].append(u.id)
+        else:
+            part = split_ids(
+                [(u.id, u.speaker) for u in mine], cfg.seed, cfg.val_fraction, cfg.test_fraction
+            )
+            for k in out:
+                out[k] += part[k]
+    return out
+
+
+def parse_source_weights(text: str) -> dict[str, float]:
+    """``"grid=1,speechocean762=0.5"`` → ``{"grid": 1.0, "speechocean762": 0.5}``."""
+    weights: dict[str, float] = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        name, sep, value = item.partition("=")
+        try:
+            w = float(value) if sep else float("nan")
+        except ValueError:
+            w = float("nan")
+        if not name or not math.isfinite(w) or w < 0:
+            raise AvalipsError(f"--source-weights: '{item}' is not NAME=WEIGHT with a weight >= 0")
+        weights[name.strip()] = w
+    return weights
+
+
+def draw_weights(utts: list[Utterance], cfg: TrainConfig) -> np.ndarray:
+    """Each training utterance's chance of a draw: the source's weight, shared by its
+    speakers equally (``balance_speakers``) or by its utterances, then by the speaker's
+    utterances. Sums to 1."""
+    weights = parse_source_weights(cfg.source_weights)
+    by_corpus: dict[str, list[int]] = {}
+    for i, u in enumerate(utts):
+        by_corpus.setdefault(u.corpus, []).append(i)
+    unknown = set(weights) - set(by_corpus)
+    if unknown:
+        raise AvalipsError(
+            f"--source-weights names {', '.join(sorted(unknown))}: the stores hold "
+            f"{', '.join(sorted(by_corpus))}"
+        )
+    p = np.zeros(len(utts))
+    for corpus, idx in by_corpus.items():
+        share = weights.get(corpus, 1.0)
+        if cfg.balance_speakers:
+            count: dict[str, int] = {}
+            for i in idx:
+                count[utts[i].speaker] = count.get(utts[i].speaker, 0) + 1
+            for i in idx:
+                p[i] = share / len(count) / count[utts[i].speaker]
+        else:
+            p[idx] = share / len(idx)
+    if p.sum() <= 0:
+        raise AvalipsError("--source-weights: every source weighs 0")
+    return p / p.sum()
 
 
 def record_meta(record) -> dict:
@@ -331,6 +440,34 @@ def _check_utterances(utts: list[Utterance], split: dict, prepared) -> None:
             raise AvalipsError(f"{prepared}: the {name} split is empty ({len(utts)} utterances)")
         if sum(int(by_id[i].valid.sum()) for i in split[name]) == 0:
             raise AvalipsError(f"{prepared}: no valid landmarks in the {name} split (all NaN)")
+
+
+def _corpus_counts(utts: list[Utterance], split: dict) -> dict:
+    """``{corpus: {"train"|"val"|"test": [utterances, speakers], "video": bool}}``."""
+    part = {i: k for k, ids in split.items() for i in ids}
+    out: dict[str, dict] = {}
+    for u in utts:
+        c = out.setdefault(u.corpus, {"video": False})
+        c["video"] = c["video"] or u.video
+        k = part.get(u.id)
+        if k:
+            c.setdefault(k, [0, set()])
+            c[k][0] += 1
+            c[k][1].add(u.speaker)
+    return {
+        name: {k: ([v[0], len(v[1])] if isinstance(v, list) else v) for k, v in c.items()}
+        for name, c in out.items()
+    }
+
+
+def _check_unique(utts: list[Utterance], paths) -> None:
+    seen: set[str] = set()
+    for u in utts:
+        if u.id in seen:
+            raise AvalipsError(
+                f"{', '.join(map(str, paths))}: utterance id {u.id} is in more than one store"
+            )
+        seen.add(u.id)
 
 
 def feature_stats(utts: list[Utterance]) -> tuple[np.ndarray, np.ndarray]:
@@ -426,12 +563,18 @@ def train(
     av = _avatar(avatar)
     shapes = map_shapes(viseme_set)
     P = np.asarray(projection_for(av, vmap, shapes), np.float64)
-    store = store or _open_store(prepared)
-    check_store(store, prepared, av)
-    utts, norms = load_utterances(store, vmap, P[0], cfg)
-    split = split_ids(
-        [(u.id, u.speaker) for u in utts], cfg.seed, cfg.val_fraction, cfg.test_fraction
-    )
+    paths = list(prepared) if isinstance(prepared, (list, tuple)) else [prepared]
+    stores = store if isinstance(store, (list, tuple)) else [store] if store else []
+    stores = stores or [_open_store(p) for p in paths]
+    utts, norms = [], {}
+    for st, path in zip(stores, paths, strict=False):
+        check_store(st, path, av)
+        more, more_norms = load_utterances(st, vmap, P[0], cfg)
+        utts += more
+        norms.update(more_norms)
+    _check_unique(utts, paths)
+    split = split_sources(utts, cfg)
+    prepared = paths[0] if len(paths) == 1 else [str(p) for p in paths]
     _check_utterances(utts, split, prepared)
     by_id = {u.id: u for u in utts}
     train_u = [by_id[i] for i in split["train"]]
@@ -490,6 +633,7 @@ def train(
         opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience
     )
     Pt = torch.tensor(P, dtype=torch.float32, device=device)
+    iod = float(np.linalg.norm(P[0, EYE_OUTER[0]] - P[0, EYE_OUTER[1]]))
 
     augmenter = None
     if any((cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)):
@@ -500,6 +644,14 @@ def train(
         augmenter = Augmenter(cfg, run_dir / "augment_cache", rest_target=rest_target)
         augmenter.prepare(train_u, progress=progress and rank == 0)
         train_u = train_u + augmenter.extra
+    # Several corpora (or set weights): draws by source weight and speaker, with replacement;
+    # one corpus keeps the plain permutation of every utterance once an epoch.
+    several = len({u.corpus for u in train_u}) > 1
+    draws = (
+        draw_weights(train_u, cfg)
+        if several or cfg.source_weights or cfg.epoch_utterances
+        else None
+    )
 
     start_epoch, best, best_epoch = 0, math.inf, -1
     if resume:
@@ -523,6 +675,7 @@ def train(
     training_summary = {
         "prepared": str(prepared),
         "utterances": {k: len(v) for k, v in split.items()},
+        "corpora": _corpus_counts(utts, split),
         "split_seed": cfg.seed,
         "test_ids": split["test"],
         "val_ids": split["val"],
@@ -539,7 +692,11 @@ def train(
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         model.train()
-        order = order_rng.permutation(len(train_u))
+        if draws is None:
+            order = order_rng.permutation(len(train_u))
+        else:
+            n_draws = cfg.epoch_utterances or len(train_u)
+            order = order_rng.choice(len(train_u), size=n_draws, p=draws)
         batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
         if world > 1:
             # DDP all-reduces every backward pass: ranks must run equally many batches, so the
@@ -561,7 +718,7 @@ def train(
             x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
             alpha, logp = model(x)
             loss, parts = total_loss(
-                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1]
+                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1], iod=iod
             )
             if not torch.isfinite(loss):
                 raise NonFiniteLoss(
@@ -581,7 +738,7 @@ def train(
             frames += int(mask.sum())
             pbar.set_postfix(land=f"{float(parts.get('land', loss)):.4f}")
         n_train = sum(len(batches[i]) for i in range(len(batches)))
-        val = evaluate_split(net, val_u, mean, std, Pt, lam, cfg.batch_size, device)
+        val = evaluate_split(net, val_u, mean, std, Pt, lam, cfg.batch_size, device, iod)
         sched.step(val["land"])
         seconds = time.perf_counter() - t0
         row = {
@@ -594,6 +751,8 @@ def train(
             "val_land": val["land"],
             "val_lip_error_pct": val["lip_error_pct"],
             "val_class_acc": val["class_acc"],
+            "val_agreement": val["agreement"],
+            **{f"val_agreement_{c}": a for c, a in val["agreement_by_corpus"].items()},
             "lr": opt.param_groups[0]["lr"],
             "seconds": seconds,
             "frames_per_s": frames * world / seconds,
@@ -638,8 +797,8 @@ def train(
                 print(
                     f"epoch {epoch}: train land {row['train_land']:.4f}  "
                     f"val land {val['land']:.4f}  "
-                    f"val lip {val['lip_error_pct']:.3f}%  lr {row['lr']:.2g}  {seconds:.1f}s"
-                    + ("  *" if improved else ""),
+                    f"val lip {val['lip_error_pct']:.3f}%  agree {val['agreement']:.3f}  "
+                    f"lr {row['lr']:.2g}  {seconds:.1f}s" + ("  *" if improved else ""),
                     flush=True,
                 )
         if epoch - best_epoch >= cfg.early_stop:
@@ -653,36 +812,63 @@ def train(
     return run_dir / "best"
 
 
-def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device) -> dict:
-    """Mean losses, lip error (% IOD) and class accuracy of ``net`` over ``utts`` in eval mode."""
+def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device, iod: float = 1.0) -> dict:
+    """``net`` in eval mode over ``utts``: the mean losses and lip error (% IOD) over the
+    utterances with video, the phoneme head's class accuracy, and the viseme agreement
+    (speech frames whose largest weight ``argmax_{j≥1} α_j`` is the aligned class), pooled and
+    per corpus."""
     import torch
 
     from avalips.losses import total_loss
 
     net.eval()
     sums = {"loss": 0.0, "land": 0.0}
+    n_video = 0
     err, nerr, correct, total = 0.0, 0.0, 0, 0
+    agree: dict[str, list[int]] = {}
     with torch.no_grad():
         for i in range(0, len(utts), batch_size):
             items = utts[i : i + batch_size]
             x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
             alpha, logp = net(x)
-            loss, parts = total_loss(
-                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1]
-            )
-            sums["loss"] += float(loss.detach()) * len(items)
-            sums["land"] += float(parts.get("land", loss)) * len(items)
-            e, n = lip_error_parts(blend_project(alpha, Pt), tgt, valid)
-            err, nerr = err + e, nerr + n
+            has = torch.tensor([u.video for u in items], device=device)
+            if bool(has.any()):
+                loss, parts = total_loss(
+                    alpha[has],
+                    None if logp is None else logp[has],
+                    tgt[has],
+                    valid[has],
+                    cls[has],
+                    mask[has],
+                    Pt,
+                    lambda1=lam[0],
+                    lambda2=lam[1],
+                    iod=iod,
+                )
+                k = int(has.sum())
+                sums["loss"] += float(loss.detach()) * k
+                sums["land"] += float(parts.get("land", loss)) * k
+                n_video += k
+                e, n = lip_error_parts(blend_project(alpha, Pt), tgt, valid)
+                err, nerr = err + e, nerr + n
             if logp is not None:
                 correct += int(((logp.argmax(-1) == cls) & mask).sum())
                 total += int(mask.sum())
+            speech = mask & (cls > 0)
+            hit = (alpha[..., 1:].argmax(-1) + 1 == cls) & speech
+            for b, u in enumerate(items):
+                tally = agree.setdefault(u.corpus, [0, 0])
+                tally[0] += int(hit[b].sum())
+                tally[1] += int(speech[b].sum())
     net.train()
+    hits, frames = sum(t[0] for t in agree.values()), sum(t[1] for t in agree.values())
     return {
-        "loss": sums["loss"] / len(utts),
-        "land": sums["land"] / len(utts),
+        "loss": sums["loss"] / max(n_video, 1),
+        "land": sums["land"] / max(n_video, 1),
         "lip_error_pct": 100.0 * err / max(nerr, 1.0),
         "class_acc": correct / total if total else float("nan"),
+        "agreement": hits / frames if frames else float("nan"),
+        "agreement_by_corpus": {c: t[0] / t[1] if t[1] else float("nan") for c, t in agree.items()},
     }
 
 
@@ -844,8 +1030,11 @@ def _json_default(o):
 def cli_train(args) -> int:
     base = TrainConfig(phoneme_reg=not args.no_phoneme_reg)
     cfg = parse_overrides(list(getattr(args, "overrides", []) or []), base)
+    prepared = args.prepared
+    if isinstance(prepared, list) and len(prepared) == 1:
+        prepared = prepared[0]
     best = train(
-        args.prepared,
+        prepared,
         args.output,
         config=cfg,
         avatar=args.avatar,
