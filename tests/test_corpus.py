@@ -69,7 +69,7 @@ def test_folder_layout(tmp_path):
 def test_bad_corpus(tmp_path):
     with pytest.raises(AvalipsError, match="not found"):
         load_corpus(tmp_path / "nope")
-    with pytest.raises(AvalipsError, match="no videos"):
+    with pytest.raises(AvalipsError, match="no videos or audio files"):
         load_corpus(tmp_path, "folder")
     bad = tmp_path / "x.align"
     bad.write_text("0 zz bin\n")

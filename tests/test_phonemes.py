@@ -37,14 +37,14 @@ def test_inventory_is_sil_then_the_39_cmudict_phones():
         ("AH0", "AH"), ("ah1", "AH"), ("IY2", "IY"), ("ZH", "ZH"), (" t ", "T"), ("ER0", "ER"),
         ("sp", "sil"), ("spn", "sil"), ("SIL", "sil"), ("<sil>", "sil"), ("pau", "sil"),
         ("h#", "sil"), ("", "sil"), ("+NSN+", "sil"), ("[noise]", "sil"),
-        ("ax", "AH"), ("axr", "ER"), ("dx", "D"), ("hv", "HH"), ("AH0_B", "AH"),
+        ("ax", "AH"), ("axr", "ER"), ("dx", "T"), ("hv", "HH"), ("AH0_B", "AH"), ("q", "sil"),
     ],
 )  # fmt: skip
 def test_normalize_phone_known_answers(label, phone):
     assert normalize_phone(label) == phone
 
 
-@pytest.mark.parametrize("label", ["XX", "Q", "AHH", "<unk>", "2", "sil0x"])
+@pytest.mark.parametrize("label", ["XX", "QQ", "AHH", "<unk>", "2", "sil0x"])
 def test_unknown_phones_are_refused(label):
     with pytest.raises(AvalipsError, match="unknown phone"):
         normalize_phone(label)

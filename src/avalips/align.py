@@ -9,8 +9,9 @@ pocketsphinx's bundled en-us model and CMU dictionary:
   absorbed into the first phone), ``reinit_feat()`` before each ``start_utt()`` (repeatable
   results), audio longer than ``MAX_CHUNK_S`` aligned in chunks cut at pass-1 word boundaries
   (pass-2 memory grows with the square of the length);
-- words missing from the dictionary get a spelled-out guess (``add_word``), listed in the
-  result;
+- words missing from the dictionary are added (``add_word``) with the corpus lexicon's
+  pronunciations when it has them, else with a spelled-out guess where the caller allows one
+  (audio-only records, whose phones are their only labels, do not), listed in the result;
 - when the corpus gives word timings (GRID), they constrain and check the result. Constrain:
   speech may not begin more than ``EDGE_TOLERANCE_S`` before the corpus's first word nor end
   that much after its last (pocketsphinx stretches the first phone over breath and lip
@@ -62,6 +63,10 @@ class TranscriptMismatch(AvalipsError):
     """The transcript does not match the audio (the forced alignment is garbage)."""
 
 
+class UnknownWord(AvalipsError):
+    """A transcript word is in neither the aligner's dictionary nor the corpus lexicon."""
+
+
 @dataclass(frozen=True)
 class Interval:
     """A labelled time interval in seconds."""
@@ -103,10 +108,15 @@ class Aligner(Protocol):
         words: Sequence | None = None,
         *,
         source: Path | None = None,
+        lexicon: Sequence[tuple[str, Sequence[str]]] = (),
+        guess: bool = True,
     ) -> Alignment:
         """``audio [N]`` float32 mono at SAMPLE_RATE; ``words``: the corpus's word timings
         (objects with ``word``, ``start``, ``end`` in seconds) or None; ``source``: the
-        utterance's media file (importers look for their file beside it)."""
+        utterance's media file (importers look for their file beside it); ``lexicon``:
+        ``(word, phones)`` pronunciations from the corpus for words the aligner's dictionary
+        lacks; ``guess``: whether a word in neither may get a spelled-out guess (else
+        :class:`UnknownWord`)."""
         ...
 
 
@@ -213,6 +223,7 @@ def _resample_16k(audio: np.ndarray) -> bytes:
 
 _decoders: dict = {}
 _guessed: set[str] = set()  # words this process added with guessed pronunciations
+_from_lexicon: set[str] = set()  # words this process added from a corpus lexicon
 
 
 def _decoder(beam: float | None):
@@ -358,16 +369,42 @@ def distribute_phones(corpus_words: Sequence, duration: float) -> Alignment:
     return Alignment(phones, words, "word-timings", {"guessed_words": guessed})
 
 
+def _add_missing_word(d, word: str, prons: list[str] | None, guess: bool) -> None:
+    """Give the decoder ``word`` when its dictionary lacks it: the corpus lexicon's
+    pronunciations (alternates as ``word(2)``…, as CMUdict writes them), else a guess when
+    allowed. A word added once stays for the process (the decoder is shared), so a word
+    guessed for one corpus is refused for a later one that may not guess."""
+    unknown = f"word {word!r} is in neither the CMU dictionary nor the corpus lexicon"
+    if d.lookup_word(word) is not None:
+        if word in _guessed and not guess:
+            raise UnknownWord(unknown)
+        return
+    if prons:
+        for i, pron in enumerate(prons):
+            d.add_word(word if i == 0 else f"{word}({i + 1})", pron, i + 1 == len(prons))
+        _from_lexicon.add(word)
+    elif guess:
+        d.add_word(word, guess_pronunciation(word), True)
+        _guessed.add(word)
+    else:
+        raise UnknownWord(unknown)
+
+
 @register_aligner("pocketsphinx")
 class PocketsphinxAligner:
     """Forced alignment with pocketsphinx (see the module docstring)."""
 
     name = "pocketsphinx"
 
-    def align(self, audio, transcript, words=None, *, source=None) -> Alignment:
+    def align(
+        self, audio, transcript, words=None, *, source=None, lexicon=(), guess=True
+    ) -> Alignment:
         text = transcript_words(transcript)
         if not text:
             raise AvalipsError("empty transcript")
+        prons: dict[str, list[str]] = {}
+        for w, phones in lexicon:
+            prons.setdefault(w.lower(), []).append(" ".join(phones))
         pcm = _resample_16k(audio)
         duration = len(audio) / SAMPLE_RATE
         notes: dict = {}
@@ -375,9 +412,7 @@ class PocketsphinxAligner:
         for method, beam in (("pocketsphinx", None), ("pocketsphinx-wide", WIDE_BEAM)):
             d = _decoder(beam)
             for w in dict.fromkeys(text):
-                if d.lookup_word(w) is None:
-                    d.add_word(w, guess_pronunciation(w), True)
-                    _guessed.add(w)
+                _add_missing_word(d, w, prons.get(w), guess)
             guessed = [w for w in dict.fromkeys(text) if w in _guessed]
             try:
                 phones, wout, score, frames = [], [], 0.0, 0
@@ -393,6 +428,8 @@ class PocketsphinxAligner:
                 continue
             per_frame = score / max(frames, 1)
             info = {"score_per_frame": round(per_frame, 3), "guessed_words": guessed}
+            if prons:
+                info["lexicon_words"] = [w for w in dict.fromkeys(text) if w in _from_lexicon]
             if unmatched and per_frame < MISMATCH_SCORE:
                 notes[method] = f"acoustic score {per_frame:.1f} per frame"
                 unmatched += 1
@@ -479,16 +516,13 @@ def read_textgrid(path: str | Path, tier: str | None = None) -> Alignment:
     return Alignment(_tidy(phones, 0.0), words, "textgrid", {"file": path.name})
 
 
-# TIMIT/extended-ARPAbet phones that HTS and other labellers use, folded into the 39
-_EXTENDED = {"AX": "AH", "AXR": "ER", "IX": "IH", "UX": "UW", "DX": "T", "NX": "N", "EL": "L",
-             "EM": "M", "EN": "N", "AXH": "AH", "HV": "HH", "Q": "sil"}  # fmt: skip
-
-
 def _phone(label: str, path: Path, word: bool = False) -> str:
+    """A file's phone label as one of PHONES; TIMIT's extra symbols (what HTS and other
+    labellers write) fold by phonemes.PHONE_FOLDS, the table the viseme maps read through."""
     if word:
         return "" if normalize_phone_safe(label) == "sil" else label
     try:
-        return normalize_phone(_EXTENDED.get(re.sub(r"\d", "", label).upper(), label))
+        return normalize_phone(label)
     except AvalipsError:
         raise AvalipsError(f"{path}: unknown phone {label!r}") from None
 
@@ -569,7 +603,9 @@ class _FileAligner:
     suffixes: tuple[str, ...] = ()
     reader: Callable[[Path], Alignment]
 
-    def align(self, audio, transcript, words=None, *, source=None) -> Alignment:
+    def align(
+        self, audio, transcript, words=None, *, source=None, lexicon=(), guess=True
+    ) -> Alignment:
         if source is None:
             raise AvalipsError(f"the {self.name} aligner needs the utterance's file")
         for suffix in self.suffixes:
@@ -594,6 +630,18 @@ class PocketsphinxJsonAligner(_FileAligner):
 @register_aligner("lab")
 class LabAligner(_FileAligner):
     name, suffixes, reader = "lab", ("_phone.lab", ".lab"), read_lab
+
+
+def phone_errors(hyp: Sequence[str], ref: Sequence[str]) -> int:
+    """Edit distance (substitutions, insertions, deletions; Levenshtein) between two phone
+    sequences: the error count of a phone error rate ``phone_errors(hyp, ref) / len(ref)``."""
+    prev = list(range(len(ref) + 1))
+    for i, h in enumerate(hyp, 1):
+        cur = [i] + [0] * len(ref)
+        for j, r in enumerate(ref, 1):
+            cur[j] = min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (h != r))
+        prev = cur
+    return prev[-1]
 
 
 def phones_per_frame(phones: Sequence[Interval], n: int) -> np.ndarray:

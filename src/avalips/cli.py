@@ -64,9 +64,16 @@ def _add_avatar(p: argparse.ArgumentParser) -> None:
 
 
 def _add_prepare(p: argparse.ArgumentParser) -> None:
-    p.add_argument("corpus", help="corpus folder (GRID layout or generic)")
+    p.add_argument("corpus", help="corpus folder (GRID, speechocean762 layout or generic)")
     p.add_argument("-o", "--output", required=True, help="prepared store folder")
-    p.add_argument("--corpus-format", default="auto", choices=["auto", "grid", "folder"])
+    p.add_argument(
+        "--format",
+        "--corpus-format",
+        dest="corpus_format",
+        default="auto",
+        choices=["auto", "grid", "folder", "speechocean762"],
+        help="corpus layout (auto: detected)",
+    )
     p.add_argument("--workers", type=int, default=0, help="processes (default: CPU count)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster ('local' starts one)")
     p.add_argument("--aligner", default="pocketsphinx", help="phone aligner")

@@ -7,8 +7,14 @@ Two layouts are understood:
   ``alignments/<speaker>/<id>.align`` (``start end word`` in 1/25 000 s, CRLF line ends,
   ``sil``/``sp`` for silence), and optionally ``audio/<speaker>/<id>.wav`` (25 or 50 kHz),
   which then wins over the video's audio track. The transcript is the non-silence words.
-- **folder**: any tree of videos, each with a transcript ``<stem>.txt`` or ``<stem>.lab``
-  (plain text, as Montreal Forced Aligner reads it) beside it; speaker = parent folder name.
+- **folder**: any tree of videos or audio files, each with a transcript ``<stem>.txt`` or
+  ``<stem>.lab`` (plain text, as Montreal Forced Aligner reads it) beside it; speaker = parent
+  folder name; an audio file beside a video of the same stem is that video's audio. An audio
+  file alone gives an audio-only utterance (no landmarks). A ``lexicon.txt`` at the root
+  (``WORD PHONES…``, ARPAbet) supplies words missing from the CMU dictionary.
+- **speechocean762** (Kaldi-style, audio only): ``text``, ``utt2spk``, ``spk2gender``,
+  ``spk2age``, ``split``, ``text-phone`` (canonical phones per word), ``lexicon.txt`` and
+  ``audio/<speaker>/<utterance>.ogg``.
 
 An utterance whose inputs are incomplete (a missing alignment or transcript) is still listed,
 with ``problem`` saying why, so that the run can report it instead of losing it silently.
@@ -20,10 +26,14 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from avalips.align import transcript_words
 from avalips.errors import AvalipsError
+from avalips.phonemes import normalize_phone
 from avalips.timebase import grid_units_to_seconds
 
 VIDEO_SUFFIXES = (".mpg", ".mpeg", ".mkv", ".mp4", ".avi", ".mov", ".webm")
+AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".opus", ".mp3", ".m4a")
+LEXICON = "lexicon.txt"  # a corpus's pronunciation lexicon, at its root
 SILENCE_WORDS = frozenset({"sil", "sp"})
 _GRID_SPEAKER = re.compile(r"^s\d+$")
 
@@ -41,19 +51,29 @@ class Word:
 class Utterance:
     """One utterance of a corpus.
 
-    ``video``: the file whose frames give the landmarks; ``audio``: the file the audio is read
-    from (the video itself unless the corpus has separate audio); ``words``: the corpus's own
-    word timings (non-silence words only), or None; ``problem``: why the utterance cannot be
-    prepared (None when its inputs are complete).
+    ``video``: the file whose frames give the landmarks (None: audio only); ``audio``: the
+    file the audio is read from (the video itself unless the corpus has separate audio);
+    ``words``: the corpus's own word timings (non-silence words only), or None; ``problem``:
+    why the utterance cannot be prepared (None when its inputs are complete); ``corpus``: the
+    corpus's name (records' ``meta.corpus``); ``canonical``: the corpus's phones for the
+    transcript (ARPAbet, stress and word-position marks stripped), what an alignment is
+    scored against; ``lexicon``: the corpus lexicon's pronunciations of the transcript's words
+    (the aligner uses them for words missing from its dictionary).
     """
 
     id: str
     speaker: str
-    video: Path
+    video: Path | None
     audio: Path
     transcript: str
     words: tuple[Word, ...] | None = None
     problem: str | None = None
+    corpus: str = "grid"
+    gender: str | None = None  # "f" | "m", where the corpus says
+    age: int | None = None
+    split: str | None = None  # the corpus's own split: "train" | "test"
+    canonical: tuple[str, ...] | None = None  # the phones the speaker was asked to say
+    lexicon: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (word, phones) for its words
 
     @property
     def key(self) -> str:
@@ -135,16 +155,60 @@ def _read_transcript(path: Path) -> str:
         raise AvalipsError(f"{path}: cannot read transcript ({exc})") from None
 
 
+def _media_under(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.suffix.lower() in suffixes and p.is_file())
+
+
+def read_lexicon(path: Path) -> dict[str, tuple[tuple[str, ...], ...]]:
+    """A pronunciation lexicon (``WORD PHONES…`` per line, Kaldi / Montreal Forced Aligner
+    style, ARPAbet with or without stress): lower-case word → its pronunciations, in file
+    order, each phone normalised (``AH0`` → ``AH``)."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AvalipsError(f"{path}: cannot read lexicon ({exc})") from None
+    out: dict[str, list[tuple[str, ...]]] = {}
+    for n, line in enumerate(lines, 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) < 2:
+            raise AvalipsError(f"{path}:{n}: expected 'WORD PHONES…', got {line!r}")
+        try:
+            pron = tuple(normalize_phone(p) for p in parts[1:])
+        except AvalipsError as exc:
+            raise AvalipsError(f"{path}:{n}: {exc}") from None
+        prons = out.setdefault(parts[0].lower(), [])
+        if pron not in prons:
+            prons.append(pron)
+    return {w: tuple(p) for w, p in out.items()}
+
+
+def _lexicon_for(transcript: str, lexicon: dict) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    words = dict.fromkeys(transcript_words(transcript))  # the words the aligner will see
+    return tuple((w, pron) for w in words if w in lexicon for pron in lexicon[w])
+
+
 def folder_utterances(root: Path) -> list[Utterance]:
-    """Utterances of a generic folder corpus: each video with ``.txt``/``.lab`` beside it."""
+    """Utterances of a generic folder corpus: each video or audio file with ``.txt``/``.lab``
+    beside it (an audio file beside a video of its stem is the video's audio)."""
     root = Path(root)
+    lexicon = read_lexicon(root / LEXICON) if (root / LEXICON).is_file() else {}
+    name = root.resolve().name
+    media: dict[Path, dict[str, Path]] = {}
+    for path in _media_under(root, VIDEO_SUFFIXES + AUDIO_SUFFIXES):
+        kind = "video" if path.suffix.lower() in VIDEO_SUFFIXES else "audio"
+        media.setdefault(path.with_suffix(""), {}).setdefault(kind, path)
     out = []
-    for video in _videos_under(root):
-        spk = video.parent.name if video.parent != root else root.name
-        uid = video.stem
-        transcript, problem = "", f"no transcript {uid}.txt or {uid}.lab beside the video"
+    for stem, files in media.items():
+        video = files.get("video")
+        audio = files.get("audio", video)
+        spk = stem.parent.name if stem.parent != root else root.name
+        uid = stem.name
+        what = "video" if video else "audio"
+        transcript, problem = "", f"no transcript {uid}.txt or {uid}.lab beside the {what}"
         for suffix in (".txt", ".lab"):
-            path = video.with_suffix(suffix)
+            path = stem.with_name(uid + suffix)
             if path.is_file():
                 try:
                     transcript = _read_transcript(path)
@@ -152,28 +216,125 @@ def folder_utterances(root: Path) -> list[Utterance]:
                 except AvalipsError as exc:
                     problem = str(exc)
                 break
-        out.append(Utterance(uid, spk, video, video, transcript, None, problem))
+        out.append(Utterance(uid, spk, video, audio, transcript, None, problem, corpus=name,
+                             lexicon=_lexicon_for(transcript, lexicon)))  # fmt: skip
     out.sort(key=lambda u: (u.speaker, u.id))
     return out
 
 
+# ---------------------------------------------------------------- speechocean762 (Kaldi-style)
+
+_KALDI_FILES = ("text", "utt2spk")  # what makes a folder Kaldi-style; the rest is optional
+
+
+def is_speechocean762(root: Path) -> bool:
+    """A Kaldi-style audio corpus: ``text`` and ``utt2spk`` files and an ``audio/`` folder."""
+    root = Path(root)
+    return all((root / f).is_file() for f in _KALDI_FILES) and (root / "audio").is_dir()
+
+
+def _kaldi_table(path: Path, *, required: bool) -> dict[str, str]:
+    """``key rest-of-line`` per line (the rest may be empty: an empty transcript)."""
+    if not path.is_file():
+        if required:
+            raise AvalipsError(f"{path}: missing (a Kaldi-style corpus needs it)")
+        return {}
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AvalipsError(f"{path}: cannot read ({exc})") from None
+    out = {}
+    for line in lines:
+        parts = line.split(None, 1)
+        if parts:
+            out[parts[0]] = " ".join(parts[1].split()) if len(parts) > 1 else ""
+    return out
+
+
+def _canonical(text_phone: dict[str, str]) -> dict[str, tuple[str, ...]]:
+    """``<utt>.<word index> PHONES`` lines → utterance → its phones in word order, stress
+    digits and the ``_B/_I/_E/_S`` word-position suffixes stripped."""
+    per: dict[str, list[tuple[int, str]]] = {}
+    for key, phones in text_phone.items():
+        utt, _, idx = key.rpartition(".")
+        if utt and idx.isdigit():
+            per.setdefault(utt, []).append((int(idx), phones))
+    out = {}
+    for utt, words in per.items():
+        try:
+            out[utt] = tuple(normalize_phone(p) for _, ph in sorted(words) for p in ph.split())
+        except AvalipsError:
+            continue  # an unreadable canonical line: the utterance is prepared unscored
+    return out
+
+
+def speechocean762_utterances(root: Path) -> list[Utterance]:
+    """Utterances of a speechocean762-layout corpus (audio only), sorted by speaker then id."""
+    root = Path(root)
+    text = _kaldi_table(root / "text", required=True)
+    utt2spk = _kaldi_table(root / "utt2spk", required=True)
+    gender = _kaldi_table(root / "spk2gender", required=False)
+    age = _kaldi_table(root / "spk2age", required=False)
+    split = _kaldi_table(root / "split", required=False)
+    canonical = _canonical(_kaldi_table(root / "text-phone", required=False))
+    lexicon = read_lexicon(root / LEXICON) if (root / LEXICON).is_file() else {}
+    out = []
+    for uid in sorted(set(utt2spk) | set(text)):
+        spk = utt2spk.get(uid, "")
+        transcript = text.get(uid, "")
+        audio = next(
+            (p for s in AUDIO_SUFFIXES if (p := root / "audio" / spk / f"{uid}{s}").is_file()),
+            root / "audio" / spk / f"{uid}.ogg",
+        )
+        if not spk:
+            problem = "not in utt2spk"
+        elif uid not in text:
+            problem = "no transcript in text"
+        elif not transcript:
+            problem = "transcript is empty"
+        elif not audio.is_file():
+            problem = f"missing audio {audio.relative_to(root)}"
+        else:
+            problem = None
+        a = age.get(spk, "")
+        out.append(
+            Utterance(
+                uid, spk or "unknown", None, audio, transcript, None, problem,
+                corpus=root.resolve().name, gender=gender.get(spk) or None,
+                age=int(a) if a.isdigit() else None, split=split.get(uid) or None,
+                canonical=canonical.get(uid), lexicon=_lexicon_for(transcript, lexicon),
+            )
+        )  # fmt: skip
+    out.sort(key=lambda u: (u.speaker, u.id))
+    return out
+
+
+FORMATS = ("auto", "grid", "folder", "speechocean762")
+
+
 def load_corpus(root: str | Path, corpus_format: str = "auto") -> list[Utterance]:
-    """All utterances of the corpus at ``root`` (``corpus_format``: auto, grid or folder)."""
+    """All utterances of the corpus at ``root`` (``corpus_format``: one of FORMATS)."""
     root = Path(root)
     if not root.is_dir():
         raise AvalipsError(f"{root}: corpus folder not found")
     if corpus_format == "auto":
-        corpus_format = "grid" if is_grid(root) else "folder"
+        if is_speechocean762(root):
+            corpus_format = "speechocean762"
+        else:
+            corpus_format = "grid" if is_grid(root) else "folder"
     if corpus_format == "grid":
         utts = grid_utterances(root)
     elif corpus_format == "folder":
         utts = folder_utterances(root)
+    elif corpus_format == "speechocean762":
+        utts = speechocean762_utterances(root)
     else:
-        raise AvalipsError(f"unknown corpus format {corpus_format!r} (auto, grid, folder)")
+        raise AvalipsError(f"unknown corpus format {corpus_format!r} ({', '.join(FORMATS)})")
     if not utts:
-        raise AvalipsError(f"{root}: no videos found ({', '.join(VIDEO_SUFFIXES)})")
+        kinds = ", ".join(VIDEO_SUFFIXES + AUDIO_SUFFIXES)
+        raise AvalipsError(f"{root}: no videos or audio files found ({kinds})")
     keys = [u.key for u in utts]
     if len(set(keys)) != len(keys):
         dup = sorted({k for k in keys if keys.count(k) > 1})[0]
-        raise AvalipsError(f"{root}: two videos share the utterance name {dup}")
+        raise AvalipsError(f"{root}: two files share the utterance name {dup}")
     return utts

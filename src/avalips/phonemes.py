@@ -29,9 +29,14 @@ _PHONE_IDS = {p: i for i, p in enumerate(PHONES)}
 # what aligners and corpora write for silence, pauses and non-speech (compared lower-case)
 _SILENCES = {"", "sil", "sp", "spn", "<sil>", "pau", "h#", "#", "<s>", "</s>", "sil_s", "epi"}
 _FILLER = re.compile(r"^(\+.*\+|\[.*\])$")  # fillers: pocketsphinx +NSN+, Kaldi [noise]
-# TIMIT / Buckeye symbols outside the 39, folded as CMUdict does
-_FOLD = {"AX": "AH", "AX-H": "AH", "AXR": "ER", "IX": "IH", "UX": "UW", "EL": "L", "EM": "M",
-         "EN": "N", "NX": "N", "DX": "D", "HV": "HH", "ENG": "NG"}  # fmt: skip
+# TIMIT / Buckeye / HTS symbols outside the 39, folded as CMUdict transcribes them: the one
+# table for every reader (normalize_phone, and through it the aligner's importers). The flap DX
+# goes to T because CMUdict writes flaps that way in most words ("water" W AO1 T ER0, "better",
+# "city"); the glottal stop Q has no mouth shape of its own, so it is silence.
+PHONE_FOLDS: dict[str, str] = {
+    "AX": "AH", "AX-H": "AH", "AXH": "AH", "AXR": "ER", "IX": "IH", "UX": "UW", "EL": "L",
+    "EM": "M", "EN": "N", "NX": "N", "DX": "T", "HV": "HH", "ENG": "NG", "Q": SILENCE,
+}  # fmt: skip
 
 
 def normalize_phone(p: str) -> str:
@@ -40,15 +45,16 @@ def normalize_phone(p: str) -> str:
     Strips stress digits (``AH0`` → ``AH``) and Kaldi word-position suffixes (``_B``),
     upper-cases, folds silence and filler labels (``sp``, ``spn``, ``SIL``, ``<sil>``,
     ``pau``, ``h#``, ``+NSN+``, empty) to ``'sil'`` and TIMIT's extra symbols to the 39
-    (``AX`` → ``AH``). Anything else raises AvalipsError.
+    by :data:`PHONE_FOLDS` (``AX`` → ``AH``, ``DX`` → ``T``). Anything else raises
+    AvalipsError.
     """
     s = str(p).strip()
     if s.lower() in _SILENCES or _FILLER.match(s):
         return SILENCE
     s = re.sub(r"_[BEIS]$", "", s.upper())
     s = s.rstrip("012")
-    s = _FOLD.get(s, s)
-    if s in _PHONE_IDS and s != SILENCE:
+    s = PHONE_FOLDS.get(s, s)
+    if s in _PHONE_IDS:  # upper-cased: only PHONE_FOLDS can give "sil" here
         return s
     raise AvalipsError(f"unknown phone {p!r}: expected an ARPAbet phone or a silence label")
 

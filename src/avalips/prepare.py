@@ -39,12 +39,19 @@ from pathlib import Path
 import numpy as np
 
 from avalips import __version__
-from avalips.align import Alignment, TranscriptMismatch, get_aligner, phones_per_frame
+from avalips.align import (
+    Alignment,
+    TranscriptMismatch,
+    UnknownWord,
+    get_aligner,
+    phone_errors,
+    phones_per_frame,
+)
 from avalips.audio import FEATURE_DIM, features, load_audio
 from avalips.corpus import Utterance, Word, load_corpus
 from avalips.errors import AvalipsError, require
 from avalips.landmarks import MIN_VALID_FRACTION, track_video, video_fps
-from avalips.phonemes import PHONES
+from avalips.phonemes import PHONES, SILENCE
 from avalips.timebase import FPS, HOP, LOOKAHEAD_MS, SAMPLE_RATE, WINDOW
 
 STORE_FORMAT = "avalips.prepared"
@@ -122,25 +129,26 @@ def record_path(out: str | Path, speaker: str, uid: str) -> Path:
 
 def _row(utt: Utterance, status: str, reason: str = "", **extra) -> dict:
     row = {"id": utt.id, "speaker": utt.speaker, "status": status, "reason": reason,
-           "frames": 0, "valid_frames": 0, "align_method": None}  # fmt: skip
+           "frames": 0, "valid_frames": 0, "align_method": None, "corpus": utt.corpus,
+           "video": utt.video is not None}  # fmt: skip
     row.update(extra)
     return row
 
 
 def _short(msg: str, utt: Utterance) -> str:
     """A reason without the machine's paths (the manifest row names the utterance)."""
-    for p in {str(utt.video), str(utt.audio)}:
+    for p in {str(f) for f in (utt.video, utt.audio) if f is not None}:
         msg = msg.replace(p + ": ", "").replace(p, Path(p).name)
     return " ".join(msg.split())
 
 
 def _source_rate(path: Path) -> int | None:
-    av = require("av", "prepare")
     try:
-        if path.suffix.lower() in (".wav", ".flac"):
+        if path.suffix.lower() in (".wav", ".flac", ".ogg", ".opus"):
             import soundfile
 
             return int(soundfile.info(str(path)).samplerate)
+        av = require("av", "prepare")
         with av.open(str(path)) as c:
             return int(c.streams.audio[0].rate) if c.streams.audio else None
     except Exception:  # noqa: BLE001 - only informative; load_audio reports real faults
@@ -161,6 +169,8 @@ def prepare_utterance(utt: Utterance, out: str, aligner: str = "pocketsphinx") -
 def _prepare(utt: Utterance, out: Path, aligner_name: str) -> dict:
     if utt.problem:
         return _row(utt, "skipped", utt.problem)
+    if utt.video is None:
+        return _prepare_audio_only(utt, out, aligner_name)
     fps = video_fps(utt.video)
     if abs(fps - FPS) > 0.01:
         return _row(utt, "skipped", f"video is {fps:.3g} fps, not {FPS}")
@@ -182,11 +192,12 @@ def _prepare(utt: Utterance, out: Path, aligner_name: str) -> dict:
         return _row(utt, "skipped", f"face found in only {n_valid} of {t} frames", **row)
     try:
         alignment = get_aligner(aligner_name).align(
-            audio, utt.transcript, utt.words, source=utt.video
+            audio, utt.transcript, utt.words, source=utt.video, lexicon=utt.lexicon
         )
     except TranscriptMismatch as exc:
         return _row(utt, "skipped", str(exc), **row)
     row["align_method"] = alignment.method
+    row.update(_quality(utt, alignment))
     phones = phones_per_frame(alignment.phones, t)
     meta = _meta(utt, alignment, track, t_audio, t_video, t)
     _atomic_savez(
@@ -200,26 +211,79 @@ def _prepare(utt: Utterance, out: Path, aligner_name: str) -> dict:
     return _row(utt, "ok", **row)
 
 
-def _meta(utt: Utterance, al: Alignment, track, t_audio: int, t_video: int, t: int) -> dict:
+def _prepare_audio_only(utt: Utterance, out: Path, aligner_name: str) -> dict:
+    """An audio-only record: the same arrays as a video record so that training reads it
+    unchanged, with ``landmarks`` all NaN and ``valid`` all False (its frames carry phone
+    labels only). The phones are its only labels, so a word missing from both the CMU
+    dictionary and the corpus lexicon skips it rather than getting a guessed pronunciation."""
+    audio = load_audio(utt.audio)
+    feats = features(audio)
+    t = len(feats)
+    row = dict(frames=t, valid_frames=0, frames_audio=t, frames_video=None)
+    try:
+        alignment = get_aligner(aligner_name).align(
+            audio, utt.transcript, None, source=utt.audio, lexicon=utt.lexicon, guess=False
+        )
+    except (TranscriptMismatch, UnknownWord) as exc:
+        return _row(utt, "skipped", str(exc), **row)
+    row["align_method"] = alignment.method
+    row.update(_quality(utt, alignment))
+    meta = _meta(utt, alignment, None, t, None, t)
+    _atomic_savez(
+        record_path(out, utt.speaker, utt.id),
+        features=feats.astype(np.float32),
+        landmarks=np.full((t, 68, 2), np.nan, np.float32),
+        valid=np.zeros(t, bool),
+        phones=phones_per_frame(alignment.phones, t),
+        meta=np.array(json.dumps(meta, sort_keys=True)),
+    )
+    return _row(utt, "ok", **row)
+
+
+def _quality(utt: Utterance, al: Alignment) -> dict:
+    """The alignment against the corpus's canonical phones: ``phone_errors`` (edit distance
+    of the aligned phone sequence, silences left out, to the canonical one), ``canonical_phones``
+    (its length) and ``per`` (their ratio); None where the corpus has no canonical phones.
+    With pocketsphinx the aligned phones are a dictionary pronunciation of each word, so this
+    measures how far the chosen pronunciations are from what the speaker was asked to say,
+    not where the boundaries lie."""
+    if not utt.canonical:
+        return {"phone_errors": None, "canonical_phones": None, "per": None}
+    hyp = [p.label for p in al.phones if p.label != SILENCE]
+    errors = phone_errors(hyp, utt.canonical)
+    n = len(utt.canonical)
+    return {"phone_errors": errors, "canonical_phones": n, "per": round(errors / n, 4)}
+
+
+def _meta(utt: Utterance, al: Alignment, track, t_audio: int, t_video, t: int) -> dict:
     return {
         "id": utt.id,
         "speaker": utt.speaker,
+        "corpus": utt.corpus,
+        "video": track is not None,
+        "gender": utt.gender,
+        "age": utt.age,
+        "corpus_split": utt.split,
         "source": {
-            "video": str(utt.video),
+            "video": str(utt.video) if utt.video is not None else None,
             "audio": str(utt.audio),
             "audio_sample_rate": _source_rate(utt.audio),
         },  # fmt: skip
         "transcript": utt.transcript,
         "corpus_words": [asdict(w) for w in utt.words] if utt.words else None,
+        # the aligned words as [start_s, end_s, word]: where an evaluation cuts single words
+        "words": [[round(w.start, 4), round(w.end, 4), w.label] for w in al.words],
+        "canonical_phones": list(utt.canonical) if utt.canonical else None,
+        "alignment_quality": _quality(utt, al),
         "sample_rate": SAMPLE_RATE,
         "fps": FPS,
         "frames": t,
         "frames_audio": t_audio,
         "frames_video": t_video,
-        "truncated": t_audio != t_video,
-        "video_size": list(track.size),
-        "detections": track.detections,
-        "redetections": track.redetections,
+        "truncated": t_video is not None and t_audio != t_video,
+        "video_size": list(track.size) if track is not None else None,
+        "detections": track.detections if track is not None else 0,
+        "redetections": track.redetections if track is not None else 0,
         "align_method": al.method,
         "alignment": al.to_dict(),
         "tools": tool_versions(),
@@ -380,13 +444,19 @@ def _reason_kind(reason: str) -> str:
 
 
 def summarize(rows: list[dict], seconds: float | None = None) -> str:
-    """The end-of-run summary: done, skipped with reasons, faceless frames, alignment
-    methods, frame-count mismatches."""
+    """The end-of-run summary: done, skipped with reasons, faceless frames (video records),
+    alignment methods, frame-count mismatches, and the alignment against the corpus's
+    canonical phones where it has them."""
     ok = [r for r in rows if r["status"] == "ok"]
     skipped = [r for r in rows if r["status"] != "ok"]
-    frames = sum(r["frames"] for r in ok)
-    faceless = sum(r["frames"] - r["valid_frames"] for r in ok)
+    vid = [r for r in ok if r.get("video", True)]
     lines = [f"utterances: {len(rows)}  done: {len(ok)}  skipped: {len(skipped)}"]
+    corpora = Counter((r.get("corpus", "grid"), r.get("video", True)) for r in rows)
+    if len(corpora) > 1 or not next(iter(corpora))[1]:
+        done = Counter((r.get("corpus", "grid"), r.get("video", True)) for r in ok)
+        lines.append("corpora: " + ", ".join(
+            f"{c} ({'video' if v else 'audio only'}) {done[c, v]} of {n}"
+            for (c, v), n in sorted(corpora.items())))  # fmt: skip
     if skipped:
         lines.append("skipped:")
         kinds: dict[str, list[dict]] = {}
@@ -398,27 +468,73 @@ def summarize(rows: list[dict], seconds: float | None = None) -> str:
             lines.append(f"  {len(rs):5d}  {kind}: {ids}{more}")
             if len(rs) == 1:
                 lines.append(f"         {rs[0]['reason']}")
-    pct = 100 * faceless / frames if frames else 0.0
-    lines.append(f"frames: {frames}  without a face: {faceless} ({pct:.2f} %)")
-    with_faceless = sum(r["frames"] > r["valid_frames"] for r in ok)
-    lines.append(f"utterances with faceless frames: {with_faceless}")
+    if len(vid) < len(ok):
+        audio_only = sum(r["frames"] for r in ok if not r.get("video", True))
+        speakers = len({(r.get("corpus"), r["speaker"]) for r in ok if not r.get("video", True)})
+        lines.append(f"audio-only frames: {audio_only}  speakers: {speakers}")
+    if vid:
+        v_frames = sum(r["frames"] for r in vid)
+        faceless = sum(r["frames"] - r["valid_frames"] for r in vid)
+        pct = 100 * faceless / v_frames if v_frames else 0.0
+        lines.append(f"frames: {v_frames}  without a face: {faceless} ({pct:.2f} %)")
+        with_faceless = sum(r["frames"] > r["valid_frames"] for r in vid)
+        lines.append(f"utterances with faceless frames: {with_faceless}")
     methods = Counter(r["align_method"] for r in ok)
     lines.append("alignment: " + ", ".join(f"{m} {n}" for m, n in sorted(methods.items())))
     fallbacks = sum(n for m, n in methods.items() if m != "pocketsphinx")
-    lines.append(f"alignment fallbacks (wider beam or corpus word timings): {fallbacks}")
-    trunc = [r for r in ok if r.get("frames_audio") != r.get("frames_video")]
+    pct = 100 * fallbacks / len(ok) if ok else 0.0
     lines.append(
-        f"audio/video frame counts differing (truncated to the shorter): {len(trunc)}"
-        + (
-            " — "
-            + ", ".join(f"{r['id']} a{r['frames_audio']}/v{r['frames_video']}" for r in trunc[:8])
-            if trunc
-            else ""
-        )  # fmt: skip
+        f"alignment fallbacks (wider beam or corpus word timings): {fallbacks} ({pct:.1f} %)"
     )
+    lines += _quality_lines(rows)
+    if vid:
+        trunc = [r for r in vid if r.get("frames_audio") != r.get("frames_video")]
+        lines.append(
+            f"audio/video frame counts differing (truncated to the shorter): {len(trunc)}"
+            + (
+                " — "
+                + ", ".join(
+                    f"{r['id']} a{r['frames_audio']}/v{r['frames_video']}" for r in trunc[:8]
+                )
+                if trunc
+                else ""
+            )  # fmt: skip
+        )
     if seconds is not None and seconds > 0:
         lines.append(f"time: {seconds:.1f} s")
     return "\n".join(lines)
+
+
+def alignment_quality(rows: list[dict]) -> dict | None:
+    """Alignment against the canonical phones over the ``ok`` rows that have them: ``n``
+    utterances, ``per`` (all errors over all canonical phones), ``median_per``, ``exact``
+    (share of utterances with no error), ``worst`` (up to 5 ``(per, speaker/id)``); None when
+    no row has canonical phones."""
+    scored = [r for r in rows if r["status"] == "ok" and r.get("canonical_phones")]
+    if not scored:
+        return None
+    per = np.array([r["phone_errors"] / r["canonical_phones"] for r in scored])
+    worst = sorted(zip(per, (f"{r['speaker']}/{r['id']}" for r in scored), strict=True),
+                   key=lambda x: -x[0])[:5]  # fmt: skip
+    return {
+        "n": len(scored),
+        "per": sum(r["phone_errors"] for r in scored) / sum(r["canonical_phones"] for r in scored),
+        "median_per": float(np.median(per)),
+        "exact": float(np.mean(per == 0)),
+        "worst": [(round(float(p), 4), k) for p, k in worst],
+    }
+
+
+def _quality_lines(rows: list[dict]) -> list[str]:
+    q = alignment_quality(rows)
+    if q is None:
+        return []
+    return [
+        f"aligned phones vs the corpus's canonical phones ({q['n']} utterances): phone error "
+        f"rate {100 * q['per']:.2f} % (edit distance, silences left out; median per utterance "
+        f"{100 * q['median_per']:.2f} %, {100 * q['exact']:.1f} % of utterances exact)",
+        "  worst: " + ", ".join(f"{k} {100 * p:.0f} %" for p, k in q["worst"]),
+    ]
 
 
 def write_report(
@@ -442,6 +558,9 @@ def write_report(
     for r in ok[::step][:n]:
         rec = load_record(record_path(out, r["speaker"], r["id"]))
         meta = rec.meta
+        if meta.get("video") is False:
+            written.append(_audio_only_page(rec, report_dir / f"{r['speaker']}_{r['id']}.png"))
+            continue
         opening = np.linalg.norm(rec.landmarks[:, 66] - rec.landmarks[:, 62], axis=1)
         k = int(np.nanargmax(opening)) if np.isfinite(opening).any() else 0
         gray = next(g for i, g in iter_gray_frames(meta["source"]["video"]) if i == k)
@@ -482,6 +601,38 @@ def write_report(
     return written
 
 
+def _audio_only_page(rec, path: Path) -> Path:
+    """An audio-only record's page: log frame energy (feature 0: c0 is the log energy,
+    DESIGN step 1) under its phones and words."""
+    import matplotlib.pyplot as plt
+
+    meta = rec.meta
+    fig, tl = plt.subplots(figsize=(9, 3.5))
+    t = np.arange(rec.n_frames) / FPS
+    energy = rec.features[:, 0]
+    lo, hi = float(energy.min()), float(energy.max())
+    span = hi - lo or 1.0
+    tl.plot(t, energy, "k-", lw=1, label="log frame energy")
+    for label, s, e in meta["alignment"]["phones"]:
+        if label != "sil":
+            tl.axvspan(s, e, ymin=0.0, ymax=0.12, color="tab:blue", alpha=0.25, lw=0.5, ec="k")
+            tl.text((s + e) / 2, lo - 0.06 * span, label, ha="center", fontsize=6)
+    for s, e, word in meta["words"]:
+        tl.text((s + e) / 2, hi + 0.08 * span, word, ha="center", fontsize=7, color="tab:blue")
+    q = meta.get("alignment_quality") or {}
+    per = f"  PER {100 * q['per']:.0f} %" if q.get("per") is not None else ""
+    tl.set_title(f"{meta['speaker']}/{meta['id']}  “{meta['transcript']}”  "
+                 f"[{meta['align_method']}{per}]", fontsize=9)  # fmt: skip
+    tl.set_ylim(lo - 0.12 * span, hi + 0.18 * span)
+    tl.set_xlim(0, len(t) / FPS)
+    tl.set_xlabel("s   (phones: blue; audio only: no landmarks)")
+    tl.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def cli_prepare(args) -> int:
     t0 = time.perf_counter()
     rows = prepare_corpus(
@@ -504,5 +655,5 @@ def cli_prepare(args) -> int:
     return 0
 
 
-__all__ = ["prepare_corpus", "prepare_utterance", "summarize", "write_report", "cli_prepare",
-           "record_path", "store_config", "Word"]  # fmt: skip
+__all__ = ["prepare_corpus", "prepare_utterance", "summarize", "alignment_quality",
+           "write_report", "cli_prepare", "record_path", "store_config", "Word"]  # fmt: skip
