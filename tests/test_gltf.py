@@ -74,7 +74,7 @@ def test_gltf_with_data_uri_and_external_buffer(tmp_path):
     assert read_gltf(tmp_path / "a.gltf").meshes[0].n_vertices == 4
     doc["buffers"][0]["uri"] = "a.bin"
     (tmp_path / "b.gltf").write_text(json.dumps(doc))
-    with pytest.raises(AvalipsError, match=r"b\.gltf: buffers\[0\] file 'a\.bin' missing"):
+    with pytest.raises(AvalipsError, match=r"b\.gltf: buffers\[0\] file 'a\.bin': cannot read"):
         read_gltf(tmp_path / "b.gltf")
     (tmp_path / "a.bin").write_bytes(blob)
     assert read_gltf(tmp_path / "b.gltf").meshes[0].n_vertices == 4

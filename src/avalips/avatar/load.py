@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.avatar import safety
 from avalips.avatar.core import N_LANDMARKS, RIGID_LANDMARKS, Avatar, head_mesh_index
 from avalips.avatar.gltf import read_gltf
 from avalips.avatar.obj import read_obj_folder
@@ -25,6 +26,7 @@ from avalips.avatar.recipe import DEFAULT_RECIPE, Recipe, arkit_coverage, load_r
 from avalips.errors import AvalipsError
 
 DEFAULT_AVATAR = "default"
+MAX_LANDMARK_JSON = 1 << 20  # bytes: 68 indices and a mesh name need a few hundred
 
 
 def default_avatar_path() -> Path:
@@ -54,27 +56,23 @@ def load_avatar(path_or_name: str | Path = DEFAULT_AVATAR, *, recipe=None) -> Av
     if not path.exists():
         raise AvalipsError(f"{path}: avatar not found")
     annotation, ann_file = None, None
+    budget = safety.Budget(path)
+    digest = hashlib.sha256()
     if path.is_dir():
-        meshes = [read_obj_folder(path)]
-        files = sorted(path.glob("*.obj"))
+        meshes = [read_obj_folder(path, budget=budget, digest=digest)]
         for cand in (path / "landmarks.json", landmarks_path(path)):
             if cand.is_file():
                 ann_file = cand
                 break
     elif path.suffix.lower() in (".glb", ".gltf"):
-        content = read_gltf(path)
+        content = read_gltf(path, budget=budget, digest=digest)
         meshes, annotation = content.meshes, content.landmarks
-        files = [path] + _external_buffers(path)
         cand = landmarks_path(path)
         ann_file = cand if cand.is_file() else None
     else:
         raise AvalipsError(f"{path}: not an avatar (expected .glb, .gltf or a folder of .obj)")
     if ann_file is not None:
-        annotation = _read_annotation_json(ann_file)
-        files.append(ann_file)
-    digest = hashlib.sha256()
-    for f in files:
-        digest.update(f.read_bytes())
+        annotation = _read_annotation_json(ann_file, budget, digest)
     avatar = Avatar(
         name=DEFAULT_AVATAR if name == DEFAULT_AVATAR else path.stem,
         meshes=meshes,
@@ -87,18 +85,13 @@ def load_avatar(path_or_name: str | Path = DEFAULT_AVATAR, *, recipe=None) -> Av
     return avatar
 
 
-def _external_buffers(path: Path) -> list[Path]:
-    if path.suffix.lower() != ".gltf":
-        return []
-    doc = json.loads(path.read_text())
-    uris = [b.get("uri", "") for b in doc.get("buffers", [])]
-    return [path.parent / u for u in uris if u and not u.startswith("data:")]
-
-
-def _read_annotation_json(path: Path) -> dict:
+def _read_annotation_json(path: Path, budget: safety.Budget, digest) -> dict:
+    raw = safety.read_regular(path, budget, f"{path}: landmark JSON", limit=MAX_LANDMARK_JSON)
+    digest.update(raw)
+    safety.check_json(raw, budget, str(path))
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        data = json.loads(raw)
+    except (ValueError, RecursionError) as exc:
         raise AvalipsError(f"{path}: cannot read landmark JSON ({exc})") from None
     if not isinstance(data, dict):
         raise AvalipsError(f"{path}: landmark JSON must be an object with 'landmarks'")
@@ -122,7 +115,12 @@ def _apply_annotation(avatar: Avatar, ann: dict, where: Path) -> None:
     if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in marks):
         raise AvalipsError(f"{where}: landmark vertex indices must be integers in 0..{n - 1}")
     rigid = ann.get("rigid") or list(RIGID_LANDMARKS)
-    if not all(isinstance(i, int) and 0 <= i < N_LANDMARKS for i in rigid) or len(rigid) < 2:
+    if (
+        not isinstance(rigid, list)
+        or len(rigid) < 2
+        or not all(isinstance(i, int) and not isinstance(i, bool) for i in rigid)
+        or not all(0 <= i < N_LANDMARKS for i in rigid)
+    ):
         raise AvalipsError(f"{where}: 'rigid' must list at least 2 landmark numbers in 0..67")
     avatar.landmark_mesh = index
     avatar.landmark_indices = np.array(marks, dtype=np.int64)

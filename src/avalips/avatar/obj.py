@@ -2,7 +2,9 @@
 
 `neutral.obj` is the base mesh; every other `<name>.obj` is the whole mesh in shape `<name>`
 (same vertices, same order), stored as the delta from neutral. Faces come from neutral.obj
-(polygons fan-split into triangles); texture coordinates and normals are not read.
+(polygons fan-split into triangles); texture coordinates and normals are not read. Only
+regular files inside the folder are read (a link that leads out of it is refused), each
+charged to the avatar memory budget (:mod:`avalips.avatar.safety`) before it is parsed.
 """
 
 from __future__ import annotations
@@ -11,19 +13,36 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.avatar import safety
 from avalips.avatar.core import Mesh, vertex_normals
 from avalips.errors import AvalipsError
 
 NEUTRAL = "neutral.obj"
 
 
-def read_obj(path: Path, *, faces: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """(positions [V, 3] float64, faces [F, 3] int32 or None) of one OBJ file."""
-    verts, tris = [], []
+def _read_text(path: Path, folder: Path, budget: safety.Budget) -> bytes:
+    """The bytes of one OBJ file of ``folder``: a regular file inside it, within budget."""
+    if not safety.file_inside(folder, path):
+        raise AvalipsError(f"{path}: a link that leads out of the avatar's folder")
     try:
-        lines = path.read_text(errors="replace").splitlines()
+        size = path.stat().st_size
     except OSError as exc:
         raise AvalipsError(f"{path}: cannot read ({exc.strerror})") from None
+    safety.charge_obj_text(size, budget, str(path))
+    raw = safety.read_regular(path, budget, str(path))
+    budget.release(len(raw))  # a passing cost: charge_obj_text checked it with the parse
+    return raw
+
+
+def read_obj(
+    path: Path, *, faces: bool = True, raw: bytes | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """(positions [V, 3] float64, faces [F, 3] int32 or None) of one OBJ file (its bytes
+    ``raw`` when already read)."""
+    verts, tris = [], []
+    if raw is None:
+        raw = _read_text(path, path.parent, safety.Budget(path))
+    lines = raw.decode("utf-8", errors="replace").splitlines()
     if not faces:
         fast = _vertices_only(lines)
         if fast is not None:
@@ -73,25 +92,37 @@ def _vertices_only(lines: list[str]) -> np.ndarray | None:
     return values.reshape(-1, 3) if values.size == 3 * len(rows) else None
 
 
-def read_obj_folder(folder: Path) -> Mesh:
-    """The folder's neutral.obj plus one morph target per other .obj file."""
+def read_obj_folder(folder: Path, *, budget: safety.Budget | None = None, digest=None) -> Mesh:
+    """The folder's neutral.obj plus one morph target per other .obj file. ``budget``: the
+    memory budget to charge; ``digest``: a hashlib object to update with every file's bytes
+    (in name order)."""
+    budget = budget or safety.Budget(folder)
     neutral_path = folder / NEUTRAL
     if not neutral_path.is_file():
         raise AvalipsError(f"{folder}: an OBJ avatar folder needs {NEUTRAL}")
-    base, faces = read_obj(neutral_path)
+    neutral_raw = _read_text(neutral_path, folder, budget)
+    base, faces = read_obj(neutral_path, raw=neutral_raw)
     if faces is None or not len(faces):
         raise AvalipsError(f"{neutral_path}: no faces")
+    budget.charge(base.nbytes + faces.nbytes * 3, str(neutral_path))
     targets = {}
     for path in sorted(folder.glob("*.obj")):
         if path.name == NEUTRAL:
+            if digest is not None:
+                digest.update(neutral_raw)
             continue
-        pos, _ = read_obj(path, faces=False)
+        raw = _read_text(path, folder, budget)
+        if digest is not None:
+            digest.update(raw)
+        pos, _ = read_obj(path, faces=False, raw=raw)
         if len(pos) != len(base):
             raise AvalipsError(
                 f"{path}: {len(pos)} vertices, but {NEUTRAL} has {len(base)} (a shape must "
                 "have the same vertices as the neutral mesh)"
             )
+        budget.charge(pos.nbytes // 2, str(path))
         targets[path.stem] = (pos - base).astype(np.float32)
+    del neutral_raw
     return Mesh(
         name=folder.name,
         positions=base.astype(np.float32),
