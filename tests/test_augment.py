@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -141,11 +144,11 @@ def test_mulaw_has_256_levels_and_g711_quantisation_snr():
 
 
 @pytest.mark.parametrize("name,kbps", [("opus", 24), ("mp3", 48)])
-def test_codec_round_trip_is_aligned_and_close(name, kbps):
+def test_codec_round_trip_is_aligned_and_close(name, kbps, speech_dir):
     pytest.importorskip("av")
     from avalips.audio import load_audio
 
-    x = load_audio("../shared/data/speech/jfk.wav")[: 4 * SAMPLE_RATE]
+    x = load_audio(str(speech_dir / "jfk.wav"))[: 4 * SAMPLE_RATE]
     y = A.codec(x, name, kbps)
     ref = A.band_limit(x, 16000 if name == "opus" else 24000)
     assert len(y) == len(x)
@@ -161,3 +164,170 @@ def test_perturb_dispatches_and_rejects_unknown_kinds():
         assert len(y) == len(x) and not np.allclose(y, x)
     with pytest.raises(AvalipsError, match="unknown perturbation 'tape'"):
         A.perturb(x, "tape", 1.0, np.random.default_rng(0))
+
+
+# ---------------------------------------------------------------- random chains, the Augmenter
+
+
+@dataclasses.dataclass
+class _Utt:  # the fields of train.Utterance the Augmenter reads
+    id: str
+    speaker: str
+    features: np.ndarray
+    targets: np.ndarray
+    valid: np.ndarray
+    classes: np.ndarray
+    source: str | None = None
+
+
+def _cfg(**kw):
+    base = dict(
+        seed=0,
+        aug_copies=2,
+        aug_prob=0.5,
+        aug_speed=False,
+        aug_noise=False,
+        aug_silence=False,
+        aug_pitch=False,
+        aug_formant=False,
+        augment_kinds="pitch,reverb,noise,eq,band",
+        augment_copies=3,
+    )
+    return SimpleNamespace(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def utts(tmp_path_factory, speech_dir):
+    import soundfile as sf
+
+    from avalips.audio import features, load_audio
+
+    x = load_audio(str(speech_dir / "arctic_a0009.wav"))
+    d = tmp_path_factory.mktemp("aug")
+    out = []
+    for i, (a, b) in enumerate([(0, 2), (1, 3)]):
+        path = d / f"u{i}.wav"
+        sf.write(path, x[a * SAMPLE_RATE : b * SAMPLE_RATE], SAMPLE_RATE)
+        f = features(load_audio(str(path)))
+        T = len(f)
+        t = np.random.default_rng(i).normal(size=(T, 68, 2)).astype(np.float32)
+        cls = np.arange(T) % 15
+        out.append(_Utt(f"u{i}", "spk", f, t, np.ones(T, bool), cls, str(path)))
+    return out
+
+
+def test_chain_settings_read_the_config_and_refuse_unknown_names():
+    kinds, probs, ranges = A.chain_settings(_cfg(augment_kinds=["band", "pitch"]))
+    assert kinds == ("pitch", "band")  # in the physical order, not the given one
+    assert probs == A.CHAIN_PROBS and ranges["band"] == [8000, 16000]
+    _, probs, ranges = A.chain_settings(
+        _cfg(augment_probs={"pitch": 1.0}, augment_ranges={"noise": (5, 10)})
+    )
+    assert probs["pitch"] == 1.0 and ranges["noise"] == [5, 10]
+    with pytest.raises(AvalipsError, match="unknown tape"):
+        A.chain_settings(_cfg(augment_kinds="pitch,tape"))
+    with pytest.raises(AvalipsError, match="augment_probs: unknown key"):
+        A.chain_settings(_cfg(augment_probs={"tape": 0.5}))
+    with pytest.raises(AvalipsError, match="probability"):
+        A.chain_settings(_cfg(augment_probs={"pitch": 1.5}))
+    assert A.chain_settings(_cfg(augment_kinds=""))[0] == ()
+
+
+def test_draw_chain_respects_probabilities_and_ranges():
+    kinds, probs, ranges = A.chain_settings(_cfg(augment_kinds=",".join(A.CHAIN_KINDS)))
+    rng = np.random.default_rng(0)
+    chains = [A.draw_chain(kinds, probs, ranges, rng) for _ in range(2000)]
+    assert all(chains)  # never empty
+    for k in kinds:
+        share = np.mean([any(s == k for s, _ in c) for c in chains])
+        # present with its probability (plus the forced step of an otherwise empty chain:
+        # at most prod(1 - p) / len(kinds) ≈ 0.2 %), binomial sd <= 1.1 % at n = 2000
+        assert share == pytest.approx(probs[k], abs=0.04)
+    for c in chains:
+        assert [k for k, _ in c] == [k for k in kinds if k in dict(c)]  # physical order
+        for k, p in c:
+            if k == "pitch":
+                assert -4 <= p["amount"] <= 4
+            if k == "noise":
+                assert 0 <= p["snr_db"] <= 20 and p["colour"] in ("white", "pink", "brown")
+            if k == "band":
+                assert p["rate"] in (8000, 16000)
+
+
+def test_each_copy_has_its_own_seed():
+    a = A._copy_rng(0, "u1", 2).random(3)
+    assert np.array_equal(a, A._copy_rng(0, "u1", 2).random(3))
+    assert not np.array_equal(a, A._copy_rng(0, "u1", 1).random(3))
+    assert not np.array_equal(a, A._copy_rng(0, "u2", 2).random(3))
+    assert not np.array_equal(a, A._copy_rng(1, "u1", 2).random(3))
+
+
+def test_apply_chain_equals_the_steps_by_hand():
+    x = _white(1.0)
+    chain = [("gain", {"amount": 6.0}), ("band", {"rate": 16000})]
+    y = A.apply_chain(x, chain, np.random.default_rng(0))
+    np.testing.assert_array_equal(y, A.band_limit(x * np.float32(10 ** (6 / 20)), 16000))
+    chain = [
+        ("reverb", {"rt60": 0.4, "drr_db": 3.0}),
+        ("noise", {"snr_db": 10.0, "colour": "pink"}),
+    ]
+    y = A.apply_chain(x, chain, np.random.default_rng(5))
+    r = np.random.default_rng(5)
+    ref = A.add_noise(A.reverb(x, 0.4, r, 3.0), 10.0, r, "pink")
+    np.testing.assert_array_equal(y, ref)
+
+
+def test_augmenter_chains_cached_and_the_same_in_parallel(utts, tmp_path):
+    from avalips.audio import features, load_audio
+
+    aug = A.Augmenter(_cfg(), tmp_path / "cache")
+    aug.prepare(utts)
+    for u in utts:
+        copies = aug.copies[u.id]
+        assert len(copies) == 3 and len(aug.chains[u.id]) == 3
+        for c, desc in zip(copies, aug.chains[u.id], strict=True):
+            assert isinstance(c, _Utt) and c.speaker == "spk"  # a full utterance
+            assert c.features.shape == u.features.shape
+            assert not np.allclose(c.features, u.features)
+            assert np.array_equal(c.targets, u.targets)  # no speed step: frames unchanged
+            assert desc != "clean"
+    # copy 0 of u0 is its chain applied to the audio, by hand
+    r = A._copy_rng(0, "u0", 0)
+    kinds, probs, ranges = A.chain_settings(_cfg())
+    chain = A.draw_chain(kinds, probs, ranges, r)
+    assert A.describe_chain(chain) == aug.chains["u0"][0]
+    f = features(A.apply_chain(load_audio(utts[0].source), chain, r))
+    np.testing.assert_array_equal(aug.copies["u0"][0].features, f[: len(utts[0].features)])
+    # the cache gives the same copies back, as full utterances
+    again = A.Augmenter(_cfg(), tmp_path / "cache")
+    again.prepare(utts)
+    for u in utts:
+        for a, b in zip(aug.copies[u.id], again.copies[u.id], strict=True):
+            assert isinstance(b, _Utt) and b.speaker == "spk"
+            np.testing.assert_array_equal(a.features, b.features)
+    # two worker processes compute the same numbers
+    par = A.Augmenter(_cfg(), None)
+    par.prepare(utts, workers=2)
+    for u in utts:
+        for a, b in zip(aug.copies[u.id], par.copies[u.id], strict=True):
+            np.testing.assert_array_equal(a.features, b.features)
+        assert par.chains[u.id] == aug.chains[u.id]
+
+
+def test_augmenter_speed_chain_moves_the_frames(utts):
+    aug = A.Augmenter(
+        _cfg(augment_kinds="speed", augment_probs={"speed": 1.0}, augment_copies=1), None
+    )
+    aug.prepare(utts[:1])
+    (c,) = aug.copies["u0"]
+    f = [
+        p["amount"]
+        for k, p in A.draw_chain(
+            ("speed",), {"speed": 1.0}, A.CHAIN_RANGES, A._copy_rng(0, "u0", 0)
+        )
+    ][0]
+    u = utts[0]
+    T = len(c.features)
+    assert abs(T - len(u.features) / f) <= 1
+    # new frame t shows the face of original time t * f
+    np.testing.assert_allclose(c.targets, A.resample_frames(u, f, T)[0])

@@ -37,6 +37,7 @@ SNR_RANGE_DB = (5.0, 25.0)
 PITCH_RANGE_ST = (-5.0, 5.0)
 FORMANT_RANGE = (0.85, 1.18)
 SILENCE_SECONDS = (1.0, 3.0)
+CHAIN_VERSION = 1  # in the cache key: bump when a step's arithmetic changes
 
 
 # ---------------------------------------------------------------- signal operations
@@ -372,6 +373,239 @@ def resample_frames(u, factor: float, n_new: int):
     return targets.astype(np.float32), valid, classes
 
 
+# ---------------------------------------------------------------- random chains
+
+
+# The order a voice meets them on its way to a recording: the speaker (rate, pitch, vocal
+# tract), the room, noise in the room, the microphone's level and colouring, the channel.
+CHAIN_KINDS = ("speed", "pitch", "formant", "reverb", "noise", "gain", "eq", "band", "codec")
+
+# Chance that each enabled step is in one augmented copy (a copy with none gets one).
+CHAIN_PROBS = {
+    "speed": 0.3,
+    "pitch": 0.5,
+    "formant": 0.5,
+    "reverb": 0.4,
+    "noise": 0.5,
+    "gain": 0.5,
+    "eq": 0.5,
+    "band": 0.3,
+    "codec": 0.2,
+}
+
+# What each step draws: a ``[low, high]`` range, or (band, codec, noise colour) the choices.
+CHAIN_RANGES = {
+    "speed": [0.9, 1.1],  # factor, uniform
+    "pitch": [-4.0, 4.0],  # semitones, uniform
+    "formant": [0.85, 1.18],  # factor, log-uniform
+    "reverb": [0.2, 1.0],  # RT60 s, uniform
+    "reverb_drr": [-3.0, 12.0],  # direct-to-reverberant dB, uniform
+    "noise": [0.0, 20.0],  # SNR dB, uniform
+    "noise_colour": ["white", "pink", "brown"],
+    "gain": [-10.0, 10.0],  # dB, uniform
+    "eq": [3.0, 12.0],  # the EQ's largest peak gain dB, uniform
+    "band": [8000, 16000],  # channel sample rates; 8 kHz gets the phone's 300 Hz high-pass
+    "codec": ["mulaw", "opus", "mp3"],  # opus 8–32 kbit/s, mp3 24–64 kbit/s (PyAV)
+}
+
+
+def chain_settings(cfg) -> tuple[tuple[str, ...], dict, dict]:
+    """``(kinds, probs, ranges)`` of the random chains a training config asks for.
+
+    ``cfg.augment_kinds``: the steps in use (a list, or one comma-separated string; absent
+    or empty: no chains); ``cfg.augment_probs`` / ``cfg.augment_ranges``: dicts overriding
+    :data:`CHAIN_PROBS` / :data:`CHAIN_RANGES` key by key. Refuses unknown names."""
+    kinds = getattr(cfg, "augment_kinds", None) or ()
+    if isinstance(kinds, str):
+        kinds = [k.strip() for k in kinds.split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in CHAIN_KINDS]
+    if unknown:
+        raise AvalipsError(
+            f"augment kinds: unknown {', '.join(unknown)} (known: {', '.join(CHAIN_KINDS)})"
+        )
+    probs = dict(CHAIN_PROBS)
+    ranges = {k: list(v) for k, v in CHAIN_RANGES.items()}
+    for name, given, into in (
+        ("augment_probs", getattr(cfg, "augment_probs", None) or {}, probs),
+        ("augment_ranges", getattr(cfg, "augment_ranges", None) or {}, ranges),
+    ):
+        bad = sorted(set(given) - set(into))
+        if bad:
+            raise AvalipsError(f"{name}: unknown key(s) {', '.join(bad)}")
+        into.update({k: list(v) if isinstance(v, (list, tuple)) else v for k, v in given.items()})
+    for k, p in probs.items():
+        if not isinstance(p, (int, float)) or not 0 <= p <= 1:
+            raise AvalipsError(f"augment_probs: {k} must be a probability in [0, 1], not {p!r}")
+    codecs = set(ranges["codec"]) - {"mulaw"}
+    if "codec" in kinds and codecs:
+        try:
+            import av  # noqa: F401
+        except ImportError:
+            raise AvalipsError(
+                f"augment kind codec: {', '.join(sorted(codecs))} need PyAV "
+                "(pip install 'avalips[video]'), or set augment_ranges codec to ['mulaw']"
+            ) from None
+    order = tuple(k for k in CHAIN_KINDS if k in kinds)
+    return order, probs, ranges
+
+
+def draw_chain(kinds, probs: dict, ranges: dict, rng: np.random.Generator) -> list[tuple]:
+    """One random chain: ``[(kind, params dict), ...]`` in :data:`CHAIN_KINDS` order, each
+    step present with its probability, at least one step when ``kinds`` is not empty."""
+    on = [k for k in kinds if rng.random() < probs[k]]
+    if kinds and not on:
+        on = [kinds[int(rng.integers(len(kinds)))]]
+    chain = []
+    for k in kinds:
+        if k not in on:
+            continue
+        r = ranges[k]
+        if k == "formant":
+            p = {"factor": float(np.exp(rng.uniform(np.log(r[0]), np.log(r[1]))))}
+        elif k == "reverb":
+            p = {
+                "rt60": float(rng.uniform(*r)),
+                "drr_db": float(rng.uniform(*ranges["reverb_drr"])),
+            }
+        elif k == "noise":
+            colours = ranges["noise_colour"]
+            p = {
+                "snr_db": float(rng.uniform(*r)),
+                "colour": colours[int(rng.integers(len(colours)))],
+            }
+        elif k == "band":
+            p = {"rate": int(r[int(rng.integers(len(r)))])}
+        elif k == "codec":
+            name = r[int(rng.integers(len(r)))]
+            kbps = {"opus": (8, 32), "mp3": (24, 64)}.get(name, (64, 64))
+            p = {"name": name, "kbps": float(rng.uniform(*kbps))}
+        else:  # speed, pitch, gain, eq: one uniform amount
+            p = {"amount": float(rng.uniform(*r))}
+        chain.append((k, p))
+    return chain
+
+
+def apply_chain(x: np.ndarray, chain: list[tuple], rng: np.random.Generator) -> np.ndarray:
+    """``x`` through the steps of :func:`draw_chain`'s ``chain`` in order (``rng`` draws the
+    noise, the room and the EQ). ``speed`` changes the length; every other step keeps it."""
+    y = np.asarray(x, np.float32)
+    for k, p in chain:
+        if k == "speed":
+            y = speed(y, p["amount"])
+        elif k == "pitch":
+            y = pitch_shift(y, p["amount"])
+        elif k == "formant":
+            y = formant_shift(y, p["factor"])
+        elif k == "reverb":
+            y = reverb(y, p["rt60"], rng, p["drr_db"])
+        elif k == "noise":
+            y = add_noise(y, p["snr_db"], rng, p["colour"])
+        elif k == "gain":
+            y = (y * np.float32(10 ** (p["amount"] / 20))).astype(np.float32)
+        elif k == "eq":
+            y = mic_eq(y, random_eq(rng, p["amount"]))
+        elif k == "band":
+            y = band_limit(y, p["rate"], highpass_hz=300.0 if p["rate"] <= 8000 else 0.0)
+        elif k == "codec":
+            y = mulaw(y) if p["name"] == "mulaw" else codec(y, p["name"], p["kbps"])
+        else:
+            raise AvalipsError(f"unknown augmentation step '{k}'")
+    return y
+
+
+def describe_chain(chain: list[tuple]) -> str:
+    """A chain in one line, e.g. ``pitch(amount=-2.1) > band(rate=8000)``."""
+
+    def fmt(v):
+        return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+    return (
+        " > ".join(f"{k}({', '.join(f'{n}={fmt(v)}' for n, v in p.items())})" for k, p in chain)
+        or "clean"
+    )
+
+
+def _copy_rng(seed: int, uid: str, index: int) -> np.random.Generator:
+    """The generator of copy ``index`` of utterance ``uid``: the same copy whatever the order
+    or the subset of utterances prepared (so caches and parallel workers agree)."""
+    import zlib
+
+    return np.random.default_rng([seed, zlib.crc32(uid.encode()), index, 19])
+
+
+def _copy_arrays(u, y: np.ndarray, factor: float) -> dict:
+    """The fields of ``u`` that change with the perturbed audio ``y``: the features, and
+    after a speed ``factor`` != 1 the targets, validity and classes at the new frame times;
+    otherwise the features cut or edge-padded to ``u``'s frame count."""
+    from avalips.audio import features
+
+    feats = features(y).astype(np.float32)
+    if factor != 1.0:
+        tg, va, cl = resample_frames(u, factor, len(feats))
+        return {"features": feats, "targets": tg, "valid": va, "classes": cl}
+    T = len(u.features)
+    feats = feats[:T]
+    if len(feats) < T:
+        feats = np.pad(feats, ((0, T - len(feats)), (0, 0)), mode="edge")
+    return {"features": feats}
+
+
+def _frames_of(u):
+    """What a chain job needs of an utterance (picklable without the training module)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(
+        id=u.id,
+        source=u.source,
+        features=u.features,
+        targets=u.targets,
+        valid=u.valid,
+        classes=u.classes,
+    )
+
+
+def _chain_copies(job) -> tuple[list[dict] | None, list[str]]:
+    """The chain copies of one utterance: ``([changed fields], [descriptions])``, ``(None,
+    [])`` when its audio cannot be read. Runs in a worker process or in the caller's."""
+    from avalips.audio import load_audio
+
+    u, (seed, kinds, probs, ranges, n) = job
+    try:
+        x = load_audio(u.source)
+    except AvalipsError:
+        return None, []
+    arrays, described = [], []
+    for i in range(n):
+        r = _copy_rng(seed, u.id, i)
+        chain = draw_chain(kinds, probs, ranges, r)
+        factor = float(np.prod([p["amount"] for k, p in chain if k == "speed"]))
+        arrays.append(_copy_arrays(u, apply_chain(x, chain, r), factor))
+        described.append(describe_chain(chain))
+    return arrays, described
+
+
+class _pool:
+    """``with _pool(n) as p``: a process pool of ``n`` spawned workers, or None for ``n`` <= 1.
+    Spawned, not forked: the trainer that calls this holds torch's threads and CUDA."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.ex = n, None
+
+    def __enter__(self):
+        if self.n <= 1:
+            return None
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = multiprocessing.get_context("spawn")
+        self.ex = ProcessPoolExecutor(self.n, mp_context=ctx)
+        return self.ex
+
+    def __exit__(self, *exc) -> None:
+        if self.ex is not None:
+            self.ex.shutdown(cancel_futures=True)
+
+
 # ---------------------------------------------------------------- the training-time cache
 
 
@@ -379,8 +613,12 @@ class Augmenter:
     """Precomputed augmented copies of the training utterances.
 
     ``prepare(train)`` reads each utterance's audio once and computes ``aug_copies`` copies per
-    enabled kind (plus silence clips); ``pick(u, rng)`` returns ``u`` or, with probability
-    ``aug_prob``, one of its copies; ``extra`` holds the silence clips, trained as utterances.
+    enabled single kind (``aug_speed`` …, the first augmentation) and ``augment_copies``
+    random chains of the ``augment_kinds`` steps (:func:`chain_settings`; copy ``i`` of an
+    utterance draws from its own seed, :func:`_copy_rng`), plus silence clips; ``pick(u,
+    rng)`` returns ``u`` or, with probability ``aug_prob``, one of its copies (full
+    Utterances); ``extra`` holds the silence clips, trained as utterances; ``chains[id]``
+    describes each chain copy in one line.
     """
 
     def __init__(self, cfg, cache_dir: Path | None = None, rest_target: np.ndarray | None = None):
@@ -388,61 +626,83 @@ class Augmenter:
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self.rest_target = rest_target
         self.copies: dict[str, list] = {}
+        self.chains: dict[str, list[str]] = {}
         self.extra: list = []
         self.skipped = 0
+        self.chain_kinds, self.chain_probs, self.chain_ranges = chain_settings(cfg)
 
     def kinds(self) -> list[str]:
         c = self.cfg
         names = ("speed", "noise", "pitch", "formant")
-        return [k for k in names if getattr(c, f"aug_{k}")]
+        return [k for k in names if getattr(c, f"aug_{k}", False)]
 
-    def prepare(self, train: list, progress: bool = False) -> None:
-        from avalips.audio import features, load_audio
+    @property
+    def n_chains(self) -> int:
+        if not self.chain_kinds:
+            return 0
+        n = getattr(self.cfg, "augment_copies", None)
+        return int(self.cfg.aug_copies if n is None else n)
+
+    def prepare(self, train: list, progress: bool = False, workers: int = 1) -> None:
+        """Compute (or read from the cache) every utterance's copies; ``workers`` > 1 computes
+        the chains in that many processes (the same numbers: each copy has its own seed)."""
+        from avalips.audio import load_audio
 
         tqdm = __import__("tqdm").tqdm
         rng = np.random.default_rng(self.cfg.seed + 7)
         kinds = self.kinds()
-        for u in tqdm(train, desc="augment", disable=not progress, leave=False):
-            if not kinds:
-                break
+        todo = []
+        for u in train if kinds or self.n_chains else ():
             cached = self._load(u.id)
             if cached is not None:
-                self.copies[u.id] = cached
-                continue
-            if not u.source:
+                self.copies[u.id] = [_as_copy(u, c) for c in cached]
+            elif not u.source:
                 self.skipped += 1
-                continue
-            try:
-                x = load_audio(u.source)
-            except AvalipsError:
-                self.skipped += 1
-                continue
-            T = len(u.features)
-            out = []
-            for kind in kinds:
-                for _ in range(self.cfg.aug_copies):
-                    if kind == "speed":
-                        f = float(rng.uniform(*SPEED_RANGE))
-                        feats = features(speed(x, f))
-                        tg, va, cl = resample_frames(u, f, len(feats))
-                        out.append(
-                            dataclasses.replace(u, features=feats, targets=tg, valid=va, classes=cl)
-                        )
+            else:
+                todo.append(u)
+        spec = (self.cfg.seed, self.chain_kinds, self.chain_probs, self.chain_ranges)
+        spec += (self.n_chains,)
+        jobs = [(_frames_of(u), spec) for u in todo] if self.n_chains else []
+        with _pool(workers if len(jobs) > 1 else 1) as pool:
+            chains = (
+                pool.map(_chain_copies, jobs, chunksize=4) if pool else map(_chain_copies, jobs)
+            )
+            for u in tqdm(todo, desc="augment", disable=not progress, leave=False):
+                out = []
+                if kinds:
+                    try:
+                        x = load_audio(u.source)
+                    except AvalipsError:
+                        self.skipped += 1
+                        if self.n_chains:
+                            next(chains)
                         continue
-                    if kind == "noise":
-                        y = add_noise(x, float(rng.uniform(*SNR_RANGE_DB)), rng)
-                    elif kind == "pitch":
-                        y = pitch_shift(x, float(rng.uniform(*PITCH_RANGE_ST)))
-                    else:
-                        y = formant_shift(x, float(np.exp(rng.uniform(*np.log(FORMANT_RANGE)))))
-                    feats = features(y)[:T]
-                    if len(feats) < T:
-                        feats = np.pad(feats, ((0, T - len(feats)), (0, 0)), mode="edge")
-                    out.append(dataclasses.replace(u, features=feats.astype(np.float32)))
-            self.copies[u.id] = out
-            self._save(u.id, out)
-        if self.cfg.aug_silence:
+                    for kind in kinds:
+                        out += [self._single(u, x, kind, rng) for _ in range(self.cfg.aug_copies)]
+                if self.n_chains:
+                    arrays, described = next(chains)
+                    if arrays is None:
+                        self.skipped += 1
+                        continue
+                    out += [dataclasses.replace(u, **a) for a in arrays]
+                    self.chains[u.id] = described
+                self.copies[u.id] = out
+                self._save(u.id, out)
+        if getattr(self.cfg, "aug_silence", False):
             self.extra = self._silence_clips(train, rng)
+
+    def _single(self, u, x: np.ndarray, kind: str, rng: np.random.Generator):
+        """One copy of the single-kind augmentation (the draws of the first version)."""
+        if kind == "speed":
+            f = float(rng.uniform(*SPEED_RANGE))
+            return dataclasses.replace(u, **_copy_arrays(u, speed(x, f), f))
+        if kind == "noise":
+            y = add_noise(x, float(rng.uniform(*SNR_RANGE_DB)), rng)
+        elif kind == "pitch":
+            y = pitch_shift(x, float(rng.uniform(*PITCH_RANGE_ST)))
+        else:
+            y = formant_shift(x, float(np.exp(rng.uniform(*np.log(FORMANT_RANGE)))))
+        return dataclasses.replace(u, **_copy_arrays(u, y, 1.0))
 
     def _silence_clips(self, train, rng) -> list:
         from avalips.audio import features
@@ -458,6 +718,9 @@ class Augmenter:
             x = rng.normal(0, level, N).astype(np.float32)
             T = n_frames(N)
             u0 = train[0]
+            more = {}
+            if "video" in {f.name for f in dataclasses.fields(u0)}:
+                more["video"] = True  # its targets are real: the rest face, every frame
             clips.append(
                 dataclasses.replace(
                     u0,
@@ -467,6 +730,7 @@ class Augmenter:
                     valid=np.ones(T, bool),
                     classes=np.zeros(T, np.int64),
                     source=None,
+                    **more,
                 )
             )
         return clips
@@ -482,6 +746,14 @@ class Augmenter:
             return None
         c = self.cfg
         tag = "-".join(self.kinds()) + f"-n{c.aug_copies}-s{c.seed}"
+        if self.n_chains:
+            import hashlib
+            import json
+
+            spec = [CHAIN_VERSION, self.chain_kinds, self.chain_probs, self.chain_ranges]
+            spec.append(self.n_chains)
+            digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:10]
+            tag += f"-chain{self.n_chains}-{digest}"
         return self.cache_dir / tag / f"{uid}.npz"
 
     def _save(self, uid: str, copies: list) -> None:
@@ -502,6 +774,17 @@ class Augmenter:
         if path is None or not path.exists():
             return None
         return _read_cache(path)
+
+
+def _as_copy(u, cached):
+    """A cached copy as a full Utterance (``u``'s other fields: speaker, corpus, …)."""
+    return dataclasses.replace(
+        u,
+        features=cached.features,
+        targets=cached.targets,
+        valid=cached.valid,
+        classes=cached.classes,
+    )
 
 
 def _read_cache(path: Path) -> list:
