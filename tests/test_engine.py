@@ -19,6 +19,19 @@ from avalips.phonemes import load_viseme_map
 torch = pytest.importorskip("torch")
 from avalips.model import AvalipsNet  # noqa: E402
 
+# numpy engine vs torch: the same float32 network summed in other orders (batch norm folded
+# into the weights, other BLAS blocking, sigmoid as 0.5 * tanh(z / 2) + 0.5), so not equal.
+# alpha lies in [0, 1]; float32's unit roundoff is u = 2**-24 = 6.0e-8, one ULP of values in
+# [0.5, 1) is 2u. A dot product of n terms rounds with an error that grows like sqrt(n) * u
+# times the sum of |terms| (a random walk; n * u is the worst case). The DESIGN model's
+# longest sums have n = 3 * 256 = 768 (a conv window) and 256 + 256 (an LSTM gate): about
+# sqrt(768) * u = 1.7e-6 relative per layer, over 4 convs and the LSTM whose cell carries
+# errors from frame to frame, and through logits that reach |z| ~ 8 (the heads' weights are
+# scaled up 8x here, one ULP at 8 is 9.5e-7) before the softmax. 1e-5 = 84 ULPs of 1.0 (168
+# of 0.5) covers that with margin; measured: at most 4.8e-7 (4 ULPs of 1.0) in every test
+# here under OpenBLAS's default, Haswell, Zen and Sandybridge kernels. A real fault (a wrong
+# fold, a gate out of order, a shifted frame) shows at the size of alpha's own motion (std
+# over frames > 0.02, asserted below), 2000 times TOL.
 TOL = 1e-5
 
 
@@ -85,7 +98,12 @@ def test_offline_equals_torch_on_real_speech(design, speech):
 
 def test_long_offline_run_convolves_ahead_with_the_same_numbers(design, speech_dir, monkeypatch):
     """Past 2 blocks of frames a second thread convolves ahead of the recurrence: the
-    result is the one-thread result bit for bit, and torch's within TOL."""
+    result is the one-thread result bit for bit, and torch's within TOL. Identity holds by
+    construction, on any BLAS: both paths make the same BLAS calls on the same blocks in the
+    same order (one product over all 550 frames differs from the blocks' by up to 4e-7 under
+    OpenBLAS's Haswell kernels, which is why the one-thread path blocks too)."""
+    import threading
+
     from avalips import engine as engine_mod
 
     if (os.cpu_count() or 1) < 2:
@@ -97,13 +115,18 @@ def test_long_offline_run_convolves_ahead_with_the_same_numbers(design, speech_d
     engine = Engine(ckpt)
     calls = []
     block = engine._conv_block
-    monkeypatch.setattr(engine, "_conv_block", lambda r, b: calls.append(len(r)) or block(r, b))
+
+    def spy(r, b):
+        calls.append((len(r), threading.current_thread().name.startswith("avalips-conv")))
+        return block(r, b)
+
+    monkeypatch.setattr(engine, "_conv_block", spy)
     two = engine.run(raw)
-    assert calls == [250, 250, 50]  # blocks, in order
+    assert calls == [(250, True), (250, True), (50, True)]  # blocks, in order, in the thread
     monkeypatch.setenv("AVALIPS_ENGINE_THREADS", "1")
     calls.clear()
     one = engine.run(raw)
-    assert calls == [550]
+    assert calls == [(250, False), (250, False), (50, False)]
     np.testing.assert_array_equal(two, one)
     assert np.abs(two - _torch_alpha(net, ckpt, raw)[0]).max() <= TOL
 

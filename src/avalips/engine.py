@@ -145,13 +145,20 @@ class Engine:
         out[0] = state[-2][0]
         cell = state[-1][0].copy()
         pool = _conv_pool() if n_t >= 2 * _AHEAD_FRAMES else None
+        starts = range(0, n_t, _AHEAD_FRAMES)
         if pool is None:
-            self._recurrence(self._conv_block(raw, conv_bufs), out, cell)
+            # The same blocks as with the second thread, not one product over all frames:
+            # how a BLAS kernel orders the sums of one row can depend on how many rows the
+            # product has (OpenBLAS's Haswell kernels: 4e-7 apart on 550 frames), so only
+            # equal blocks give the two-thread numbers bit for bit, on every CPU.
+            for s in starts:
+                block = self._conv_block(raw[s : s + _AHEAD_FRAMES], conv_bufs)
+                self._recurrence(block, out[s : s + len(block) + 1], cell)
         else:
             # Blocks of frames: a second thread convolves block j + 1 while this one runs
             # the recurrence over block j. The convolutions are a few large BLAS products,
-            # which release the GIL; the numbers are the one-thread ones, bit for bit.
-            starts = range(0, n_t, _AHEAD_FRAMES)
+            # which release the GIL; the calls, their shapes and their order are the
+            # one-thread ones, so the numbers are too, bit for bit.
             ahead = pool.submit(self._conv_block, raw[:_AHEAD_FRAMES], conv_bufs)
             for s in starts:
                 gates_x = ahead.result()
