@@ -187,3 +187,158 @@ def test_writer_round_trip_quantised_sparse(tmp_path):
     assert doc["extensionsRequired"] == ["KHR_mesh_quantization"]
     jaw = doc["accessors"][doc["meshes"][0]["primitives"][0]["targets"][0]["POSITION"]]
     assert jaw["sparse"]["count"] == 10 and jaw["normalized"] and jaw["componentType"] == 5122
+
+
+# ---- hostile files (issue 16): the sandbox and the memory budget ------------------------
+
+
+def _crafted(folder: Path, uri: str) -> Path:
+    """A .gltf whose one buffer is the file ``uri`` names (the tiny quad's bytes there)."""
+    doc, _ = _tiny()
+    doc["buffers"][0]["uri"] = uri
+    folder.mkdir(exist_ok=True)
+    (folder / "crafted.gltf").write_text(json.dumps(doc))
+    return folder / "crafted.gltf"
+
+
+def _message(path: Path) -> str:
+    with pytest.raises(AvalipsError) as err:
+        load_avatar(path)
+    return str(err.value)
+
+
+@pytest.mark.parametrize("how", ["absolute", "dotdot", "encoded", "link", "file-scheme"])
+def test_uris_resolve_only_inside_the_avatars_folder(tmp_path, how):
+    _, blob = _tiny()
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(blob)  # a valid buffer: the old loader read it as the mesh
+    folder = tmp_path / "avatar"
+    folder.mkdir()
+    uri = {
+        "absolute": str(secret),
+        "dotdot": "../secret.bin",
+        "encoded": "%2E%2E/secret.bin",
+        "link": "inside.bin",
+        "file-scheme": "file://" + str(secret),
+    }[how]
+    if how == "link":
+        (folder / "inside.bin").symlink_to(secret)
+    path = _crafted(folder, uri)
+    message = _message(path)
+    assert "inside the avatar's folder" in message or "out of the avatar's folder" in message
+    # nothing about the outside file: the same words whether it is there or not
+    secret.unlink()
+    assert _message(path) == message
+    assert str(len(blob)) not in message
+    # the same buffer inside the folder loads: the refusal is about where, not what
+    (folder / "ok.bin").write_bytes(blob)
+    assert load_avatar(_crafted(folder, "ok.bin")).meshes[0].n_vertices == 4
+
+
+def test_crafted_gltf_exports_no_byte_of_an_outside_file(tmp_path):
+    from avalips.cli import main
+
+    marker = b"SECRET-avalips-issue16-" * 8
+    secret = tmp_path / "secret.txt"
+    pos = np.frombuffer(marker[: POS.nbytes].ljust(POS.nbytes, b"\0"), np.float32).reshape(4, 3)
+    _, blob = _tiny(pos=np.nan_to_num(pos))
+    secret.write_bytes(blob + marker)
+    folder = tmp_path / "avatar"
+    path = _crafted(folder, str(secret))
+    out = tmp_path / "out"
+    out.mkdir()
+    wav = tmp_path / "speech.wav"
+    import soundfile
+
+    soundfile.write(wav, np.zeros(2500, np.float32), 25000)
+    code = main(["animate", str(wav), "--avatar", str(path), "-o", str(out / "x.glb"),
+                 "--no-progress"])  # fmt: skip
+    assert code == 1
+    for f in out.iterdir():
+        assert marker[:16] not in f.read_bytes()
+    assert list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize("kind", ["fifo", "folder"])
+def test_special_files_are_not_read(tmp_path, kind):
+    import os
+
+    folder = tmp_path / "avatar"
+    folder.mkdir()
+    if kind == "fifo":
+        os.mkfifo(folder / "buf.bin")  # opening it for reading would wait for ever
+    else:
+        (folder / "buf.bin").mkdir()
+    with pytest.raises(AvalipsError, match=r"buffers\[0\] file 'buf\.bin'.*not a regular file"):
+        load_avatar(_crafted(folder, "buf.bin"))
+
+
+def test_dev_zero_is_refused(tmp_path):
+    with pytest.raises(AvalipsError, match="not a file inside the avatar's folder"):
+        load_avatar(_crafted(tmp_path / "a", "/dev/zero"))
+    (tmp_path / "a" / "zero.bin").symlink_to("/dev/zero")
+    with pytest.raises(AvalipsError, match="leads out of the avatar's folder"):
+        load_avatar(_crafted(tmp_path / "a", "zero.bin"))
+
+
+def _bombs(folder: Path) -> dict[str, Path]:
+    """Avatars declaring far more than they hold; each a small file."""
+    out = {}
+    doc, blob = _tiny()
+    doc["accessors"][1] = {"componentType": 5126, "count": 300_000_000, "type": "VEC3"}
+    doc["accessors"][0] = {"componentType": 5126, "count": 300_000_000, "type": "VEC3"}
+    out["count-300M"] = _glb(folder / "count.glb", doc, blob)
+    doc, blob = _tiny()
+    doc["accessors"][0] = {"componentType": 5126, "count": 2**31, "type": "VEC3"}
+    out["count-2^31"] = _glb(folder / "count31.glb", doc, blob)
+    doc, blob = _tiny()
+    doc["accessors"][0] = {
+        "componentType": 5126, "count": 250_000_000, "type": "VEC3",
+        "sparse": {"count": 1, "indices": {"bufferView": 2, "componentType": 5123},
+                   "values": {"bufferView": 0}},
+    }  # fmt: skip
+    out["sparse"] = _glb(folder / "sparse.glb", doc, blob)
+    depth = 100_000
+    text = '{"asset": {"version": "2.0"}, "extras": ' + "[" * depth + "]" * depth + "}"
+    (folder / "deep.gltf").write_text(text)
+    out["deep-json"] = folder / "deep.gltf"
+    return out
+
+
+def test_a_deep_node_chain_loads_without_recursion(tmp_path):
+    doc, blob = _tiny()
+    depth = 20_000  # Python's recursion limit is 1000
+    doc["nodes"] = [{"children": [i + 1], "translation": [0, 0, 0.5]} for i in range(depth)]
+    doc["nodes"].append({"mesh": 0})
+    doc["scenes"] = [{"nodes": [0]}]
+    (mesh,) = read_gltf(_glb(tmp_path / "deep.glb", doc, blob)).meshes
+    np.testing.assert_allclose(mesh.positions, POS + [0, 0, depth * 0.5])
+    doc["nodes"][-1]["children"] = [0]  # a cycle
+    with pytest.raises(AvalipsError, match="not a tree|a cycle"):
+        read_gltf(_glb(tmp_path / "cycle.glb", doc, blob))
+
+
+_PEAK = """
+import resource, sys
+from avalips.cli import main
+code = main(sys.argv[1:])
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024, code)
+"""
+
+
+def test_bomb_avatars_fail_in_one_line_in_bounded_memory(tmp_path):
+    import subprocess
+    import sys
+
+    for name, path in _bombs(tmp_path).items():
+        for argv in (["avatar", "inspect", str(path), "-o", str(tmp_path / "grid.png")],):
+            run = subprocess.run(
+                [sys.executable, "-c", _PEAK, *argv], capture_output=True, text=True, timeout=120
+            )
+            peak_mb, code = map(int, run.stdout.split()[-2:])
+            lines = run.stderr.strip().splitlines()
+            assert code == 1, (name, run.stderr[-2000:])
+            assert len(lines) == 1 and lines[0].startswith("avalips avatar: error: "), (name, lines)
+            assert str(path) in lines[0]
+            assert peak_mb < 200, (name, peak_mb)
+            assert not (tmp_path / "grid.png").exists()
