@@ -32,3 +32,107 @@ def test_usage_error_is_one_line_naming_the_argument(argv, named, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and named in err[0] and "error" in err[0]
+
+
+def _animate_piped(*args, cwd):
+    """``avalips animate ARGS`` in a child process with stderr to a pipe (as in a log)."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "avalips", "animate", *map(str, args)]
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+def test_animate_video_with_progress_to_a_pipe(grid_dir, tmp_path):
+    """A video (soundfile cannot read its duration) animates with the progress on and
+    stderr not a terminal: plain lines, no bar redrawn with carriage returns, the last
+    one naming the seconds of audio the JSON records."""
+    import json
+
+    pytest.importorskip("av", reason="video needs the [video] extra")
+    out = tmp_path / "x.json"
+    done = _animate_piped(grid_dir / "s1" / "bbaf2n.mkv", "-o", out, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    lines = done.stderr.splitlines()
+    assert lines and all(line.startswith("animate: ") for line in lines), done.stderr
+    assert "\r" not in done.stderr and "\x1b" not in done.stderr
+    anim = json.loads(out.read_text())
+    assert len(anim["weights"]) == 75  # GRID: 3 s at 25 fps
+    duration = anim["source"]["duration_s"]
+    assert 2.9 < duration < 3.0  # 131 328 samples at 44.1 kHz (NOTES.md)
+    assert lines[-1].startswith(f"animate: {duration:.2f} s of audio animated in ")
+
+
+def test_unreadable_video_with_progress_is_one_error_line(tmp_path):
+    bad = tmp_path / "broken.mkv"
+    bad.write_bytes(b"not a video at all\n" * 10)
+    done = _animate_piped(bad, "-o", tmp_path / "x.json", cwd=tmp_path)
+    assert done.returncode == 1
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("avalips animate: error: ")
+    assert str(bad) in lines[0]
+    assert not (tmp_path / "x.json").exists()
+
+
+class _Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_progress_in_a_log_with_an_unknown_total():
+    """No total (a header without a duration): seconds are counted; a line at the first
+    update, then one per interval of wall time, one at the end."""
+    import io
+
+    from avalips.inference import _Progress
+
+    clock, log = _Clock(), io.StringIO()
+    bar = _Progress(None, log, interval=10.0, clock=clock)
+    for t, seconds in [(0.5, 4.0), (5.0, 4.0), (10.5, 4.0), (12.0, 1.5)]:
+        clock.now = 100.0 + t
+        bar.update(seconds)
+    clock.now = 113.0
+    bar.close(finished=True)
+    assert log.getvalue().splitlines() == [
+        "animate: 4.0 s decoded, 0.5 s elapsed",
+        "animate: 12.0 s decoded, 10.5 s elapsed",
+        "animate: 13.50 s of audio animated in 13.0 s",
+    ]
+    # with a total: the share; after a failure no closing line (the error's line is alone)
+    log = io.StringIO()
+    bar = _Progress(20.0, log, clock=clock)
+    bar.update(5.0)
+    bar.close(finished=False)
+    assert log.getvalue() == "animate: 5.0 s of 20.0 s (25 %) decoded, 0.0 s elapsed\n"
+
+
+class _Terminal:
+    """A text stream that says it is a terminal."""
+
+    def __init__(self):
+        import io
+
+        self.buf = io.StringIO()
+        self.write, self.flush = self.buf.write, self.buf.flush
+
+    def isatty(self):
+        return True
+
+
+@pytest.mark.parametrize("total", [None, 8.0])
+def test_progress_bar_on_a_terminal_with_and_without_total(total):
+    """The tqdm bar on a terminal, total unknown or known (the unknown total raised
+    ``TypeError`` in ``{total:.1f}``)."""
+    from avalips.inference import _Progress
+
+    term = _Terminal()
+    bar = _Progress(total, term)
+    bar.update(2.0)
+    bar._bar.refresh()
+    bar.close(finished=True)
+    text = term.buf.getvalue()
+    assert "animate" in text and "2.0" in text
+    assert ("2.0/8.0 s" in text) == (total is not None)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import sys
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -497,7 +498,8 @@ def animate(
     named ``viseme_sil``, ``viseme_PP``, ...); ``viseme_set``: must be the model's when given.
     Post-processing: ``smoothing_ms`` (0 = off), ``silence_gate_db`` (None = off),
     ``gains`` ``{shape or class name: gain}``. ``engine``: "numpy" (light runtime) or
-    "torch" (the reference). ``progress`` draws a tqdm bar over the audio's seconds.
+    "torch" (the reference). ``progress`` reports the seconds decoded on stderr: a bar
+    on a terminal, a plain line every 10 s in a log; the total where the header states one.
 
     Equal, to float precision, to pushing the same audio through a :class:`Streamer` at
     the same rate in any chunking and calling ``flush()``.
@@ -529,14 +531,16 @@ def animate(
         total = len(x) / rate
     worker = _feature_worker(total)  # before the progress bar's monitor thread starts
     bar = _progress(total, progress)
+    finished = False
     try:
         weights = _pipeline(stream, chunks, bar, worker)
+        finished = True
     finally:
         if worker is not None:
             worker.drain()
             worker.lock.release()
         if bar is not None:
-            bar.close()
+            bar.close(finished)
     n_in = stream.samples_in
     source["duration_s"] = n_in / stream.sample_rate
     return Animation(
@@ -643,27 +647,97 @@ def _native_rate(path: Path) -> int | None:
 
 
 def _duration(path: Path) -> float | None:
+    """The seconds of audio ``path``'s header declares (soundfile's, else PyAV's for video
+    and FFmpeg formats), or None where neither can say: the progress then counts seconds
+    decoded without a total. Never raises: a bad file fails in the decoder, in one line."""
     try:
         import soundfile
 
         return float(soundfile.info(str(path)).duration)
     except Exception:
+        pass
+    try:
+        import av  # the [video] extra: without it the file fails to decode anyway
+    except ImportError:
+        return None
+    from avalips.audio import _declared_seconds
+
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.audio:
+                return None
+            return _declared_seconds(container, container.streams.audio[0])
+    except Exception:
         return None
 
 
-def _progress(total, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
+PROGRESS_LOG_SECONDS = 10.0  # in a log (stderr not a terminal): one progress line this often
 
-    return tqdm(
-        total=total,
-        unit="s",
-        unit_scale=True,
-        desc="animate",
-        leave=False,
-        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
-    )
+
+class _Progress:
+    """The seconds of audio decoded so far, on ``stream`` (stderr): a tqdm bar on a
+    terminal; elsewhere (a log, a pipe) plain lines, the first at the first update, then one
+    every ``interval`` seconds of wall time and one at the end, since a bar redrawn with
+    carriage returns shows as one line stuck at its first state in a log. ``total`` (s) may
+    be None (unknown: a header without a duration): then seconds are counted without a
+    percentage. ``clock`` is for tests."""
+
+    def __init__(self, total: float | None, stream=None, *, interval: float = PROGRESS_LOG_SECONDS,
+                 clock=time.monotonic) -> None:  # fmt: skip
+        self.total = total
+        self.n = 0.0
+        self._stream = sys.stderr if stream is None else stream
+        self._interval = interval
+        self._clock = clock
+        self._start = clock()
+        self._next = None  # wall time of the next plain line; None: none written yet
+        self._bar = None
+        isatty = getattr(self._stream, "isatty", None)
+        if isatty is not None and isatty():
+            from tqdm import tqdm
+
+            known = "{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]"
+            self._bar = tqdm(
+                total=total or None,
+                file=self._stream,
+                desc="animate",
+                leave=False,
+                bar_format=known if total else "{desc}: {n:.1f} s [{elapsed}]",
+            )
+
+    def update(self, seconds: float) -> None:
+        self.n += seconds
+        if self._bar is not None:
+            self._bar.update(seconds)
+            return
+        now = self._clock()
+        if self._next is None or now >= self._next:
+            self._line(now)
+            self._next = now + self._interval
+
+    def _line(self, now: float, end: bool = False) -> None:
+        elapsed = now - self._start
+        if end:
+            line = f"{self.n:.2f} s of audio animated in {elapsed:.1f} s"
+        else:
+            line = f"{self.n:.1f} s"
+            if self.total:
+                line += f" of {self.total:.1f} s ({min(100, 100 * self.n / self.total):.0f} %)"
+            line += f" decoded, {elapsed:.1f} s elapsed"
+        self._stream.write(f"animate: {line}\n")
+        self._stream.flush()
+
+    def close(self, finished: bool = False) -> None:
+        """Remove the bar; in a log, write the closing line when ``finished`` (not after a
+        failure: the error's one line follows alone)."""
+        if self._bar is not None:
+            self._bar.close()
+        elif finished:
+            self._line(self._clock(), end=True)
+
+
+def _progress(total: float | None, enabled: bool) -> _Progress | None:
+    return _Progress(total) if enabled else None
 
 
 # --------------------------------------------------------------------------- streaming
