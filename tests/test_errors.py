@@ -10,7 +10,7 @@ from avalips.errors import MissingExtraError, require
 
 
 def test_require_names_the_extra_of_a_missing_package():
-    with pytest.raises(MissingExtraError, match=r"pip install 'avalips\[video\]'"):
+    with pytest.raises(MissingExtraError, match=r"pip install 'avalips-lipsync\[video\]'"):
         require("avalips_no_such_package", "video")
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError, MissingExtraError, require
+from avalips.errors import AvalipsError, MissingExtraError, install_hint, require
 from avalips.timebase import HISTORY, HOP, HOP_MS, LOOKAHEAD, SAMPLE_RATE, WINDOW, n_frames
 
 N_MFCC = 13  # cepstra kept; c0 replaced by the log frame energy
@@ -349,7 +349,7 @@ def _pyav_open(path: Path) -> tuple[int, Iterator[np.ndarray]]:
         av = require("av", "video")
     except MissingExtraError:
         raise MissingExtraError(
-            f"{path}: reading audio from this format needs PyAV: pip install 'avalips[video]'"
+            f"{path}: reading audio from this format needs PyAV: {install_hint('video')}"
             f" (without it: {', '.join(sorted(_SOUNDFILE_SUFFIXES))})"
         ) from None
     try:

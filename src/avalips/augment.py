@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError
+from avalips.errors import AvalipsError, install_hint
 from avalips.timebase import SAMPLE_RATE
 
 N_FFT = 1024
@@ -282,7 +282,7 @@ def codec(x: np.ndarray, name: str, kbps: float) -> np.ndarray:
     try:
         import av
     except ImportError as e:
-        raise AvalipsError("the codec perturbation needs PyAV: pip install 'avalips[video]'") from e
+        raise AvalipsError(f"the codec perturbation needs PyAV: {install_hint('video')}") from e
     codecs = {"opus": ("libopus", 16000, "ogg"), "mp3": ("libmp3lame", 24000, "mp3")}
     if name not in codecs:
         raise AvalipsError(f"unknown codec '{name}' (opus, mp3)")
@@ -443,7 +443,7 @@ def chain_settings(cfg) -> tuple[tuple[str, ...], dict, dict]:
         except ImportError:
             raise AvalipsError(
                 f"augment kind codec: {', '.join(sorted(codecs))} need PyAV "
-                "(pip install 'avalips[video]'), or set augment_ranges codec to ['mulaw']"
+                f"({install_hint('video')}), or set augment_ranges codec to ['mulaw']"
             ) from None
     order = tuple(k for k in CHAIN_KINDS if k in kinds)
     return order, probs, ranges

@@ -9,6 +9,18 @@ import tempfile
 from pathlib import Path
 from types import ModuleType
 
+# The name on PyPI (the import name and the command stay ``avalips``): "avalips" there is
+# an unrelated package, so every install hint names this one (tests/test_light_runtime.py checks).
+DISTRIBUTION = "avalips-lipsync"
+
+
+def install_hint(extra: str | None = None) -> str:
+    """The command that installs avalips with ``extra``, e.g.
+    ``pip install 'avalips-lipsync[video]'``."""
+    if extra is None:
+        return f"pip install {DISTRIBUTION}"
+    return f"pip install '{DISTRIBUTION}[{extra}]'"
+
 
 class AvalipsError(Exception):
     """An error the user caused (bad file, bad parameter); the CLI prints it as one line."""
@@ -36,8 +48,7 @@ def require(module: str, extra: str) -> ModuleType:
         reason = f"'{module}' found only as the folder {list(mod.__path__)[0]}"
         del sys.modules[module]
     raise MissingExtraError(
-        f"this needs the Python package '{module.split('.')[0]}':"
-        f" pip install 'avalips[{extra}]' ({reason})"
+        f"this needs the Python package '{module.split('.')[0]}': {install_hint(extra)} ({reason})"
     )
 
 
