@@ -10,9 +10,11 @@ import pytest
 from avalips.align import (
     Interval,
     TranscriptMismatch,
+    UnknownWord,
     aligner_names,
     distribute_phones,
     get_aligner,
+    phone_errors,
     phones_per_frame,
     read_lab,
     read_pocketsphinx_json,
@@ -21,7 +23,7 @@ from avalips.align import (
 from avalips.audio import load_audio
 from avalips.corpus import Word, load_corpus
 from avalips.errors import AvalipsError
-from avalips.phonemes import PHONES
+from avalips.phonemes import PHONE_FOLDS, PHONES, load_viseme_map, normalize_phone
 
 pytest.importorskip("pocketsphinx")
 
@@ -193,3 +195,53 @@ def test_file_aligner_reads_beside_the_source(speech_dir, arctic):
     # the last silence is stretched to the end of the audio
     assert al.phones[-1].end == pytest.approx(len(audio) / 25000)
     assert al.phones[-1].end > ref.phones[-1].end
+
+
+def test_phone_errors_known_answers():
+    # hand-counted Levenshtein distances
+    assert phone_errors([], []) == 0
+    assert phone_errors("K AE T".split(), "K AE T".split()) == 0
+    assert phone_errors("K AE T".split(), "B AE T".split()) == 1  # one substitution
+    assert phone_errors("K AE T S".split(), "K AE T".split()) == 1  # one insertion
+    assert phone_errors("AE T".split(), "K AE T".split()) == 1  # one deletion
+    assert phone_errors("T AE K".split(), "K AE T".split()) == 2
+    assert phone_errors([], "K AE T".split()) == 3 and phone_errors("K".split(), []) == 1
+
+
+def test_corpus_lexicon_supplies_missing_words(arctic):
+    audio, text, ref = arctic
+    text = text.replace("Gregson", "Grugzon")  # not in CMUdict: the lexicon has it
+    gregson = ("G", "R", "EH", "G", "S", "AH", "N")  # CMUdict's "gregson"
+    al = get_aligner("pocketsphinx").align(audio, text, lexicon=[("grugzon", gregson)])
+    assert al.info["lexicon_words"] == ["grugzon"] and al.info["guessed_words"] == []
+    # with the right pronunciation every phone matches the reference again (38 of 38)
+    hyp = [p.label for p in al.phones if p.label != "sil"]
+    assert hyp == [p.label for p in ref.phones if p.label != "sil"]
+
+
+def test_a_word_in_no_dictionary_is_refused_when_guessing_is_off(arctic):
+    audio, text, _ = arctic
+    with pytest.raises(UnknownWord, match="'grigzon' is in neither"):
+        get_aligner("pocketsphinx").align(audio, text.replace("Gregson", "Grigzon"), guess=False)
+    # a word guessed earlier in this process is refused too, not reused silently
+    get_aligner("pocketsphinx").align(audio, text.replace("Gregson", "Grogzin"))
+    with pytest.raises(UnknownWord, match="'grogzin'"):
+        get_aligner("pocketsphinx").align(audio, text.replace("Gregson", "Grogzin"), guess=False)
+
+
+def test_aligner_importers_and_viseme_maps_fold_phones_by_one_table(tmp_path):
+    # every extra symbol an HTS/TIMIT label file may carry, through the aligner's .lab reader
+    extra = sorted(PHONE_FOLDS)
+    lab = tmp_path / "x.lab"
+    lab.write_text("".join(f"{i} {i + 1} {p.lower()}\n" for i, p in enumerate(extra)))
+    got = [p.label for p in read_lab(lab).phones]
+    folded = [PHONE_FOLDS[p] for p in extra]
+    # _tidy merges neighbouring silences: compare with the same merge applied to the table
+    want = [p for i, p in enumerate(folded) if not (p == "sil" and i and folded[i - 1] == "sil")]
+    assert got == want
+    assert dict(zip(extra, folded, strict=True))["DX"] == "T"  # the flap, as CMUdict writes it
+    vmap = load_viseme_map("oculus15")
+    for p in extra:
+        # a viseme map reads a label through normalize_phone, so through the same table
+        assert vmap.class_of(p) == vmap.class_of(PHONE_FOLDS[p]), p
+        assert normalize_phone(p) == PHONE_FOLDS[p]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from avalips.corpus import is_grid, load_corpus, read_grid_align
+from avalips.corpus import is_grid, is_speechocean762, load_corpus, read_grid_align, read_lexicon
 from avalips.errors import AvalipsError
 
 
@@ -75,3 +75,79 @@ def test_bad_corpus(tmp_path):
     bad.write_text("0 zz bin\n")
     with pytest.raises(AvalipsError, match="x.align:1"):
         read_grid_align(bad)
+
+
+# ---------------------------------------------------------------- audio-only corpora
+
+
+def test_shared_speechocean762(shared):
+    root = shared / "data" / "voices" / "speechocean762"
+    utts = load_corpus(root)  # auto-detected: text + utt2spk + audio/
+    assert is_speechocean762(root) and not is_speechocean762(shared / "data" / "grid")
+    # the folder's README: 5 000 utterances, 250 speakers, 125 F and 125 M
+    assert len(utts) == 5000 and len({u.speaker for u in utts}) == 250
+    sexes = {u.speaker: u.gender for u in utts}
+    assert sorted(sexes.values()).count("f") == 125 and set(sexes.values()) == {"f", "m"}
+    assert all(u.problem is None and u.video is None for u in utts)
+    u = utts[0]
+    # text: "000010011 WE CALL IT BEAR"; utt2spk 0001; spk2gender m; spk2age 6; split train
+    assert (u.id, u.speaker, u.transcript) == ("000010011", "0001", "WE CALL IT BEAR")
+    assert (u.corpus, u.gender, u.age, u.split) == ("speechocean762", "m", 6, "train")
+    assert u.audio == root / "audio" / "0001" / "000010011.ogg"
+    # text-phone: W_B IY0_E | K_B AO0_I L_E | IH0_B T_E | B_B EH0_I R_E, marks stripped
+    assert u.canonical == tuple("W IY K AO L IH T B EH R".split())
+    assert dict(u.lexicon)["call"] == ("K", "AO", "L")
+    assert {u.split for u in utts} == {"train", "test"}
+
+
+def test_lexicon_keeps_every_pronunciation(tmp_path):
+    path = tmp_path / "lexicon.txt"
+    path.write_text("THE\tDH AH0\nTHE\tDH IY0\nREAD R IY1 D\n\nTHE DH AH1\n")
+    lex = read_lexicon(path)  # stress stripped: DH AH1 is DH AH0 again
+    assert lex == {"the": (("DH", "AH"), ("DH", "IY")), "read": (("R", "IY", "D"),)}
+    path.write_text("THE DH XX\n")
+    with pytest.raises(AvalipsError, match="lexicon.txt:1: unknown phone 'XX'"):
+        read_lexicon(path)
+
+
+def _kaldi_tree(root):
+    (root / "audio" / "7").mkdir(parents=True)
+    for uid in ("u1", "u2", "u4"):
+        (root / "audio" / "7" / f"{uid}.ogg").write_bytes(b"")
+    (root / "text").write_text("u1 HELLO THERE\nu2\nu3 GOOD DAY\n")
+    (root / "utt2spk").write_text("u1 7\nu2 7\nu3 7\nu4 7\n")
+    (root / "spk2gender").write_text("7 f\n")
+    (root / "text-phone").write_text("u1.1 DH_B EH1_I R_E\nu1.0 HH_B AH0_I L_I OW1_E\n")
+
+
+def test_kaldi_layout_problems(tmp_path):
+    root = tmp_path / "mini"
+    _kaldi_tree(root)
+    u1, u2, u3, u4 = load_corpus(root)
+    assert u1.problem is None and u1.corpus == "mini" and u1.gender == "f" and u1.age is None
+    assert u1.canonical == tuple("HH AH L OW DH EH R".split())  # word order by index
+    assert u2.problem == "transcript is empty"
+    assert u3.problem == "missing audio audio/7/u3.ogg"
+    assert u4.problem == "no transcript in text"
+    (root / "utt2spk").unlink()
+    assert load_corpus(root, "folder")  # without utt2spk it is not Kaldi-style: files
+    with pytest.raises(AvalipsError, match="utt2spk: missing"):
+        load_corpus(root, "speechocean762")
+
+
+def test_folder_of_audio_files(tmp_path):
+    (tmp_path / "bob").mkdir()
+    for name in ("a.wav", "b.flac", "c.ogg", "d.mp4", "d.wav"):
+        (tmp_path / "bob" / name).write_bytes(b"")
+    (tmp_path / "bob" / "a.txt").write_text("Hello  Gregson\n")
+    (tmp_path / "bob" / "b.lab").write_text("")
+    (tmp_path / "bob" / "d.txt").write_text("bye")
+    (tmp_path / "lexicon.txt").write_text("GREGSON G R EH1 G S AH0 N\n")
+    a, b, c, d = load_corpus(tmp_path)
+    assert a.video is None and a.audio.name == "a.wav" and a.transcript == "Hello Gregson"
+    assert a.lexicon == (("gregson", ("G", "R", "EH", "G", "S", "AH", "N")),)
+    assert a.corpus == tmp_path.name and a.canonical is None
+    assert b.problem == "b.lab: transcript is empty"
+    assert c.problem == "no transcript c.txt or c.lab beside the audio"
+    # a video with an audio file of its stem: one utterance, its audio from the audio file
+    assert (d.video.name, d.audio.name, d.problem) == ("d.mp4", "d.wav", None)

@@ -115,3 +115,25 @@ def test_a_file_is_not_a_store(tmp_path):
 def _edit_config(root, **changes):
     cfg = json.loads((root / "store.json").read_text())
     (root / "store.json").write_text(json.dumps({**cfg, **changes}))
+
+
+def test_records_name_their_corpus_and_old_records_are_video(tmp_path):
+    # the first stores' records carry neither meta "corpus" nor "video": GRID, with video
+    _store(tmp_path, {"s1": 1})
+    (old,) = open_store(tmp_path).records
+    assert (old.corpus, old.video) == ("grid", True)
+    t = 7
+    meta = {"id": "a1", "speaker": "0001", "corpus": "speechocean762", "video": False}
+    _atomic_savez(
+        record_path(tmp_path, "0001", "a1"),
+        features=np.zeros((t, 65), np.float32),
+        landmarks=np.full((t, 68, 2), np.nan, np.float32),
+        valid=np.zeros(t, bool),
+        phones=np.zeros(t, np.int16),
+        meta=np.array(json.dumps(meta)),
+    )
+    with open(tmp_path / MANIFEST, "a") as f:
+        f.write(json.dumps({"id": "a1", "speaker": "0001", "status": "ok", "frames": t}) + "\n")
+    store = open_store(tmp_path)  # an audio-only record opens with the video layout
+    new = next(r for r in store.records if r.id == "a1")
+    assert (new.corpus, new.video, new.landmarks.shape) == ("speechocean762", False, (t, 68, 2))

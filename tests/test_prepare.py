@@ -13,7 +13,14 @@ import pytest
 from avalips.cli import main
 from avalips.dataset import load_record, open_store
 from avalips.phonemes import PHONES
-from avalips.prepare import MANIFEST, prepare_corpus, record_path, summarize, write_report
+from avalips.prepare import (
+    MANIFEST,
+    alignment_quality,
+    prepare_corpus,
+    record_path,
+    summarize,
+    write_report,
+)
 
 pytest.importorskip("dlib")
 pytest.importorskip("pocketsphinx")
@@ -115,6 +122,10 @@ def test_records_frames_and_metadata(prepared):
     assert a.meta["align_method"] == "pocketsphinx" and not a.meta["truncated"]
     assert a.meta["source"]["audio_sample_rate"] == 44100 and a.meta["sample_rate"] == 25000
     assert {"dlib-bin", "pocketsphinx", "av"} <= set(a.meta["tools"])
+    assert (a.meta["corpus"], a.meta["video"], a.corpus, a.video) == ("grid", True, "grid", True)
+    # meta "words": the aligned words as [start, end, word], GRID's own words in order
+    assert [w for _, _, w in a.meta["words"]] == [w["word"] for w in a.meta["corpus_words"]]
+    assert [[s, e, w] for w, s, e in a.meta["alignment"]["words"]] == a.meta["words"]
     # the 74-frame clip: audio gives ceil(2.98 s * 25) = 75 frames, truncated to the video's 74
     b = load_record(record_path(out, "s1", "sbbbzp"))
     assert (b.meta["frames_audio"], b.meta["frames_video"], b.n_frames) == (75, 74, 74)
@@ -264,3 +275,172 @@ def test_ray_local(prepared, corpus, tmp_path):
     b = load_record(record_path(tmp_path / "ray", "s1", GOOD[0]))
     np.testing.assert_array_equal(a.landmarks, b.landmarks)
     np.testing.assert_array_equal(a.phones, b.phones)
+
+
+# ---------------------------------------------------------------- audio-only corpora
+
+SO_GOOD = ("000010011", "000010035", "000010075")  # speaker 0001 (m, 6 years), split train
+
+
+@pytest.fixture(scope="module")
+def so762(shared, tmp_path_factory):
+    """A few real speechocean762 utterances in the corpus's own layout, and bad input."""
+    src = shared / "data" / "voices" / "speechocean762"
+    root = tmp_path_factory.mktemp("so") / "speechocean762"
+    (root / "audio" / "0001").mkdir(parents=True)
+    table = {f: (src / f).read_text().splitlines() for f in ("text", "split", "text-phone")}
+    text = {line.split()[0]: line for line in table["text"]}
+    for uid in SO_GOOD:
+        shutil.copy(src / "audio" / "0001" / f"{uid}.ogg", root / "audio" / "0001")
+    donor = src / "audio" / "0001" / "000010053.ogg"  # "THREE TWO TWO SEVEN"
+    for uid in ("zempty", "zunknown", "znotext"):
+        shutil.copy(donor, root / "audio" / "0001" / f"{uid}.ogg")
+    (root / "audio" / "0001" / "zbadaudio.ogg").write_bytes(b"OggS but nothing after it")
+    bad = ["zbadaudio WE CALL IT BEAR", "zmissing WE CALL IT BEAR", "zempty",
+           "zunknown THREE TWO GROGZON SEVEN"]  # fmt: skip
+    (root / "text").write_text("\n".join([text[u] for u in SO_GOOD] + bad) + "\n")
+    ids = [*SO_GOOD, "zbadaudio", "zmissing", "zempty", "zunknown", "znotext"]
+    (root / "utt2spk").write_text("".join(f"{u} 0001\n" for u in ids))
+    keep = [line for line in table["split"] if line.split()[0] in SO_GOOD]
+    (root / "split").write_text("\n".join(keep) + "\n")
+    keep = [line for line in table["text-phone"] if line.split(".")[0] in SO_GOOD]
+    (root / "text-phone").write_text("\n".join(keep) + "\n")
+    for name in ("spk2gender", "spk2age", "lexicon.txt"):
+        shutil.copy(src / name, root / name)
+    return root
+
+
+@pytest.fixture(scope="module")
+def so_prepared(so762, tmp_path_factory):
+    out = tmp_path_factory.mktemp("so_prepared")
+    return out, prepare_corpus(so762, out, workers=1, progress=False)
+
+
+def test_audio_only_statuses_reasons_and_quality(so_prepared):
+    out, rows = so_prepared
+    by_id = {r["id"]: r for r in rows}
+    assert {k for k, r in by_id.items() if r["status"] == "ok"} == set(SO_GOOD)
+    reasons = {k: r["reason"] for k, r in by_id.items() if r["status"] != "ok"}
+    assert reasons == {
+        "zbadaudio": reasons["zbadaudio"],
+        "zmissing": "missing audio audio/0001/zmissing.ogg",
+        "zempty": "transcript is empty",
+        "zunknown": "word 'grogzon' is in neither the CMU dictionary nor the corpus lexicon",
+        "znotext": "no transcript in text",
+    }
+    assert reasons["zbadaudio"].startswith("cannot read as audio or video")
+    assert all(r["corpus"] == "speechocean762" and r["video"] is False for r in rows)
+    # "WE CALL IT BEAR": the aligned phones are the canonical W IY K AO L IH T B EH R exactly
+    # (checked by hand against text-phone)
+    assert (by_id["000010011"]["phone_errors"], by_id["000010011"]["canonical_phones"]) == (0, 10)
+    text = summarize(rows)
+    assert "done: 3  skipped: 5" in text and "speechocean762 (audio only) 3 of 8" in text
+    assert "without a face" not in text and "frame counts differing" not in text
+    q = alignment_quality(rows)
+    errs = sum(by_id[u]["phone_errors"] for u in SO_GOOD)
+    assert q["n"] == 3 and q["per"] == errs / sum(by_id[u]["canonical_phones"] for u in SO_GOOD)
+    assert f"phone error rate {100 * q['per']:.2f} %" in text
+
+
+def test_alignment_quality_known_answer():
+    rows = [
+        {"status": "ok", "speaker": "s", "id": str(i), "phone_errors": e, "canonical_phones": n}
+        for i, (e, n) in enumerate([(0, 10), (1, 10), (3, 20)])
+    ]
+    rows.append({"status": "ok", "speaker": "s", "id": "x", "canonical_phones": None})
+    q = alignment_quality(rows)
+    # 4 errors over 40 phones; per utterance 0, 0.1, 0.15: median 0.1, one of three exact
+    assert q["n"] == 3 and q["per"] == pytest.approx(0.1)
+    assert q["median_per"] == pytest.approx(0.1) and q["exact"] == pytest.approx(1 / 3)
+    assert q["worst"][0] == (0.15, "s/2")
+    assert alignment_quality(rows[3:]) is None
+
+
+def test_audio_only_records_keep_the_video_layout(so_prepared, so762):
+    from avalips.audio import features, load_audio
+    from avalips.timebase import n_frames
+
+    out, _ = so_prepared
+    rec = load_record(record_path(out, "0001", "000010011"))
+    audio = load_audio(so762 / "audio" / "0001" / "000010011.ogg")
+    t = n_frames(len(audio))
+    assert rec.features.shape == (t, 65) and rec.landmarks.shape == (t, 68, 2)
+    assert np.isnan(rec.landmarks).all() and rec.valid.dtype == bool and not rec.valid.any()
+    np.testing.assert_array_equal(rec.features, features(audio))
+    m = rec.meta
+    assert (m["video"], m["corpus"], m["gender"], m["age"], m["corpus_split"]) == (
+        False, "speechocean762", "m", 6, "train")  # fmt: skip
+    assert m["source"]["video"] is None and m["source"]["audio_sample_rate"] == 16000
+    assert [w for _, _, w in m["words"]] == ["we", "call", "it", "bear"]
+    # the words tile the phones: every non-silent phone lies inside one word, in order
+    phones = [p for p in m["alignment"]["phones"] if p[0] != "sil"]
+    inside = [[p[0] for p in phones if s - 1e-6 <= p[1] and p[2] <= e + 1e-6]
+              for s, e, _ in m["words"]]  # fmt: skip
+    assert inside == [["W", "IY"], ["K", "AO", "L"], ["IH", "T"], ["B", "EH", "R"]]
+    for k in range(rec.n_frames):  # frame t takes the phone covering t * 40 ms
+        lab = next(p[0] for p in m["alignment"]["phones"] if p[1] <= k / 25 < p[2])
+        assert PHONES[rec.phones[k]] == lab
+    store = open_store(out)
+    assert [r.id for r in store.records] == list(SO_GOOD)
+    assert {(r.corpus, r.video) for r in store.records} == {("speechocean762", False)}
+
+
+def test_audio_only_rerun_and_resume(so_prepared, so762):
+    out, rows = so_prepared
+    manifest = (out / MANIFEST).read_bytes()
+    mtime = record_path(out, "0001", SO_GOOD[0]).stat().st_mtime_ns
+    assert prepare_corpus(so762, out, workers=1, progress=False) == rows
+    record_path(out, "0001", SO_GOOD[1]).unlink()  # a lost record: redone, and only it
+    prepare_corpus(so762, out, workers=1, progress=False)
+    assert (out / MANIFEST).read_bytes() == manifest
+    assert record_path(out, "0001", SO_GOOD[0]).stat().st_mtime_ns == mtime
+    assert record_path(out, "0001", SO_GOOD[1]).is_file()
+
+
+def test_generic_audio_folder_through_the_cli(speech_dir, tmp_path, capsys):
+    root = tmp_path / "voices"
+    (root / "anna").mkdir(parents=True)
+    shutil.copy(speech_dir / "arctic_a0009.wav", root / "anna")
+    shutil.copy(speech_dir / "arctic_a0009.txt", root / "anna")
+    for name in ("notext", "empty", "mismatch"):
+        shutil.copy(speech_dir / "arctic_a0009.wav", root / "anna" / f"{name}.wav")
+    (root / "anna" / "empty.txt").write_text(" \n")
+    shutil.copy(speech_dir / "jfk.txt", root / "anna" / "mismatch.txt")
+    (root / "anna" / "broken.wav").write_bytes(b"RIFF\x00\x00")
+    (root / "anna" / "broken.txt").write_text("hello")
+    out = tmp_path / "out"
+    assert main(["prepare", str(root), "-o", str(out), "--format", "folder", "--workers", "1",
+                 "--no-progress", "--report", str(tmp_path / "rep")]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "done: 1  skipped: 4" in printed and "voices (audio only) 1 of 5" in printed
+    rows = {r["id"]: r for r in map(json.loads, (out / MANIFEST).read_text().splitlines())}
+    assert rows["notext"]["reason"] == "no transcript notext.txt or notext.lab beside the audio"
+    assert rows["empty"]["reason"] == "empty.txt: transcript is empty"
+    assert "does not match the audio" in rows["mismatch"]["reason"]
+    assert "broken.wav" in rows["broken"]["reason"] or "cannot read" in rows["broken"]["reason"]
+    rec = load_record(record_path(out, "anna", "arctic_a0009"))
+    assert rec.meta["corpus"] == "voices" and not rec.valid.any()
+    assert rows["arctic_a0009"]["per"] is None  # a folder has no canonical phones
+    # the phones are the reference labelling's 38 (arctic_a0009_phone.lab), as test_align checks
+    from avalips.align import read_lab
+
+    ref = [p.label for p in read_lab(speech_dir / "arctic_a0009_phone.lab").phones]
+    assert [p[0] for p in rec.meta["alignment"]["phones"] if p[0] != "sil"] == [
+        p for p in ref if p != "sil"]  # fmt: skip
+    assert (tmp_path / "rep" / "anna_arctic_a0009.png").is_file()
+
+
+@pytest.mark.slow
+def test_ray_local_audio_only(so_prepared, so762, tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is an optional extra: pip install 'avalips[ray]'")
+    out, _ = so_prepared
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        rows = prepare_corpus(so762, tmp_path / "ray", ray="local", limit=1, progress=False)
+    finally:
+        ray.shutdown()
+    assert [(r["id"], r["status"]) for r in rows] == [(SO_GOOD[0], "ok")]
+    a = load_record(record_path(out, "0001", SO_GOOD[0]))
+    b = load_record(record_path(tmp_path / "ray", "0001", SO_GOOD[0]))
+    np.testing.assert_array_equal(a.phones, b.phones)
+    np.testing.assert_array_equal(a.features, b.features)

@@ -22,8 +22,9 @@ _ARRAYS = ("features", "landmarks", "valid", "phones")
 @dataclass
 class Record:
     """One prepared utterance: ``features [T, 65]`` float32, ``landmarks [T, 68, 2]``
-    float32 pixels (y down, NaN where invalid), ``valid [T]`` bool, ``phones [T]`` int16
-    (ids into ``phonemes.PHONES``), ``meta`` (the record's JSON metadata)."""
+    float32 pixels (y down, NaN where invalid; all NaN in an audio-only record), ``valid [T]``
+    bool, ``phones [T]`` int16 (ids into ``phonemes.PHONES``), ``meta`` (the record's JSON
+    metadata)."""
 
     id: str
     speaker: str
@@ -36,6 +37,18 @@ class Record:
     @property
     def n_frames(self) -> int:
         return len(self.valid)
+
+    @property
+    def corpus(self) -> str:
+        """The corpus's name (``meta.corpus``: "grid", "speechocean762", a folder's name);
+        records of the first stores do not name it and are GRID's."""
+        name = self.meta.get("corpus")
+        return name if isinstance(name, str) and name else "grid"
+
+    @property
+    def video(self) -> bool:
+        """False for an audio-only record (landmarks all NaN, ``valid`` all False)."""
+        return self.meta.get("video", True) is not False
 
 
 def load_record(path: str | Path) -> Record:

@@ -6,6 +6,14 @@ Per utterance: audio features ``[T, 65]`` (step 1), video landmarks ``[T, 68, 2]
 ``OUT/manifest.jsonl`` lists every utterance with its status and reason; ``OUT/store.json``
 holds the store's configuration and tool versions. Layout: docs/internals.md.
 
+**Audio-only corpora** (speechocean762, a folder of audio files with transcripts) give
+records of the same layout so that training reads them unchanged: ``landmarks`` all NaN,
+``valid`` all False, ``meta.video`` false. Every record's meta names its ``corpus``, the
+aligned ``words`` (``[start_s, end_s, word]``) and, where the corpus says, the speaker's
+``gender`` and ``age`` and the corpus's own ``corpus_split``. Where the corpus gives canonical
+phones, each manifest row scores the alignment against them (``phone_errors``,
+``canonical_phones``, ``per``) and the summary totals it.
+
 **Frame counts.** Audio gives ``n_frames(N) = ceil(N / 1000)`` frames, the video one per
 decoded picture. When they differ by at most ``MAX_FRAME_MISMATCH``, both are truncated to the
 shorter (GRID's four 74-frame clips have 2.98 s of audio = 75 audio frames: the last audio
