@@ -295,6 +295,32 @@ def test_obj_nan_vertex_and_bad_face(tmp_path):
     (tmp_path / "b" / "neutral.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
     with pytest.raises(AvalipsError, match=r"neutral\.obj: a face refers to a vertex outside"):
         load_avatar(tmp_path / "b")
+    (tmp_path / "b" / "neutral.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 " + "9" * 20)
+    with pytest.raises(AvalipsError, match=r"neutral\.obj: line 4: .*beyond 2\^31"):
+        load_avatar(tmp_path / "b")  # found by the fuzzer: numpy's int64 overflowed
+
+
+def test_obj_shapes_only_from_regular_files_inside_the_folder(tmp_path):
+    folder = tmp_path / "a"
+    folder.mkdir()
+    (folder / "neutral.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (tmp_path / "outside.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 2 0\n")
+    (folder / "jawOpen.obj").symlink_to(tmp_path / "outside.obj")
+    with pytest.raises(AvalipsError, match=r"jawOpen\.obj: a link that leads out of the avatar"):
+        load_avatar(folder)
+    (folder / "jawOpen.obj").unlink()
+    (folder / "jawOpen.obj").symlink_to("/dev/zero")  # read whole, it would never end
+    with pytest.raises(AvalipsError, match=r"jawOpen\.obj: a link that leads out"):
+        load_avatar(folder)
+    (folder / "jawOpen.obj").unlink()
+    import os
+
+    os.mkfifo(folder / "jawOpen.obj")
+    with pytest.raises(AvalipsError, match=r"jawOpen\.obj: not a regular file"):
+        load_avatar(folder)
+    (folder / "jawOpen.obj").unlink()
+    (folder / "jawOpen.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 2 0\n")
+    assert load_avatar(folder).meshes[0].targets["jawOpen"][2, 1] == 1.0
 
 
 def test_landmark_json_is_validated(tmp_path):

@@ -61,12 +61,14 @@ def read_obj(
                 corner = [int(p.split("/")[0]) for p in parts[1:]]
                 if len(corner) < 3:
                     raise ValueError("a face needs 3 corners")
+                if not all(-(2**31) < c < 2**31 for c in corner):
+                    raise ValueError("a face refers to a vertex beyond 2^31")
                 n = len(verts)
                 corner = [c - 1 if c > 0 else n + c for c in corner]
                 tris += [[corner[0], corner[k], corner[k + 1]] for k in range(1, len(corner) - 1)]
         except ValueError as exc:
             raise AvalipsError(
-                f"{path}: line {lineno}: cannot parse '{line.strip()}' ({exc})"
+                f"{path}: line {lineno}: cannot parse '{line.strip()[:80]}' ({str(exc)[:80]})"
             ) from None
     if not len(verts):
         raise AvalipsError(f"{path}: no vertices")
