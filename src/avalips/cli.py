@@ -111,6 +111,14 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-perturb", action="store_true", help="skip the perturbed playback")
     p.add_argument("--no-video", action="store_true", help="no side-by-side video in the report")
+    v = p.add_argument_group("--voices: the other-voices report (issue 19) into --report DIR")
+    v.add_argument("--voices", action="store_true", help="write DIR/voices.md instead")
+    v.add_argument("--wild", metavar="DIR", help="data/wild clips (default ../shared/data/wild)")
+    v.add_argument("--voices-data", metavar="DIR", help="default ../shared/data/voices")
+    v.add_argument("--so762-store", metavar="DIR", help="speechocean762 store (prepared/so762)")
+    v.add_argument("--sheet-avatar", metavar="GLB", help="contact sheet (default TalkingHead's)")
+    v.add_argument("--per-speaker", type=int, default=8, help="speechocean762 utterances each")
+    v.add_argument("--cache", default=".cache/voices", help="wild clips' landmark cache")
 
 
 def _add_visemes(p: argparse.ArgumentParser) -> None:

@@ -285,7 +285,7 @@ def evaluate(
     """Evaluate ``model`` (and ``compare`` models) with every baseline on a split.
 
     Returns ``{"methods": [MethodResult], "items", "ids", "P", "still", "floor", "latency",
-    "ckpt", "logs", "perturbed", "norms"}``.
+    "ckpt", "logs", "perturbed", "norms", "train_ids", "store"}``.
     """
     from avalips.train import _avatar, _open_store, projection_for, split_ids
 
@@ -396,6 +396,8 @@ def evaluate(
         "avatar": av,
         "vmap": vmap,
         "prepared": str(prepared),
+        "train_ids": train_ids,
+        "store": store,
     }
 
 
@@ -482,8 +484,9 @@ PERTURBATIONS = {
 }
 
 
-def _perturbed(net, ckpt, items, ids, P) -> dict:
-    """Lip error of the model on the split played back perturbed (audio read from the source)."""
+def _perturbed(net, ckpt, items, ids, P, perturbations=None) -> dict:
+    """Lip error of the model on the split played back perturbed (audio read from the source);
+    ``perturbations`` ``{label: (augment.perturb kind, amount)}``, default PERTURBATIONS."""
     from avalips import augment
     from avalips.audio import features, load_audio
 
@@ -498,7 +501,7 @@ def _perturbed(net, ckpt, items, ids, P) -> dict:
         except AvalipsError:
             return {}
     rng = np.random.default_rng(0)
-    for label, (kind, amount) in PERTURBATIONS.items():
+    for label, (kind, amount) in (perturbations or PERTURBATIONS).items():
         errs = []
         for i in ids:
             it = items[i]
@@ -559,6 +562,10 @@ def summary_dict(result: dict) -> dict:
 
 
 def cli_eval(args) -> int:
+    if getattr(args, "voices", False):
+        from avalips.voices import cli_voices
+
+        return cli_voices(args)
     compare = list(getattr(args, "compare", None) or [])
     if args.report and Path(args.report).exists() and not Path(args.report).is_dir():
         raise AvalipsError(f"--report {args.report}: is a file, expected a folder")
