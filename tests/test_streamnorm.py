@@ -159,3 +159,220 @@ def test_parse_and_validation():
         S.StreamNorm(tau_s=1.0, prior_s=2.0)
     with pytest.raises(AvalipsError, match="not KEY=VALUE"):
         S.parse("ema:tau_s")
+
+
+# ---------------------------------------------------------------- in the checkpoint and engines
+
+
+@pytest.fixture(scope="module")
+def speech(speech_dir):
+    from avalips.audio import features, load_audio
+
+    x = load_audio(speech_dir / "arctic_a0009.wav")
+    return x, features(x)
+
+
+SN = S.StreamNorm(tau_s=1.0, prior_s=0.4)
+
+
+def _save(path, sn, feats, delay=1, seed=0):
+    """tiny-random's shape with random weights large enough that alpha follows the input,
+    ``feats``' own normalisation, ``delay`` frames of delay and the stage ``sn``."""
+    import dataclasses
+
+    from avalips.checkpoint import save_checkpoint, tiny_random
+
+    base = tiny_random()
+    rng = np.random.default_rng(seed)
+    tensors = {}
+    for name, t in base.tensors.items():
+        if "running_var" in name:
+            tensors[name] = np.ones_like(t)
+        elif "running_mean" in name:
+            tensors[name] = np.zeros_like(t)
+        else:
+            tensors[name] = rng.normal(0, 1.2 / np.sqrt(max(t.shape[-1], 1)), t.shape).astype(
+                np.float32
+            )
+    cfg = dataclasses.replace(base.config, delay_frames=delay, stream_norm=sn)
+    return save_checkpoint(
+        path,
+        cfg,
+        tensors,
+        viseme_map=base.viseme_map,
+        feature_mean=feats.mean(0),
+        feature_std=feats.std(0) + 1e-3,
+    )
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory, speech):
+    d = tmp_path_factory.mktemp("sn")
+    return _save(d / "sn", SN, speech[1]), _save(d / "plain", None, speech[1])
+
+
+def test_checkpoint_records_the_stage_and_old_checkpoints_load_unchanged(models, tmp_path):
+    import json
+
+    from avalips.checkpoint import load_checkpoint, tiny_random
+
+    sn_ckpt, plain = models
+    cfg_json = json.loads((sn_ckpt.path / "config.json").read_text())
+    assert cfg_json["model"]["stream_norm"] == SN.to_dict()
+    assert load_checkpoint(sn_ckpt.path).config.stream_norm == SN
+    # without the stage the key is absent (not null), as in every checkpoint before it
+    assert "stream_norm" not in json.loads((plain.path / "config.json").read_text())["model"]
+    assert load_checkpoint(plain.path).config.stream_norm is None
+    assert load_checkpoint("default").config.stream_norm is None
+    assert tiny_random().config.stream_norm is None
+    # a bad stage is refused in one line naming the file
+    cfg_json["model"]["stream_norm"] = {"kind": "cmvn"}
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text(json.dumps(cfg_json))
+    (bad / "model.safetensors").write_bytes((sn_ckpt.path / "model.safetensors").read_bytes())
+    with pytest.raises(AvalipsError, match=r"bad/config.json: .*kind 'cmvn' unknown"):
+        load_checkpoint(bad)
+
+
+def test_engine_feeds_the_network_the_stream_normalised_features(models, speech):
+    """Known answer: the engine with the stage equals the torch network fed
+    streamnorm.apply's output (the network's float32 tolerance, test_engine.TOL)."""
+    torch = pytest.importorskip("torch")
+    from avalips.engine import Engine
+    from avalips.model import AvalipsNet
+
+    sn_ckpt, _ = models
+    raw = speech[1]
+    x = (raw - sn_ckpt.feature_mean) / sn_ckpt.feature_std
+    y, _ = S.apply(SN, x)
+    net = AvalipsNet.from_checkpoint(sn_ckpt).eval()
+    with torch.no_grad():
+        want = net(torch.from_numpy(y)[None])[0][0].numpy()
+    assert want.std(axis=0).max() > 0.02  # alpha moves: the match is not trivial
+    got = Engine(sn_ckpt).run(raw)
+    assert np.abs(got - want).max() <= 1e-5
+    # and the stage matters: without it the same weights give other numbers
+    with torch.no_grad():
+        other = net(torch.from_numpy(x.astype(np.float32))[None])[0][0].numpy()
+    assert np.abs(other - want).max() > 0.05
+
+
+def test_engine_streaming_equals_offline(models, speech):
+    from avalips.engine import Engine
+
+    sn_ckpt, _ = models
+    raw = speech[1]
+    eng = Engine(sn_ckpt)
+    want = eng.run(raw)
+    lead, state = eng.lead_in(1)
+    assert len(state) == sn_ckpt.config.conv_layers + 4  # the network's, then k and stats
+    parts, i = [lead[0]], 0
+    rng = np.random.default_rng(1)
+    while i < len(raw):
+        n = int(rng.integers(0, 40))
+        alpha, state = eng.run_stream(raw[i : i + n], state)
+        parts.append(alpha)
+        i += n
+    got = np.concatenate(parts)[: len(raw)]
+    assert np.abs(got - want).max() <= 1e-5
+    # the stage's own state is bit for bit the offline one's
+    x = (raw - eng._mean) * eng._inv_std
+    _, (k, stats) = S.apply(SN, x)
+    assert state[-2][0] == k[0] == len(raw)
+    np.testing.assert_array_equal(state[-1], stats)
+
+
+def test_streamers_batched_and_torch_engine_equal_animate(models, speech):
+    from avalips.inference import BatchedStreamer, Streamer, animate
+
+    sn_ckpt, _ = models
+    x = speech[0]
+    kw = {"model": sn_ckpt, "avatar": None, "silence_gate_db": None}
+    want = animate(x, **kw).weights
+    s = Streamer(25000, **kw)
+    rng = np.random.default_rng(2)
+    got, i = [], 0
+    while i < len(x):
+        n = int(rng.integers(1, 3000))
+        got += s.push(x[i : i + n])
+        i += n
+    got += s.flush()
+    np.testing.assert_allclose(np.stack([f.weights for f in got]), want, atol=1e-5)
+    # two batched streams, the second opened 6 ticks later: each equals its own run
+    bs = BatchedStreamer(25000, **kw)
+    out, pos, sids = {}, {}, []
+    for tick in range(10_000):
+        if tick in (0, 6):
+            sid = bs.open()
+            sids.append(sid)
+            out[sid], pos[sid] = [], 0
+        live = [sid for sid in sids if pos[sid] < len(x)]
+        if not live and tick > 6:
+            break
+        for sid in live:
+            bs.push(sid, x[pos[sid] : pos[sid] + 4000])
+            pos[sid] += 4000
+        for sid, frames in bs.step().items():
+            out[sid] += frames
+    for sid in sids:
+        out[sid] += bs.flush(sid)
+        np.testing.assert_allclose(np.stack([f.weights for f in out[sid]]), want, atol=1e-5)
+    pytest.importorskip("torch")
+    t = animate(x, engine="torch", **kw).weights
+    np.testing.assert_allclose(t, want, atol=1e-5)
+
+
+def test_a_microphone_gain_is_forgotten_after_the_warm_up(models, speech):
+    """A gain g scales every band's power by g²: +2 ln g on c0 and on every log filterbank
+    energy (MFCC 1-12 are DCTs of the log energies: a constant is not in them; centroids
+    are ratios: not either). With the stage (tau 1 s, prior 0.4 s) the offset's trace is
+    c·p_t, p_t = 0.4 · 0.96^(t − 14) = 1.6e-3 at frame 150 (6 s): the weights no longer
+    show it; without the stage they do."""
+    from avalips.engine import Engine
+
+    sn_ckpt, plain = models
+    raw = np.concatenate([speech[1]] * 3)  # ~10 s
+    louder = raw.copy()
+    louder[:, 0] += 2 * np.log(3.0)
+    louder[:, 13:39] += 2 * np.log(3.0)
+    late = slice(150, None)
+    d_sn = np.abs(Engine(sn_ckpt).run(louder) - Engine(sn_ckpt).run(raw))
+    d_plain = np.abs(Engine(plain).run(louder) - Engine(plain).run(raw))
+    assert d_plain[late].max() > 0.05
+    assert d_sn[late].max() < 0.02 * d_plain[late].max()
+
+
+def test_onnx_step_applies_the_stage(models, speech, tmp_path):
+    """The exported step from zeros, the delayed model's lead-in keeping the stage's state
+    (as its metadata says), equals the engine offline: float32 stage against float64, 1e-4."""
+    import json
+
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    from avalips.engine import Engine
+    from avalips.onnx_export import export_onnx
+
+    sn_ckpt, _ = models
+    raw = speech[1][:150]
+    path = export_onnx(sn_ckpt, tmp_path / "m.onnx")
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    meta = sess.get_modelmeta().custom_metadata_map
+    names = json.loads(meta["avalips.state"])
+    assert names[-2:] == ["sn_count", "sn_stats"]
+    assert json.loads(meta["avalips.stream_norm"]) == SN.to_dict()
+    inputs = sess.get_inputs()[1:]
+    state = {n: np.zeros([1, *i.shape[1:]], np.float32) for n, i in zip(names, inputs, strict=True)}
+    got = []
+    mean = sn_ckpt.feature_mean[None].astype(np.float32)
+    for _ in range(sn_ckpt.config.delay_frames):
+        out = sess.run(None, {"features": mean, **state})
+        got.append(out[0][0])
+        new = dict(zip(names, out[1:], strict=True))
+        state = {n: state[n] if n.startswith("sn_") else new[n] for n in names}
+    for row in raw:
+        out = sess.run(None, {"features": row[None], **state})
+        got.append(out[0][0])
+        state = dict(zip(names, out[1:], strict=True))
+    want = Engine(sn_ckpt).run(raw)
+    assert np.abs(np.array(got[: len(raw)]) - want).max() <= 1e-4

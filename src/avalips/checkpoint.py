@@ -4,7 +4,7 @@ A checkpoint is a folder holding ``model.safetensors`` (the weights, float32) an
 ``config.json``::
 
     {"format": "avalips.model", "version": 1,
-     "model": {ModelConfig fields},
+     "model": {ModelConfig fields, "stream_norm": {...} only where the model has one},
      "viseme_map": {VisemeMap dict},
      "feature_mean": [65 floats], "feature_std": [65 floats],
      "avatar": {"name": ..., "sha256": ...},
@@ -35,6 +35,8 @@ import numpy as np
 
 from avalips.errors import AvalipsError
 from avalips.phonemes import DEFAULT_MAP, VisemeMap, load_viseme_map
+from avalips.streamnorm import StreamNorm
+from avalips.streamnorm import parse as parse_stream_norm
 from avalips.timebase import HOP_MS, LOOKAHEAD_MS
 
 FORMAT = "avalips.model"
@@ -64,11 +66,19 @@ class ModelConfig:
     # Frame t is predicted from feature frames <= t - delay_frames only: each frame of delay
     # buys one hop (40 ms) of latency off the 130 ms lookahead. 0 in checkpoints without it.
     delay_frames: int = 0
+    # DESIGN step 1's causal per-stream normalisation (streamnorm.py) on the normalised
+    # features before the network; None (absent from config.json): off, as before it.
+    stream_norm: StreamNorm | None = None
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name == "phoneme_head":
+            if f.name == "stream_norm":
+                if value is not None and not isinstance(value, StreamNorm):
+                    raise AvalipsError(
+                        f"model config: stream_norm must be a StreamNorm, not {value!r}"
+                    )
+            elif f.name == "phoneme_head":
                 if not isinstance(value, bool):
                     raise AvalipsError(
                         f"model config: {f.name} must be true or false, not {value!r}"
@@ -106,7 +116,12 @@ class ModelConfig:
         return LOOKAHEAD_MS - HOP_MS * self.delay_frames
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if self.stream_norm is None:
+            # absent, not null: a checkpoint without the stage reads as before it, and an
+            # avalips that predates the stage refuses one with it (an unknown key)
+            del d["stream_norm"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
@@ -117,6 +132,8 @@ class ModelConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise AvalipsError(f"model config: unknown key(s) {', '.join(unknown)}")
+        if "stream_norm" in d:
+            d = dict(d, stream_norm=parse_stream_norm(d["stream_norm"]))
         return cls(**d)
 
 

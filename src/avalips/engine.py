@@ -7,7 +7,9 @@ LSTM's input projection for all frames at once, so only the LSTM recurrence loop
 
 Streaming state: a tuple ``(conv_0, …, conv_{L-1}, h, c)`` of float32 arrays, batch first,
 laid out as the torch model's (``conv_l [B, k-1, in_l]`` oldest first, ``h, c [B, H]``), so
-streams can be stacked or split along axis 0.
+streams can be stacked or split along axis 0. A model with a per-stream normalisation
+(``config.stream_norm``, streamnorm.py) adds its state at the end: ``(…, h, c, k [B] int64,
+stats [B, 2F] float64)``; it is applied to the normalised features, before the delay.
 
 Delay (``delay_frames = d``, as ``model.AvalipsNet``): ``run`` gives output frame ``t`` from
 feature frames ``<= t - d``. In streaming, :meth:`Engine.lead_in` gives output frames
@@ -22,6 +24,7 @@ import os
 
 import numpy as np
 
+from avalips import streamnorm
 from avalips.checkpoint import BN_EPS, Checkpoint, load_checkpoint
 from avalips.errors import AvalipsError
 
@@ -93,6 +96,8 @@ class Engine:
         self._mean = self.ckpt.feature_mean.astype(np.float32)
         self._inv_std = (1.0 / self.ckpt.feature_std.astype(np.float64)).astype(np.float32)
         self._conv = [_fold_conv(t, layer) for layer in range(cfg.conv_layers)]
+        self._sn = cfg.stream_norm
+        self._n_net = cfg.conv_layers + 2  # the network's part of the state, then streamnorm's
         self._n_in = [cfg.n_features] + [cfg.channels] * (cfg.conv_layers - 1)
         h = cfg.lstm_hidden
         self._hidden = h
@@ -170,12 +175,12 @@ class Engine:
         new_state += [out[n_t][None].copy(), cell[None]]
         return out[1:], tuple(new_state)
 
-    def _conv_block(self, raw: np.ndarray, bufs: list[np.ndarray]) -> np.ndarray:
-        """Normalise, convolve and project ``raw [n, F]``: the LSTM input gates ``[n, 4H]``.
-        ``bufs`` (each layer's last k-1 inputs) is advanced in place."""
-        n = len(raw)
+    def _conv_block(self, x: np.ndarray, bufs: list[np.ndarray]) -> np.ndarray:
+        """Convolve and project the network inputs ``x [n, F]`` (:meth:`_input`'s): the LSTM
+        input gates ``[n, 4H]``. ``bufs`` (each layer's last k-1 inputs) is advanced in place."""
+        n = len(x)
         k = self._k
-        y = (raw - self._mean) * self._inv_std
+        y = x
         for layer, (w, b) in enumerate(self._conv):
             n_in = y.shape[1]
             padded = np.concatenate([bufs[layer], y])  # the last k-1 inputs, then these frames
@@ -223,16 +228,27 @@ class Engine:
 
     def run(self, raw_features: np.ndarray) -> np.ndarray:
         """raw_features [T, n_features] (unnormalised) → alpha [T, C] on the simplex."""
-        h, _ = self._sequence(self._delayed(raw_features), self.init_state(1), "Engine.run")
+        x, _ = self._input(raw_features, None, "Engine.run")
+        h, _ = self._sequence(self._delayed(x), self._net_init(1), "Engine.run")
         return _softmax(h @ self._w_alpha + self._b_alpha)
 
-    def _delayed(self, raw: np.ndarray) -> np.ndarray:
-        """``raw`` shifted right by ``delay_frames`` (the mean in front), length kept."""
+    def _input(self, raw: np.ndarray, sn_state, name: str) -> tuple[np.ndarray, tuple]:
+        """Raw features ``[T, F]`` of one stream → the network's inputs: normalised by the
+        checkpoint's mean and std, then by the stream's own statistics where the model has
+        them (continuing ``sn_state``; None: the stream's start). → (inputs, sn state)."""
+        x = (self._check_raw(raw, 2, name) - self._mean) * self._inv_std
+        if self._sn is None:
+            return x, ()
+        x, sn_state = streamnorm.apply(self._sn, x, sn_state or None)
+        return x, sn_state
+
+    def _delayed(self, x: np.ndarray) -> np.ndarray:
+        """Network inputs ``x`` shifted right by ``delay_frames`` (zeros, the features' mean
+        once normalised, in front), length kept."""
         d = self.delay_frames
         if not d:
-            return raw
-        raw = self._check_raw(raw, 2, "Engine.run")
-        return np.concatenate([np.broadcast_to(self._mean, (d, raw.shape[1])), raw])[: len(raw)]
+            return x
+        return np.concatenate([np.zeros((d, x.shape[1]), np.float32), x])[: len(x)]
 
     def run_stream(self, raw_features: np.ndarray, state: State) -> tuple[np.ndarray, State]:
         """Like ``run`` but continuing a one-stream ``state`` (batch 1): → (alpha [T, C],
@@ -245,34 +261,44 @@ class Engine:
                 a, state = self.step(raw[i : i + 1], state)
                 alpha[i] = a[0]
             return alpha, state
-        h, state = self._sequence(raw_features, state, "Engine.run_stream")
-        return _softmax(h @ self._w_alpha + self._b_alpha), state
+        net, sn = state[: self._n_net], state[self._n_net :]
+        x, sn = self._input(raw_features, sn, "Engine.run_stream")
+        h, net = self._sequence(x, net, "Engine.run_stream")
+        return _softmax(h @ self._w_alpha + self._b_alpha), (*net, *sn)
 
     def phone_probs(self, raw_features: np.ndarray) -> np.ndarray:
         """raw_features [T, n_features] → the phoneme head's probabilities p [T, C]."""
         if self._w_phone is None:
             raise AvalipsError(f"model {self.ckpt.name}: has no phoneme head")
-        raw = self._delayed(raw_features)
-        h, _ = self._sequence(raw, self.init_state(1), "Engine.phone_probs")
+        x, _ = self._input(raw_features, None, "Engine.phone_probs")
+        h, _ = self._sequence(self._delayed(x), self._net_init(1), "Engine.phone_probs")
         return _softmax(h @ self._w_phone + self._b_phone)
 
     # ---------------------------------------------------------------- streaming
 
     def init_state(self, batch: int = 1) -> State:
-        """Zeros: the state before the first frame (forward's left padding)."""
+        """Zeros: the state before the first frame (forward's left padding), and the stream
+        normalisation's start where the model has one."""
+        sn = () if self._sn is None else streamnorm.init_state(self.config.n_features, batch)
+        return (*self._net_init(batch), *sn)
+
+    def _net_init(self, batch: int) -> State:
         k, h = self._k, self._hidden
         bufs = [np.zeros((batch, k - 1, n), np.float32) for n in self._n_in]
         return (*bufs, np.zeros((batch, h), np.float32), np.zeros((batch, h), np.float32))
 
     def lead_in(self, batch: int = 1) -> tuple[np.ndarray, State]:
         """The first ``delay_frames`` outputs ``[B, d, C]`` of every stream and the state
-        after them: where a stream starts (``init_state`` when ``d = 0``)."""
+        after them: where a stream starts (``init_state`` when ``d = 0``). The lead-in's
+        inputs are zeros after all normalisation, as ``run``'s delay padding: they are no
+        frames of the stream and leave its statistics alone."""
         state = self.init_state(batch)
+        net, sn = state[: self._n_net], state[self._n_net :]
         alpha = np.empty((batch, self.delay_frames, self.n_classes), np.float32)
-        mean = np.broadcast_to(self._mean, (batch, self.config.n_features))
+        zeros = np.zeros((batch, self.config.n_features), np.float32)
         for i in range(self.delay_frames):
-            alpha[:, i], state = self.step(mean, state)
-        return alpha, state
+            alpha[:, i], net = self._net_step(zeros, net)
+        return alpha, (*net, *sn)
 
     def step(self, raw: np.ndarray, state: State) -> tuple[np.ndarray, State]:
         """One frame per stream: raw [B, n_features] → (alpha [B, C], new state).
@@ -281,6 +307,14 @@ class Engine:
         """
         raw = self._check_raw(raw, 2, "Engine.step")
         y = (raw - self._mean) * self._inv_std
+        net, sn = state[: self._n_net], state[self._n_net :]
+        if self._sn is not None:
+            y, sn = streamnorm.step(self._sn, y, sn)
+        alpha, net = self._net_step(y, net)
+        return alpha, (*net, *sn)
+
+    def _net_step(self, y: np.ndarray, state: State) -> tuple[np.ndarray, State]:
+        """The network's step on its inputs ``y [B, F]`` (normalised), its state only."""
         n_b = y.shape[0]
         new_state = []
         for (w, b), buf in zip(self._conv, state, strict=False):

@@ -139,7 +139,10 @@ class Animation:
 
 
 class _TorchEngine:
-    """The torch reference network behind the numpy engine's interface (``--engine torch``)."""
+    """The torch reference network behind the numpy engine's interface (``--engine torch``).
+
+    A model's per-stream normalisation (streamnorm.py) runs in numpy here as in the numpy
+    engine; its state follows the network's: ``(*net state, k, stats)``."""
 
     def __init__(self, ckpt) -> None:
         self.torch = require("torch", "train")
@@ -148,26 +151,44 @@ class _TorchEngine:
         self.net = AvalipsNet.from_checkpoint(ckpt).eval()
         self.mean = ckpt.feature_mean.astype(np.float32)
         self.std = ckpt.feature_std.astype(np.float32)
+        self.sn = ckpt.config.stream_norm
+        self._n_net = ckpt.config.conv_layers + 2
 
-    def _norm(self, raw: np.ndarray):
-        return self.torch.from_numpy(((raw - self.mean) / self.std).astype(np.float32))
+    def _norm(self, raw: np.ndarray, sn_state=None, step: bool = False):
+        """Raw features → (the network's inputs as torch, the stream normalisation's state)."""
+        from avalips import streamnorm
+
+        x = ((raw - self.mean) / self.std).astype(np.float32)
+        if self.sn is not None:
+            if step:
+                x, sn_state = streamnorm.step(self.sn, x, sn_state)
+            else:
+                x, sn_state = streamnorm.apply(self.sn, x, sn_state)
+        return self.torch.from_numpy(x), sn_state
+
+    def _sn_init(self, batch: int) -> tuple:
+        from avalips import streamnorm
+
+        return () if self.sn is None else streamnorm.init_state(len(self.mean), batch)
 
     def run(self, raw: np.ndarray) -> np.ndarray:
         with self.torch.no_grad():
-            return self.net(self._norm(raw)[None])[0][0].numpy()
+            return self.net(self._norm(raw)[0][None])[0][0].numpy()
 
     def init_state(self, batch: int = 1):
-        return self.net.init_state(batch)
+        return (*self.net.init_state(batch), *self._sn_init(batch))
 
     def lead_in(self, batch: int = 1):
         with self.torch.no_grad():
             alpha, state = self.net.lead_in(batch)
-        return alpha.numpy(), state
+        return alpha.numpy(), (*state, *self._sn_init(batch))
 
     def step(self, raw: np.ndarray, state):
+        net, sn = tuple(state[: self._n_net]), state[self._n_net :]
+        x, sn = self._norm(raw, sn or None, step=True)
         with self.torch.no_grad():
-            alpha, state = self.net.step(self._norm(raw), state)
-        return alpha.numpy(), state
+            alpha, net = self.net.step(x, net)
+        return alpha.numpy(), (*net, *(sn or ()))
 
     def run_stream(self, raw: np.ndarray, state):
         """``raw [T, F]`` continuing a one-stream ``state``: (alpha [T, C], state), equal to
@@ -180,9 +201,10 @@ class _TorchEngine:
                 out[i] = a[0]
             return out, state
         torch, net = self.torch, self.net
-        *bufs, h, c = state
+        *bufs, h, c = state[: self._n_net]
+        x, sn = self._norm(raw, state[self._n_net :] or None)
         with torch.no_grad():
-            y = self._norm(raw)[None].transpose(1, 2)  # [1, F, T]
+            y = x[None].transpose(1, 2)  # [1, F, T]
             new_bufs = []
             for conv, bn, buf in zip(net.conv, net.bn, bufs, strict=True):
                 padded = torch.cat([buf.transpose(1, 2), y], dim=2)  # the last k-1 inputs first
@@ -190,7 +212,7 @@ class _TorchEngine:
                 y = torch.relu(bn(conv(padded)))
             out, (h, c) = net.lstm(y.transpose(1, 2), (h[None], c[None]))
             alpha = torch.softmax(net.alpha_head(out[0]), dim=-1)
-        return alpha.numpy(), (*[b.contiguous() for b in new_bufs], h[0], c[0])
+        return alpha.numpy(), (*[b.contiguous() for b in new_bufs], h[0], c[0], *(sn or ()))
 
 
 def _viseme_map(vm) -> Any:

@@ -8,6 +8,12 @@ The graph is one frame of ``AvalipsNet.step`` with the checkpoint's normalisatio
 
 ``B`` is dynamic. Feed zeros as the first state, then each step's ``*_out`` back in. The
 model's name, sha256, viseme classes and the timing (fps, lookahead) are in the ONNX metadata.
+
+A model with a per-stream normalisation (streamnorm.py; metadata ``avalips.stream_norm``)
+has two more states at the end, ``sn_count [B, 1]`` (frames seen) and ``sn_stats [B, 2F]``
+(running mean, then running second moment less 1, so that zeros are the start here too).
+A delayed model's lead-in steps are no frames of the stream: keep ``sn_count`` and
+``sn_stats`` as they were through them (feed the other ``*_out`` back as usual).
 """
 
 from __future__ import annotations
@@ -44,22 +50,41 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
     ckpt = load_checkpoint(model)
     net = AvalipsNet.from_checkpoint(ckpt)
 
+    sn = ckpt.config.stream_norm
+    n_f = ckpt.config.n_features
+
     class _Step(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
             self.net = net
             self.register_buffer("mean", torch.from_numpy(ckpt.feature_mean.copy()))
             self.register_buffer("inv_std", torch.from_numpy(1.0 / ckpt.feature_std))
+            # the stage's second moments start at 1 (the training variance): the graph's state
+            # holds them less 1, so that the first state is zeros like every other
+            prior = torch.cat([torch.zeros(n_f), torch.ones(n_f)])[None]
+            self.register_buffer("prior", prior)
 
         def forward(self, features, *state):
-            alpha, new_state = self.net.step((features - self.mean) * self.inv_std, state)
-            return (alpha, *new_state)
+            x = (features - self.mean) * self.inv_std
+            if sn is None:
+                alpha, new_state = self.net.step(x, state)
+                return (alpha, *new_state)
+            from avalips.streamnorm import step_torch
+
+            k, stats = state[-2], state[-1] + self.prior
+            x, k, stats = step_torch(sn, x, k, stats)
+            alpha, new_state = self.net.step(x, state[:-2])
+            return (alpha, *new_state, k, stats - self.prior)
 
     step = _Step().eval()
     names = state_names(ckpt.config.conv_layers)
+    sn_state = ()
+    if sn is not None:
+        names += ["sn_count", "sn_stats"]
+        sn_state = (torch.zeros(1, 1), torch.zeros(1, 2 * n_f))
     inputs = ["features", *names]
     outputs = ["alpha", *[n + "_out" for n in names]]
-    args = (torch.zeros(1, ckpt.config.n_features), *net.init_state(1))
+    args = (torch.zeros(1, n_f), *net.init_state(1), *sn_state)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
     except OSError as exc:
@@ -93,6 +118,8 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
             "avalips.delay_frames": str(ckpt.config.delay_frames),
             "avalips.state": json.dumps(names),
         }
+        if sn is not None:
+            meta["avalips.stream_norm"] = json.dumps(sn.to_dict())
         for key, value in meta.items():
             prop = proto.metadata_props.add()
             prop.key, prop.value = key, value
