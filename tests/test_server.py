@@ -11,7 +11,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import math
+import os
 import socket
 import threading
 import time
@@ -115,9 +117,9 @@ def reference(x, sr, factory=StandIn):
     return frames + s.flush()
 
 
-def stream_sync(url, x, sr, *, output="json", fmt="f32le", chunk=320, token=None):
+def stream_sync(url, x, sr, *, output="json", fmt="f32le", chunk=320, token=None, headers=None):
     """Send everything, then read: returns (ready, frames, end) decoded."""
-    with ws_sync.connect(url, max_size=None) as ws:
+    with ws_sync.connect(url, max_size=None, additional_headers=headers) as ws:
         start = {"type": "start", "sample_rate": sr, "format": fmt, "output": output}
         if token is not None:
             start["token"] = token
@@ -153,6 +155,57 @@ def close_code_of(url, *messages, read_first=False):
                 ws.recv(timeout=10)
         except ConnectionClosed as exc:
             return exc.rcvd.code if exc.rcvd else None, exc.rcvd.reason if exc.rcvd else ""
+
+
+@pytest.fixture()
+def quiet_log(caplog):
+    """The log ``avalips serve`` writes (ours from INFO, websockets' from WARNING, the rest
+    from INFO): after the test, no record may carry a traceback or be an error."""
+    caplog.set_level(logging.INFO)
+    caplog.set_level(logging.WARNING, logger="avalips.server.websockets")
+    yield caplog
+    bad = [
+        f"{r.name} {r.levelname}: {r.getMessage()}"
+        for r in caplog.records
+        if r.exc_info or r.levelno >= logging.ERROR or "Traceback" in r.getMessage()
+    ]
+    assert not bad, bad
+
+
+def raw_http(port: int, request: bytes, source: str = "127.0.0.1") -> bytes:
+    """Send ``request`` bytes as they are (no client library fixing them up); the reply."""
+    with socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(source, 0)) as s:
+        s.sendall(request)
+        reply = b""
+        while chunk := s.recv(65536):
+            reply += chunk
+    return reply
+
+
+def status_of(reply: bytes) -> int:
+    return int(reply.split(b" ", 2)[1])
+
+
+def handshake_as(port: int, host: str, origin: str | None = None, headers=()):
+    """A WebSocket handshake sent to 127.0.0.1:``port`` whose Host (and Origin) are those of
+    another name: what a page at that name sends once its DNS points at this machine."""
+    from websockets.client import ClientProtocol
+    from websockets.typing import Origin
+    from websockets.uri import parse_uri
+
+    proto = ClientProtocol(parse_uri(f"ws://{host}/ws"), origin=Origin(origin) if origin else None)
+    request = proto.connect()
+    for name, value in headers:
+        request.headers[name] = value
+    proto.send_request(request)
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(b"".join(proto.data_to_send()))
+        while proto.state.name == "CONNECTING" and proto.handshake_exc is None:
+            data = sock.recv(65536)
+            if not data:
+                break
+            proto.receive_data(data)
+    return proto.handshake_exc is None and proto.state.name == "OPEN", proto.handshake_exc
 
 
 # ------------------------------------------------------------------------ the protocol
@@ -210,9 +263,10 @@ def test_a_session_can_stream_several_utterances(jfk):
 # ------------------------------------------------------------------------ HTTP side
 
 
-def get(url):
+def get(url, **headers):
     try:
-        with urllib.request.urlopen(url, timeout=10) as r:
+        request = urllib.request.Request(url, headers=headers)
+        with urllib.request.urlopen(request, timeout=10) as r:
             return r.status, r.headers.get("Content-Type"), r.read()
     except urllib.error.HTTPError as exc:
         return exc.code, None, b""
@@ -237,21 +291,37 @@ def test_http_serves_the_viewer_its_scripts_and_the_avatar(tmp_path):
         assert get(base + "/%2e%2e/server.py")[0] == 404
 
 
-def test_token_guards_websocket_and_avatar(jfk, tmp_path):
+def test_token_guards_websocket_and_avatar(jfk, tmp_path, quiet_log):
     with pytest.raises(AvalipsError, match="needs --token"):
         Server(ServerConfig(host="0.0.0.0"), StandIn)
     glb = tmp_path / "face.glb"
     glb.write_bytes(b"glTF")
     with running(token="s3cret", avatar=str(glb)) as srv:
         base = f"http://127.0.0.1:{srv.port}"
-        assert get(base + "/avatar.glb")[0] == 403
-        assert get(base + "/avatar.glb?token=s3cret")[0] == 200
+        assert get(base + "/avatar.glb")[0] == 401
+        assert get(base + "/avatar.glb?token=s3cret")[0] == 401  # never in a URL
+        assert get(base + "/avatar.glb", Authorization="Bearer s3cret")[0] == 200
+        assert get(base + "/avatar.glb", Cookie="x=1; avalips_token=s3cret")[0] == 200
+        assert get(base + "/avatar.glb", Cookie="avalips_token=nope")[0] == 401
+        assert get(base + "/auth")[0] == 401
+        assert get(base + "/auth", Cookie="avalips_token=s3cret")[0] == 204
         assert get(base + "/")[0] == 200  # the page itself is public
         start = {"type": "start", "sample_rate": 16000}
         assert close_code_of(ws_url(srv), json.dumps(start))[0] == 1008
         assert close_code_of(ws_url(srv), json.dumps({**start, "token": "nope"}))[0] == 1008
+        assert close_code_of(ws_url(srv), json.dumps({**start, "token": 7}))[0] == 1008
+        lone = '{"type": "start", "sample_rate": 16000, "token": "\\ud800"}'  # was 1011
+        assert close_code_of(ws_url(srv), lone)[0] == 1008
         _, frames, _ = stream_sync(ws_url(srv), jfk[:16000], 16000, token="s3cret")
         assert len(frames) == 25
+        # the handshake may carry it instead: a header (Python), the viewer's cookie
+        for header in ({"Authorization": "Bearer s3cret"}, {"Cookie": "avalips_token=s3cret"}):
+            _, frames, _ = stream_sync(ws_url(srv), jfk[:16000], 16000, headers=header)
+            assert len(frames) == 25
+        with pytest.raises(Exception, match="401"):
+            ws_sync.connect(ws_url(srv), additional_headers={"Authorization": "Bearer nope"})
+    with running() as srv:  # no token configured: none needed
+        assert get(f"http://127.0.0.1:{srv.port}/auth")[0] == 204
 
 
 def test_foreign_origin_is_refused():
@@ -263,6 +333,64 @@ def test_foreign_origin_is_refused():
             pass
         with ws_sync.connect(url):  # no Origin: not a browser
             pass
+
+
+def test_dns_rebinding_host_is_refused_on_http_and_websocket(tmp_path, quiet_log):
+    """Issue 16 (4): a page at evil.example whose name resolves to 127.0.0.1 sends its own
+    name as Host and Origin; loopback names and the bound address are the only Hosts."""
+    glb = tmp_path / "face.glb"
+    glb.write_bytes(b"glTF")
+    with running(avatar=str(glb)) as srv:
+        port = srv.port
+        evil = f"evil.example:{port}"
+        for path in ("/", "/avatar.glb", "/auth", "/viewer.js"):
+            request = f"GET {path} HTTP/1.1\r\nHost: {evil}\r\nConnection: close\r\n\r\n"
+            assert status_of(raw_http(port, request.encode())) == 403, path
+        opened, exc = handshake_as(port, evil, origin=f"http://{evil}")
+        assert not opened and "403" in str(exc)
+        assert srv.sessions == 0
+        for host in (f"localhost:{port}", f"127.0.0.1:{port}", f"[::1]:{port}", "LOCALHOST"):
+            request = f"GET / HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"
+            assert status_of(raw_http(port, request.encode())) == 200, host
+            assert handshake_as(port, host, origin=f"http://{host}")[0], host
+        two = f"GET / HTTP/1.1\r\nHost: localhost\r\nHost: {evil}\r\n\r\n".encode()
+        assert status_of(raw_http(port, two)) == 400
+    with running(allowed_hosts=["avatar.lan"]) as srv:
+        request = f"GET / HTTP/1.1\r\nHost: avatar.lan:{srv.port}\r\nConnection: close\r\n\r\n"
+        assert status_of(raw_http(srv.port, request.encode())) == 200
+    with running(token="s3cret", avatar=str(glb)) as srv:
+        # with a token any Host may load the page (a LAN name, a proxy); what matters needs it
+        port, evil = srv.port, f"evil.example:{srv.port}"
+        get_page = f"GET / HTTP/1.1\r\nHost: {evil}\r\nConnection: close\r\n\r\n"
+        assert status_of(raw_http(port, get_page.encode())) == 200
+        get_glb = f"GET /avatar.glb HTTP/1.1\r\nHost: {evil}\r\nConnection: close\r\n\r\n"
+        assert status_of(raw_http(port, get_glb.encode())) == 401
+        with ws_sync.connect(
+            ws_url(srv), additional_headers={"Origin": f"http://127.0.0.1:{port}"}
+        ) as ws:
+            ws.send(START)  # no token: the page's session is refused
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+            assert closed.value.rcvd.code == 1008
+
+
+@pytest.mark.parametrize(
+    "path, code",
+    [
+        ("/" + "a" * 300, 404),  # longer than a file name may be (ENAMETOOLONG)
+        ("/" + "a/" * 200 + "b", 404),
+        ("/" + "a" * 2000, 414),
+        ("/a\x00b.js", 400),  # a raw NUL byte in the request line
+        ("/a%00b.js", 404),  # percent-encoded: a name, never decoded into a path
+        ("//[oops/x", 400),  # urlsplit: invalid IPv6 URL
+        ("/..%2f..%2fetc/passwd", 404),
+    ],
+)
+def test_hostile_http_paths_are_4xx_without_traceback(path, code, quiet_log):
+    with running() as srv:
+        request = f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+        reply = raw_http(srv.port, request.encode("latin-1"))
+        assert status_of(reply) == code, reply[:200]
 
 
 # ------------------------------------------------------------------------ bad input
@@ -280,14 +408,30 @@ BAD = {
     "unknown output": (['{"type": "start", "sample_rate": 16000, "output": "xml"}'], 4003),
     "half a sample": ([START, b"\x00" * 6], 1003),
     "NaN samples": ([START, np.full(320, np.nan, "<f4").tobytes()], 1003),
-    "oversize frame": ([START, b"\x00" * (64 * 1024 + 4)], 1009),
+    "oversize frame": ([START, b"\x00" * (256 * 1024 + 4)], 1009),
     "end before start": (['{"type": "end"}'], 4000),
     "second start": ([START, START], 4000),
+    # issue 16 (9): these gave 1011 and a logged traceback
+    "sample rate Infinity": (['{"type": "start", "sample_rate": Infinity}'], 4002),
+    "sample rate NaN": (['{"type": "start", "sample_rate": NaN}'], 4002),
+    "sample rate 1e400": (['{"type": "start", "sample_rate": 1e400}'], 4002),
+    "sample rate 16000.5": (['{"type": "start", "sample_rate": 16000.5}'], 4002),
+    "sample rate true": (['{"type": "start", "sample_rate": true}'], 4002),
+    "format a list": (['{"type": "start", "sample_rate": 16000, "format": ["f32le"]}'], 4003),
+    "format a dict": (['{"type": "start", "sample_rate": 16000, "format": {"a": 1}}'], 4003),
+    "output a list": (['{"type": "start", "sample_rate": 16000, "output": []}'], 4003),
+    "100 000-deep JSON": (["[" * 100_000 + "]" * 100_000], 4000),
+    "2 000-deep JSON": (['{"type": "start", "x": ' + "[" * 2000 + "]" * 2000 + "}"], 4000),
+    "type a list": (['{"type": ["start"]}'], 4000),
+    "non-ASCII format": (
+        ['{"type": "start", "sample_rate": 16000, "format": "' + "é" * 200 + '"}'],
+        4003,
+    ),
 }
 
 
-def test_bad_input_gets_its_close_code_and_others_keep_streaming(jfk):
-    with running(max_message_bytes=64 * 1024) as srv:
+def test_bad_input_gets_its_close_code_and_others_keep_streaming(jfk, quiet_log):
+    with running(max_message_bytes=256 * 1024) as srv:
         url = ws_url(srv)
         result = {}
         good = threading.Thread(
@@ -302,21 +446,22 @@ def test_bad_input_gets_its_close_code_and_others_keep_streaming(jfk):
             assert reason or code == 1009, name  # each close says what was wrong
         good.join(60)
         assert len(result["good"][1]) == 75
-        assert srv.closes[4000] >= 4 and srv.closes[1003] == 2
+        assert srv.closes[4000] >= 4 and srv.closes[1003] == 2 and srv.closes[1011] == 0
         _, frames, _ = stream_sync(url, jfk[:16000], 16000)  # still serving
         assert len(frames) == 25
 
 
 def test_idle_client_is_closed_with_4004():
-    with running(idle_timeout=0.3) as srv:
-        t0 = time.monotonic()
-        code, reason = close_code_of(ws_url(srv))
-        assert code == 4004 and "idle" in reason and time.monotonic() - t0 < 5
+    with running(idle_timeout=0.3, start_timeout=0.3) as srv:
+        code, reason = close_code_of(ws_url(srv), START, read_first=True)
+        assert (code, reason) == (4004, "idle for 0.3 s")
+        code, reason = close_code_of(ws_url(srv))  # connected, never started
+        assert (code, reason) == (4004, "no start message within 0.3 s")
 
 
 def test_streamer_failure_closes_that_session_only(jfk):
     def factory(rate):
-        return StandIn(rate, fail_after=2)
+        return StandIn(rate, fail_after=0)  # a tick may take all five chunks in one push
 
     with running(factory) as srv:
         code, _ = close_code_of(ws_url(srv), START, *[c.tobytes() for c in chunks(jfk, 320)[:5]])
@@ -436,6 +581,158 @@ def test_sessions_beyond_the_limit_get_1013(jfk):
         assert len(stream_sync(ws_url(srv), jfk[:16000], 16000)[1]) == 25
 
 
+# ------------------------------------------------------------------------ hostile clients
+
+
+def _idle_sockets(port: int, n: int, source: str = "127.0.0.1", stack=None):
+    """``n`` TCP connections that never send a byte."""
+    socks = []
+    for _ in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(source, 0))
+        socks.append(stack.enter_context(s) if stack else s)
+    return socks
+
+
+def _wait_for(predicate, seconds: float = 10.0) -> bool:
+    deadline = time.monotonic() + seconds
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return predicate()
+
+
+def test_unauthenticated_sockets_cannot_take_the_slots(jfk, quiet_log):
+    """Issue 16 (5): 20 sockets that never send start (or send a wrong token) used to hold
+    the 20 slots for 30 s, and the real client got 1013. A slot is taken only by a start
+    that carries the token (or a handshake that did), within start_timeout."""
+    with running(token="T", max_sessions=2, start_timeout=1.0) as srv, contextlib.ExitStack() as st:
+        waiting = [st.enter_context(ws_sync.connect(ws_url(srv))) for _ in range(20)]
+        for ws in waiting[:5]:
+            ws.send(json.dumps({"type": "start", "sample_rate": 16000, "token": "wrong"}))
+        _idle_sockets(srv.port, 10, stack=st)  # not even an HTTP request
+        assert srv.sessions == 0
+        # the real client is served at once, the slots are all free
+        _, frames, _ = stream_sync(ws_url(srv), jfk[:16000], 16000, token="T")
+        assert len(frames) == 25
+        codes = []
+        for ws in waiting:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+            codes.append(closed.value.rcvd.code)
+        assert codes == [1008] * 5 + [4004] * 15
+        assert _wait_for(lambda: srv.connections == 0)  # the silent TCP ones are dropped too
+        # the slot count itself still holds for clients that did authenticate
+        held = [st.enter_context(ws_sync.connect(ws_url(srv))) for _ in range(2)]
+        for ws in held:
+            ws.send(json.dumps({"type": "start", "sample_rate": 16000, "token": "T"}))
+            assert json.loads(ws.recv(timeout=10))["type"] == "ready"
+        code, _ = close_code_of(
+            ws_url(srv), json.dumps({"type": "start", "sample_rate": 8000, "token": "T"})
+        )
+        assert code == 1013
+
+
+def test_connection_caps_close_the_oldest_waiting_socket_not_the_new_client(quiet_log):
+    """Issue 16 (7): idle sockets beyond a cap close the oldest idle one (of that address,
+    or of the busiest address for the total cap), so the next client is always let in;
+    sessions are never closed for it."""
+    cfg = {"max_connections": 12, "max_connections_per_address": 6, "start_timeout": 30.0}
+    with running(**cfg) as srv, contextlib.ExitStack() as st:
+        held = st.enter_context(ws_sync.connect(ws_url(srv)))
+        held.send(START)
+        assert json.loads(held.recv(timeout=10))["type"] == "ready"
+        _idle_sockets(srv.port, 40, source="127.0.0.2", stack=st)
+        assert _wait_for(lambda: srv._conns._count.get("127.0.0.2") == 6)
+        _idle_sockets(srv.port, 10, source="127.0.0.3", stack=st)
+        _idle_sockets(srv.port, 10, source="127.0.0.4", stack=st)
+        assert _wait_for(lambda: srv.connections == 12)
+        counts = dict(srv._conns._count)
+        assert max(counts.values()) <= 6 and counts["127.0.0.1"] == 1, counts
+        reply = raw_http(
+            srv.port, b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+        )
+        assert status_of(reply) == 200
+        held.send(np.zeros(16000, "<f4").tobytes())  # the session was never a candidate
+        assert isinstance(held.recv(timeout=10), str)
+        assert srv.connections <= 12
+        warnings = [r for r in quiet_log.records if "connection cap" in r.getMessage()]
+        assert len(warnings) == 1  # one line however many were closed
+
+
+def test_connection_cap_follows_the_file_descriptor_limit():
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (256, hard))
+    try:
+        srv = Server(ServerConfig(port=0), StandIn)
+        in_use = len(os.listdir("/proc/self/fd"))
+        assert srv.max_connections <= 256 - in_use - 32
+        assert srv.max_connections > 256 - in_use - 3 * 32 - 32 - 4
+        resource.setrlimit(resource.RLIMIT_NOFILE, (in_use + 40, hard))
+        with pytest.raises(AvalipsError, match="ulimit -n"):
+            Server(ServerConfig(port=0), StandIn)
+    finally:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
+
+def test_a_session_too_far_ahead_of_real_time_is_closed_with_4006(jfk, quiet_log):
+    with running(max_ahead_s=2.0) as srv:
+        with ws_sync.connect(ws_url(srv)) as ws:
+            ws.send(json.dumps({"type": "start", "sample_rate": 16000}))
+            assert json.loads(ws.recv(timeout=10))["max_ahead_s"] == 2.0
+            ws.send(jfk[:16000].tobytes())  # 1 s: fine
+            ws.send(jfk[16000:40000].tobytes())  # 2.5 s in at t ~ 0: too far ahead
+            with pytest.raises(ConnectionClosed) as closed:
+                while True:
+                    ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 4006 and "ahead of real time" in closed.value.rcvd.reason
+        assert srv.closes[4006] == 1
+        # audio sent no faster than real time is never too far ahead
+        with ws_sync.connect(ws_url(srv)) as ws:
+            ws.send(json.dumps({"type": "start", "sample_rate": 16000}))
+            ws.recv(timeout=10)
+            for c in chunks(jfk[:48000], 8000):
+                ws.send(c.tobytes())
+                time.sleep(0.5)
+            ws.send('{"type": "end"}')
+            msgs = [ws.recv(timeout=10) for _ in range(76)]
+        assert json.loads(msgs[-1]) == {"type": "end", "frames": 75}
+
+
+class _PlanFeed:
+    def __init__(self, lane, key, queued_s, served_s, rate=16000):
+        from avalips.server import _Feed
+
+        feed = _Feed(rate, None, None, now=100.0)
+        feed.chunks.append(np.zeros(int(queued_s * rate), np.float32))
+        feed.queued = int(queued_s * rate)
+        feed.served = int(served_s * rate)
+        lane._feeds[key] = feed
+
+
+def test_each_tick_serves_live_streams_first_and_bounds_the_floods():
+    """Issue 16 (6): every session got 0.2 s of audio per tick however small a live client's
+    chunks were, so 20 flooders took 20 x 0.2 s per tick. Now (at t = 10 s into the streams):
+    the live stream (served 9.98 s) gets all it has; 20 flooders 30 s ahead share SPARE_S,
+    the least ahead first; one that paused is owed at most MAX_CREDIT_S."""
+    from avalips.server import _Lane
+
+    lane = _Lane(loop=None, factory=StandIn)
+    _PlanFeed(lane, 1, queued_s=0.02, served_s=9.98)  # live: behind real time
+    for k in range(20):
+        _PlanFeed(lane, 100 + k, queued_s=16.0, served_s=40.0 + k)  # floods, ahead
+    _PlanFeed(lane, 2, queued_s=5.0, served_s=0.0)  # sent nothing for 10 s, then a file
+    plan = dict(lane._plan(now=110.0))
+    assert len(plan[1]) == 320  # all of the live stream's 20 ms
+    assert len(plan[2]) == int(_Lane.SLICE_S * 16000)  # due: one slice
+    floods = {k: len(x) for k, x in plan.items() if k >= 100}
+    assert sum(floods.values()) == int(_Lane.SPARE_S * 16000)
+    assert sorted(floods) == [100, 101]  # least ahead first
+    paused = lane._feeds[2]  # its clock moved up: it is owed MAX_CREDIT_S, not 10 s
+    assert paused.t0 == pytest.approx(110.0 - _Lane.MAX_CREDIT_S)
+    assert paused.served / 16000 - (110.0 - paused.t0) == pytest.approx(0.2 - _Lane.MAX_CREDIT_S)
+
+
 # ------------------------------------------------------------------------ the real streamer
 
 
@@ -525,8 +822,8 @@ def test_cli_bad_settings_are_one_line_before_serving(capsys, extra, named):
 
 
 def test_a_flooding_session_does_not_starve_a_small_one(jfk):
-    """Sessions take turns per message: 1 s of audio finishes long before a 60 s flood does."""
-    flood = np.tile(jfk, 20)
+    """Scheduling by audio time: 1 s of audio finishes long before a 36 s flood does."""
+    flood = np.tile(jfk, 12)  # 36 s: within max_ahead_s (60 s)
 
     async def flooder(url, done):
         async with ws_async.connect(url) as ws:

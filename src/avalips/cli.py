@@ -148,6 +148,8 @@ def _add_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--idle-timeout", type=float, help="seconds without a message (default 30)")
     p.add_argument("--workers", type=int, help="compute threads (default 0: on the event loop)")
     p.add_argument("--allow-origin", action="append", metavar="URL", help="extra browser origin")
+    p.add_argument("--allow-host", action="append", metavar="NAME", help="extra Host name")
+    p.add_argument("--max-connections", type=int, help="open connections (default 1024)")
 
 
 # name: (module owning cli_<name>, help, argument builder)

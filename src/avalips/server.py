@@ -1,14 +1,20 @@
 """The live server: PCM in over a WebSocket, viseme weights out as the streamer emits them.
 
 One port serves both the WebSocket route ``/ws`` and, over plain HTTP, the browser viewer
-(``/``), its scripts and the avatar file (``/avatar.glb``). Each WebSocket session owns one
-stream of an :class:`avalips.inference.BatchedStreamer` on a compute thread (a
-:class:`_Lane`): each tick of that thread takes the one pending message of every session
-that has one, analyses them, and steps all their networks in one batched call, then hands
-the frames back to the event loop in one wake-up. A session has at most one message in
-flight, so a session streaming faster than real time takes turns with the others instead of
-stalling them. The protocol, the binary frame layout and the close codes are in
-docs/server.md; the numbers below are their defaults.
+(``/``), its scripts and the avatar file (``/avatar.glb``). Before a connection becomes a
+session it passes the Host rule (loopback names and the bound address, any Host only when
+the server has a token), the connection caps (in all and per client address), the token
+(an ``Authorization: Bearer`` header, the viewer's cookie, or the ``start`` message) and
+the start deadline; only then does it take one of ``max_sessions`` slots.
+
+Each session owns one stream of an :class:`avalips.inference.BatchedStreamer` on a compute
+lane (a :class:`_Lane`). The session's reader queues the audio it receives; each tick of
+the lane takes from every stream the audio it is due by audio time (a stream less than
+``DUE_LEAD_S`` ahead of real time gets its slice first; streams further ahead share what
+is left of the tick's budget, least ahead first), analyses it, steps all the networks in
+one batched call and hands each session its frames. A session that runs more than
+``max_ahead_s`` ahead of real time is closed. The protocol, the limits and the close codes
+are in docs/server.md; the numbers below are their defaults.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import ctypes
 import functools
 import hmac
 import importlib.resources
@@ -25,7 +32,9 @@ import json
 import logging
 import math
 import mimetypes
+import os
 import signal
+import socket
 import struct
 import sys
 import threading
@@ -33,7 +42,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import unquote, urlsplit
 
 import numpy as np
 
@@ -43,11 +52,18 @@ from avalips.timebase import FPS, LOOKAHEAD_MS
 log = logging.getLogger("avalips.server")
 
 WS_PATH = "/ws"
+AUTH_PATH = "/auth"  # 204 when the request carries the token (or none is needed), else 401
+TOKEN_COOKIE = "avalips_token"  # the viewer's cookie (set in the page, never in a URL)
 FORMATS = {"f32le": np.dtype("<f4"), "s16le": np.dtype("<i2")}
 OUTPUTS = ("json", "binary")
 MIN_SAMPLE_RATE = 8_000
 MAX_SAMPLE_RATE = 96_000
 FRAME_HEADER = struct.Struct("<If")  # binary frame: uint32 index, float32 time_s, then K float32
+MAX_CONTROL_CHARS = 4096  # a text (control) message; a start header is ~150 bytes
+MAX_PATH_CHARS = 1024  # an HTTP request path
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+BACKLOG = 32  # the listen queue; asyncio accepts up to this many at once, before any check
+FD_RESERVE = 32  # file descriptors kept for everything but connections (files, the model)
 
 # Close codes (RFC 6455 ones, then ours from 4000; docs/server.md lists them).
 CLOSE_NORMAL = 1000
@@ -61,8 +77,9 @@ CLOSE_BAD_MESSAGE = 4000  # text that is not a valid JSON control message
 CLOSE_AUDIO_BEFORE_START = 4001  # binary audio before the start message
 CLOSE_BAD_SAMPLE_RATE = 4002  # sample_rate missing or outside [MIN, MAX]
 CLOSE_BAD_FORMAT = 4003  # format or output not one of FORMATS / OUTPUTS
-CLOSE_IDLE = 4004  # nothing received for idle_timeout seconds
+CLOSE_IDLE = 4004  # nothing received for idle_timeout seconds, or no start in start_timeout
 CLOSE_SLOW_READER = 4005  # the client stopped reading its frames
+CLOSE_TOO_FAR_AHEAD = 4006  # audio more than max_ahead_s ahead of real time
 
 
 @dataclass
@@ -77,11 +94,16 @@ class ServerConfig:
     max_sessions: int = 200
     max_message_bytes: int = 1 << 20  # 1 MiB: ~16 s of 16 kHz float32
     idle_timeout: float = 30.0  # seconds without a message before the session is closed
+    start_timeout: float = 5.0  # seconds from connecting to a valid start message
     send_timeout: float = 5.0  # seconds a full send queue may stay full (client not reading)
-    send_queue: int = 512  # frames queued per session before the sender is waited on
+    send_queue: int = 512  # frames queued per session before its audio is no longer read
+    max_ahead_s: float = 60.0  # how far a session's audio may run ahead of real time
+    max_connections: int = 1024  # open TCP connections (also kept under the fd limit)
+    max_connections_per_address: int = 256  # open TCP connections from one client address
     workers: int = 0  # compute threads (0: compute on the event loop, fastest under the GIL)
     close_timeout: float = 2.0  # seconds to wait for a closing handshake before dropping
     allowed_origins: list[str] = field(default_factory=list)  # besides this server's own
+    allowed_hosts: list[str] = field(default_factory=list)  # Host names besides loopback
 
     def check(self) -> None:
         """Refuse settings that would expose the server or cannot work."""
@@ -93,8 +115,18 @@ class ServerConfig:
             raise AvalipsError(f"--port {self.port}: must be 0..65535")
         if self.max_sessions < 1:
             raise AvalipsError(f"--max-sessions {self.max_sessions}: must be at least 1")
-        if self.idle_timeout <= 0:
-            raise AvalipsError(f"--idle-timeout {self.idle_timeout}: must be positive")
+        if self.max_connections < 1:
+            raise AvalipsError(f"--max-connections {self.max_connections}: must be at least 1")
+        if self.max_connections_per_address < 1:
+            raise AvalipsError(
+                f"--max-connections-per-address {self.max_connections_per_address}:"
+                " must be at least 1"
+            )
+        for name in ("idle_timeout", "start_timeout", "send_timeout", "max_ahead_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                flag = "--" + name.removesuffix("_s").replace("_", "-")
+                raise AvalipsError(f"{flag} {value}: must be a positive number of seconds")
         if self.workers < 0:
             raise AvalipsError(f"--workers {self.workers}: must be 0 or more")
 
@@ -104,31 +136,70 @@ class _SessionError(Exception):
 
     def __init__(self, code: int, reason: str) -> None:
         super().__init__(reason)
-        self.code, self.reason = code, reason[:120]  # a close reason holds 123 bytes
+        self.code, self.reason = code, _close_reason(reason)
+
+
+def _close_reason(reason: str) -> str:
+    """``reason`` cut to the 123 UTF-8 bytes a close frame holds (a client's text in a repr
+    can be non-ASCII, and websockets refuses a longer reason)."""
+    data = reason.encode("utf-8", "replace")
+    return reason if len(data) <= 123 else data[:120].decode("utf-8", "ignore") + "..."
 
 
 StreamerFactory = Callable[[int], object]  # sample_rate -> object with push/flush/shapes
 
 
-class _Lane:
-    """One compute lane serving many sessions' streams, a tick at a time.
+class _Feed:
+    """One stream's queued audio in a lane, and how far its serving runs ahead of real time."""
 
-    The event loop queues jobs (``open``, ``push``, ``flush``, ``close``; each session has at
-    most one in flight) and awaits their futures. Each tick runs every queued job, then, in
-    batched mode, one :meth:`BatchedStreamer.step` for all the streams pushed, and resolves
-    the tick's futures. A push is fed at most ``SLICE_S`` of audio per tick (the rest waits
-    for the next ticks), so one session's huge message cannot hold up the others' frames.
-    A job that raises fails only its own session (its stream is dropped); a failed batched
-    step fails the sessions of that tick. ``factory`` set: one streamer per session
-    instead, run one by one.
+    __slots__ = ("rate", "handle", "chunks", "queued", "served", "t0", "deliver", "flushing")
+
+    def __init__(self, rate: int, handle, deliver, now: float) -> None:
+        self.rate, self.handle, self.deliver = rate, handle, deliver
+        self.chunks: collections.deque[np.ndarray] = collections.deque()
+        self.queued = 0  # samples waiting
+        self.served = 0  # samples handed to the streamer
+        self.t0 = now  # real time of sample 0 (moved up so no stream banks credit)
+        self.flushing = None  # the future of an end waiting for the queue to empty
+
+    def take(self, n: int) -> np.ndarray:
+        parts, got = [], 0
+        while self.chunks and got < n:
+            c = self.chunks.popleft()
+            if got + len(c) > n:
+                c, rest = c[: n - got], c[n - got :]
+                self.chunks.appendleft(rest)
+            parts.append(c)
+            got += len(c)
+        self.queued -= got
+        self.served += got
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+class _Lane:
+    """One compute lane serving many sessions' streams, a tick at a time, by audio time.
+
+    Sessions queue audio with :meth:`feed` (never waiting) and get their frames through the
+    ``deliver(frames, exc)`` callback they opened the stream with, on the event loop. Each
+    tick: first the streams *due* (served less than ``DUE_LEAD_S`` ahead of real time: a live
+    client always is) get up to ``SLICE_S`` of their queued audio each; then the streams
+    ahead of real time (a file or a flood) share ``SPARE_S`` of audio in all, least ahead
+    first, ``SLICE_S`` at most each. So a tick's work is bounded by what the live streams
+    need plus ``SPARE_S``, however much a flooder has queued, and ticks follow each other as
+    long as audio is queued. A stream that sent nothing for a while is not owed more than
+    ``MAX_CREDIT_S``. A stream that fails ends only its own session; a failed batched step
+    fails the sessions of that tick. ``factory`` set: one streamer per session instead.
 
     ``threaded`` False (the default): ticks run on the event loop itself, scheduled with
-    ``call_soon`` when a job arrives, so the jobs that arrive during one loop pass share a
-    tick, and no GIL handoff or cross-thread wake-up is paid per message. True: on a thread
-    of their own, results handed back with one ``call_soon_threadsafe`` per tick.
+    ``call_soon``, so audio that arrives during one loop pass shares a tick and no GIL
+    handoff is paid. True: on a thread of their own, results handed back with one
+    ``call_soon_threadsafe`` per tick.
     """
 
+    DUE_LEAD_S = 0.5
     SLICE_S = 0.2
+    SPARE_S = 0.4
+    MAX_CREDIT_S = 1.0
 
     def __init__(
         self,
@@ -141,148 +212,221 @@ class _Lane:
     ):
         self._loop, self._batched, self._factory = loop, batched, factory
         self._info = info  # (shapes, lookahead_ms) of the batched streams
-        self._jobs: list = []
-        self._wake = threading.Condition()
-        self._streams: dict[int, object] = {}  # key -> Streamer, or BatchedStreamer id
-        self._rates: dict[int, int] = {}
-        self._carry: dict[int, list] = {}  # frames not yet handed to their session
+        self._jobs: list = []  # (kind, key, arg, future): open, flush, close
+        self._feeds: dict[int, _Feed] = {}
+        self._wake = threading.Condition()  # guards _jobs and the feeds' queues
         self._stopping = False
         self._scheduled = False
+        self._fed = False  # audio was queued since the compute thread last looked
         self.sessions = 0  # sessions assigned (for picking the least loaded lane)
         self._thread = None
         if threaded:
             self._thread = threading.Thread(target=self._run, name="avalips-compute", daemon=True)
             self._thread.start()
 
-    def call(self, kind: str, key: int, arg=None) -> asyncio.Future:
-        future = self._loop.create_future()
-        self.submit(kind, key, arg, future)
-        return future
+    # ------------------------------------------------------------ the event loop's side
 
-    def submit(self, kind: str, key: int, arg=None, future=None) -> None:
-        self._queue([(kind, key, arg, future)])
+    def open(self, key: int, rate: int, deliver) -> asyncio.Future:
+        """Open stream ``key``; resolves to (shapes, lookahead_ms)."""
+        return self._job("open", key, (rate, deliver))
 
-    def _queue(self, jobs: list, first: bool = False) -> None:
-        if self._thread is None:
-            self._jobs = jobs + self._jobs if first else self._jobs + jobs
-            if not self._scheduled and not self._stopping:
-                self._scheduled = True
-                self._loop.call_soon(self._run_inline)
-            return
+    def feed(self, key: int, samples: np.ndarray) -> None:
         with self._wake:
-            self._jobs = jobs + self._jobs if first else self._jobs + jobs
-            self._wake.notify()
+            feed = self._feeds.get(key)
+            if feed is None or not len(samples):
+                return
+            feed.chunks.append(samples)
+            feed.queued += len(samples)
+            self._fed = True
+            self._kick()
+
+    def queued(self, key: int) -> int:
+        """Samples of stream ``key`` not yet handed to its streamer."""
+        feed = self._feeds.get(key)
+        return 0 if feed is None else feed.queued
+
+    def flush(self, key: int) -> asyncio.Future:
+        """End stream ``key`` once its queued audio is in; resolves to its last frames."""
+        return self._job("flush", key)
+
+    def close(self, key: int) -> None:
+        """Drop stream ``key`` and whatever it has queued."""
+        with self._wake:
+            self._jobs.append(("close", key, None, None))
+            self._kick()
 
     def stop(self) -> None:
         with self._wake:
             self._stopping = True
             self._wake.notify()
 
+    def _job(self, kind: str, key: int, arg=None) -> asyncio.Future:
+        future = self._loop.create_future()
+        with self._wake:
+            self._jobs.append((kind, key, arg, future))
+            self._kick()
+        return future
+
+    def _kick(self) -> None:  # with self._wake held
+        if self._thread is not None:
+            self._wake.notify()
+        elif not self._scheduled and not self._stopping:
+            self._scheduled = True
+            self._loop.call_soon(self._run_inline)
+
     def _run_inline(self) -> None:
         self._scheduled = False
-        jobs, self._jobs = self._jobs, []
-        _resolve(self._tick(jobs))
+        results, more = self._tick()
+        _resolve(results)
+        if more:
+            with self._wake:
+                self._kick()
+
+    # ------------------------------------------------------------ the compute side
 
     def _run(self) -> None:
+        more = False
         while True:
             with self._wake:
-                while not self._jobs and not self._stopping:
+                while not (more or self._jobs or self._fed or self._stopping):
                     self._wake.wait()
-                if not self._jobs:
+                if self._stopping:
                     return
-                jobs, self._jobs = self._jobs, []
-            results = self._tick(jobs)
+                self._fed = False
+            results, more = self._tick()
             try:
                 self._loop.call_soon_threadsafe(_resolve, results)
             except RuntimeError:  # the loop is closed: nobody waits any more
                 return
 
-    def _tick(self, jobs: list) -> list:
-        """Run ``jobs``; returns ``[future, exception, value]`` of those that are done."""
-        results, pushed, later = [], {}, []
+    def _tick(self) -> tuple[list, bool]:
+        """One tick; returns the callbacks for the loop and whether audio is still queued."""
+        results: list = []  # (callable, args) to run on the event loop
+        with self._wake:
+            jobs, self._jobs = self._jobs, []
         for kind, key, arg, future in jobs:
-            rest = None
-            if kind == "push" and key in self._rates:
-                n = int(self.SLICE_S * self._rates[key])
-                if len(arg) > n:
-                    arg, rest = arg[:n], arg[n:]
+            if kind == "flush" and key in self._feeds:
+                self._feeds[key].flushing = future  # once its queued audio is in
+                continue
             try:
                 value = getattr(self, "_" + kind)(key, arg)
             except Exception as exc:
                 self._drop(key)
-                results.append([future, exc, None])
-                continue
-            if kind != "push":
-                results.append([future, None, value])
-                continue
-            self._carry.setdefault(key, []).extend(value)
-            pushed[key] = (future, rest)
-        if pushed and self._batched is not None:
+                results.append((_settle, (future, exc, None)))
+            else:
+                results.append((_settle, (future, None, value)))
+        with self._wake:
+            plan = self._plan(time.monotonic())
+        frames: dict[int, list] = {}
+        failed: dict[int, Exception] = {}
+        for key, samples in plan:
+            try:
+                got = self._push(key, samples)
+            except Exception as exc:
+                failed[key] = exc
+            else:
+                frames.setdefault(key, []).extend(got)
+        if self._batched is not None and len(failed) < len(plan):
             try:
                 out = self._batched.step()
             except Exception as exc:
-                for key, (future, _) in pushed.items():
-                    self._drop(key)
-                    results.append([future, exc, None])
-                pushed = {}
+                failed.update({key: exc for key, _ in plan})
             else:
-                keys = {bid: key for key, bid in self._streams.items()}
-                for bid, frames in out.items():
-                    self._carry.setdefault(keys[bid], []).extend(frames)
-        for key, (future, rest) in pushed.items():
-            if rest is None:
-                results.append([future, None, self._carry.pop(key, [])])
-            else:  # frames so far stay in _carry
-                later.append(("push", key, rest, future))
-        if later:
-            self._queue(later, first=True)
-        return results
+                bids = {feed.handle: key for key, feed in self._feeds.items()}
+                for bid, got in out.items():
+                    frames.setdefault(bids[bid], []).extend(got)
+        for key, exc in failed.items():
+            feed = self._feeds.get(key)
+            if feed is not None:
+                results.append((feed.deliver, ([], exc)))
+                if feed.flushing is not None:
+                    results.append((_settle, (feed.flushing, exc, None)))
+            self._drop(key)
+        for key, _ in plan:
+            if key in self._feeds:
+                results.append((self._feeds[key].deliver, (frames.get(key, []), None)))
+        for key in [k for k, f in self._feeds.items() if f.flushing is not None and not f.queued]:
+            future = self._feeds[key].flushing
+            try:
+                value = self._flush(key)
+            except Exception as exc:
+                self._drop(key)
+                results.append((_settle, (future, exc, None)))
+            else:
+                results.append((_settle, (future, None, value)))
+        with self._wake:
+            more = any(f.queued for f in self._feeds.values()) or bool(self._jobs)
+        return results, more
 
-    def _open(self, key: int, rate: int):
-        self._rates[key] = rate
+    def _plan(self, now: float) -> list[tuple[int, np.ndarray]]:
+        """What each stream is served this tick (with self._wake held): see the class doc."""
+        due, ahead = [], []
+        for key, feed in self._feeds.items():
+            if not feed.queued:
+                continue
+            lead = feed.served / feed.rate - (now - feed.t0)
+            if lead < -self.MAX_CREDIT_S:
+                feed.t0 = now - feed.served / feed.rate - self.MAX_CREDIT_S
+                lead = -self.MAX_CREDIT_S
+            (due if lead < self.DUE_LEAD_S else ahead).append((lead, key, feed))
+        plan = [(key, feed.take(int(self.SLICE_S * feed.rate))) for _, key, feed in due]
+        budget = self.SPARE_S
+        for _, key, feed in sorted(ahead, key=lambda item: item[0]):
+            if budget <= 0:
+                break
+            x = feed.take(max(1, int(min(self.SLICE_S, budget) * feed.rate)))
+            budget -= len(x) / feed.rate
+            plan.append((key, x))
+        return plan
+
+    def _open(self, key: int, arg):
+        rate, deliver = arg
         if self._batched is None:
             streamer = self._factory(rate)
-            self._streams[key] = streamer
-            return shape_names(streamer), getattr(streamer, "lookahead_ms", LOOKAHEAD_MS)
-        self._streams[key] = self._batched.open(rate)
-        return self._info
+            info = shape_names(streamer), getattr(streamer, "lookahead_ms", LOOKAHEAD_MS)
+        else:
+            streamer, info = self._batched.open(rate), self._info
+        with self._wake:
+            self._feeds[key] = _Feed(rate, streamer, deliver, time.monotonic())
+        return info
 
-    def _push(self, key: int, samples):
+    def _push(self, key: int, samples) -> list:
+        handle = self._feeds[key].handle
         if self._batched is None:
-            return self._streams[key].push(samples)
-        self._batched.push(self._streams[key], samples)
+            return handle.push(samples)
+        self._batched.push(handle, samples)
         return []  # the tick's step gives the frames
 
-    def _flush(self, key: int, _=None):
-        stream = self._streams[key]
-        if self._batched is None:
-            frames = stream.flush()
-        else:
-            frames = self._batched.flush(stream)  # and closes it
-        frames = self._carry.pop(key, []) + frames
-        del self._streams[key], self._rates[key]
+    def _flush(self, key: int) -> list:
+        feed = self._feeds[key]
+        frames = feed.handle.flush() if self._batched is None else self._batched.flush(feed.handle)
+        with self._wake:
+            del self._feeds[key]
         return frames
 
     def _close(self, key: int, _=None) -> None:
         self._drop(key)
 
     def _drop(self, key: int) -> None:
-        stream = self._streams.pop(key, None)
-        self._carry.pop(key, None)
-        self._rates.pop(key, None)
-        if stream is not None and self._batched is not None:
+        with self._wake:
+            feed = self._feeds.pop(key, None)
+        if feed is not None and self._batched is not None:
             with contextlib.suppress(Exception):
-                self._batched.close(stream)
+                self._batched.close(feed.handle)
+
+
+def _settle(future, exc, value) -> None:
+    if future is None or future.done():
+        return  # a close, or the session went away meanwhile
+    if exc is not None:
+        future.set_exception(exc)
+    else:
+        future.set_result(value)
 
 
 def _resolve(results: list) -> None:
-    for future, exc, value in results:
-        if future is None or future.done():
-            continue  # a close, or the session went away meanwhile
-        if exc is not None:
-            future.set_exception(exc)
-        else:
-            future.set_result(value)
+    for fn, args in results:
+        fn(*args)
 
 
 def _load_batched(model: str, avatar: str, n: int):
@@ -315,11 +459,146 @@ def shape_names(streamer) -> list[str]:
     return [str(s) for s in streamer.shapes]
 
 
+class _Connections:
+    """The open TCP connections by client address, under two caps.
+
+    A connection is *waiting* until its session takes a slot (an HTTP request, a handshake,
+    a socket that has not sent its ``start``). A new connection over a cap closes the oldest
+    waiting one (of its own address for the per-address cap, of the address with the most
+    waiting for the total), so a flood of idle sockets cannot lock out the next client; it
+    is refused only when every connection in the way is a session.
+    """
+
+    def __init__(self, total: int, per_address: int) -> None:
+        self.total, self.per_address = total, per_address
+        self._addr: dict = {}  # connection -> address, oldest first
+        self._waiting: dict = {}  # connection -> address, oldest first
+        self._count: collections.Counter[str] = collections.Counter()
+        self._waiting_count: collections.Counter[str] = collections.Counter()
+        self.evicted = self.refused = 0
+        self._warned = -math.inf
+
+    def __len__(self) -> int:
+        return len(self._addr)
+
+    def admit(self, conn, addr: str) -> bool:
+        victim, full = None, False
+        if self._count[addr] >= self.per_address:
+            full = True
+            victim = next((c for c, a in self._waiting.items() if a == addr), None)
+        elif len(self._addr) >= self.total:
+            full = True
+            if self._waiting_count:
+                busiest = max(self._waiting_count, key=self._waiting_count.__getitem__)
+                victim = next(c for c, a in self._waiting.items() if a == busiest)
+        if full:
+            self._warn(addr)
+            if victim is None:
+                self.refused += 1
+                return False
+            self.evicted += 1
+            self.lost(victim)
+            victim.transport.abort()
+        self._addr[conn] = self._waiting[conn] = addr
+        self._count[addr] += 1
+        self._waiting_count[addr] += 1
+        return True
+
+    def started(self, conn) -> None:
+        addr = self._waiting.pop(conn, None)
+        if addr is not None:
+            self._uncount(self._waiting_count, addr)
+
+    def lost(self, conn) -> None:
+        self.started(conn)
+        addr = self._addr.pop(conn, None)
+        if addr is not None:
+            self._uncount(self._count, addr)
+
+    @staticmethod
+    def _uncount(counter: collections.Counter, addr: str) -> None:
+        counter[addr] -= 1
+        if counter[addr] <= 0:
+            del counter[addr]
+
+    def _warn(self, addr: str) -> None:
+        now = time.monotonic()
+        if now - self._warned >= 10:  # one line per 10 s however hard the flood
+            self._warned = now
+            log.warning(
+                "connection cap: %d open (cap %d), %d from %s (cap %d); so far %d waiting"
+                " connections closed, %d refused",
+                len(self._addr),
+                self.total,
+                self._count[addr],
+                addr,
+                self.per_address,
+                self.evicted,
+                self.refused,
+            )
+
+
+def _connection_class(owner: Server):
+    """websockets' ServerConnection, counted by ``owner`` from the moment of accept()."""
+    from websockets.asyncio.server import ServerConnection
+
+    class _Connection(ServerConnection):
+        avalips_authed = False  # the handshake carried the token (header or cookie)
+        avalips_t0 = 0.0  # when the TCP connection was accepted (time.monotonic)
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self.avalips_t0 = time.monotonic()
+            peer = transport.get_extra_info("peername")
+            addr = str(peer[0]) if isinstance(peer, tuple) and peer else "?"
+            if not owner._conns.admit(self, addr):
+                transport.abort()
+                return
+            sock = transport.get_extra_info("socket")
+            if sock is not None:
+                # a client that stops reading then fills 256 KiB here, not the kernel's
+                # several autotuned MB per socket
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 256 * 1024)
+
+        def connection_lost(self, exc) -> None:
+            owner._conns.lost(self)
+            super().connection_lost(exc)
+
+    return _Connection
+
+
+def _fd_budget(limit: int) -> int:
+    """``limit`` connections, fewer when the process's file descriptor limit needs it: each
+    connection holds one, asyncio accepts a few listen queues' worth before any check, and
+    the rest of the process needs some (accept() failing with EMFILE logs a traceback per
+    try)."""
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    except (ImportError, OSError, ValueError):
+        return limit
+    if soft == resource.RLIM_INFINITY:
+        return limit
+    try:
+        in_use = len(os.listdir("/proc/self/fd"))
+    except OSError:
+        in_use = 64
+    budget = soft - in_use - 3 * BACKLOG - FD_RESERVE
+    if budget < 8:
+        raise AvalipsError(
+            f"ulimit -n {soft}: too few file descriptors for a server (need at least"
+            f" {in_use + 3 * BACKLOG + FD_RESERVE + 8})"
+        )
+    return min(limit, budget)
+
+
 class Server:
     """The running server. ``async with Server(cfg) as srv:`` then ``srv.port``, ``srv.url``.
 
     ``factory(sample_rate)`` makes one streamer per session (default: the configured model
-    and avatar through :func:`default_streamer_factory`).
+    and avatar, batched across sessions).
     """
 
     def __init__(self, config: ServerConfig, factory: StreamerFactory | None = None) -> None:
@@ -328,13 +607,17 @@ class Server:
         self._factory = factory
         self._server = None
         self._lanes: list[_Lane] = []
-        self._sessions: set = set()
+        self._sessions: set = set()  # connections holding a session slot
+        self._open: set = set()  # connections past the handshake (sessions or not yet)
         self._ids = itertools.count(1)
         self._keys = itertools.count(1)  # stream keys, unique across lanes
         self.closes: collections.Counter[int] = collections.Counter()  # close codes sent
         self._avatar_path = resolve_avatar_file(config.avatar)
         self.port = config.port
         self.shapes: list[str] = []
+        self.max_connections = _fd_budget(config.max_connections)
+        self._conns = _Connections(self.max_connections, config.max_connections_per_address)
+        self._trim_handle = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -361,13 +644,16 @@ class Server:
                 self.config.host,
                 self.config.port,
                 process_request=self._process_request,
+                create_connection=_connection_class(self),
                 max_size=self.config.max_message_bytes,
-                max_queue=4,
+                max_queue=1,  # one message read ahead: the session's own queue holds audio
                 compression=None,  # PCM and weights barely compress; deflate cost ~10 % CPU
+                open_timeout=self.config.start_timeout,
                 close_timeout=self.config.close_timeout,
                 ping_interval=20,
                 ping_timeout=20,
                 server_header=None,
+                backlog=BACKLOG,
                 logger=logging.getLogger("avalips.server.websockets"),
             )
         except OSError as exc:
@@ -377,18 +663,17 @@ class Server:
         return self
 
     async def close(self) -> None:
-        """Stop listening, close every session with 1001, wait for them, stop the threads."""
+        """Stop listening, close every connection with 1001, wait for them, stop the lanes."""
         if self._server is not None:
             self._server.close(close_connections=False)
             await asyncio.gather(
-                *(
-                    self._close_ws(ws, CLOSE_GOING_AWAY, "server shutting down")
-                    for ws in self._sessions
-                )
+                *(self._close_ws(ws, CLOSE_GOING_AWAY, "server shutting down") for ws in self._open)
             )
             await self._server.wait_closed()
         for lane in self._lanes:
             lane.stop()
+        if self._trim_handle is not None:
+            self._trim_handle.cancel()
 
     async def __aenter__(self) -> Server:
         return await self.start()
@@ -407,25 +692,61 @@ class Server:
     def sessions(self) -> int:
         return len(self._sessions)
 
+    @property
+    def connections(self) -> int:
+        """Open TCP connections (sessions, HTTP requests, sockets not yet started)."""
+        return len(self._conns)
+
     # ------------------------------------------------------------------ HTTP
 
     def _process_request(self, connection, request):
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
-        url = urlsplit(request.path)
-        if url.path == WS_PATH:
-            origin = request.headers.get("Origin")
-            if origin is not None and not self._origin_ok(origin, request.headers.get("Host")):
-                return connection.respond(403, f"origin {origin} not allowed\n")
+        def refuse(status: int, text: str, *extra):
+            response = connection.respond(status, text + "\n")
+            for name, value in extra:
+                response.headers[name] = value
+            return response
+
+        raw = request.path
+        if len(raw) > MAX_PATH_CHARS:
+            return refuse(414, f"path longer than {MAX_PATH_CHARS} characters")
+        if any(ord(c) < 0x20 or c == "\x7f" for c in raw):
+            return refuse(400, "control character in the path")
+        headers = {}
+        for name in ("Host", "Origin", "Authorization"):
+            values = request.headers.get_all(name)
+            if len(values) > 1:
+                return refuse(400, f"more than one {name} header")
+            headers[name] = values[0] if values else None
+        host = headers["Host"]
+        if not self._host_ok(host) and not self.config.token:
+            # DNS rebinding: a page at evil.example whose name now resolves to 127.0.0.1
+            # reaches this server with its own name in Host (and a matching Origin)
+            return refuse(403, f"Host {host!r} not allowed (serve --allow-host NAME, or --token)")
+        try:
+            path = urlsplit(raw).path
+        except ValueError:
+            return refuse(400, "malformed path")
+        token = _bearer(headers["Authorization"]) or _cookie(request.headers, TOKEN_COOKIE)
+        connection.avalips_authed = authed = self._token_ok(token)
+        if path == WS_PATH:
+            origin = headers["Origin"]
+            if origin is not None and not self._origin_ok(origin, host):
+                return refuse(403, f"origin {origin} not allowed")
+            if token is not None and not authed:
+                return refuse(401, "wrong token", ("WWW-Authenticate", "Bearer"))
             return None  # go on with the WebSocket handshake
-        if url.path == "/avatar.glb" and not self._token_ok(
-            parse_qs(url.query).get("token", [""])[0]
-        ):
-            return connection.respond(403, "token required\n")
-        found = self._http_file(url.path)
+        if path == AUTH_PATH:
+            if authed:
+                return Response(204, "No Content", Headers([("Cache-Control", "no-store")]))
+            return refuse(401, "token required", ("WWW-Authenticate", "Bearer"))
+        if path == "/avatar.glb" and not authed:
+            return refuse(401, "token required", ("WWW-Authenticate", "Bearer"))
+        found = self._http_file(path)
         if found is None:
-            return connection.respond(404, f"not found: {url.path}\n")
+            return refuse(404, f"not found: {path[:200]}")
         body, ctype = found
         headers = Headers(
             [
@@ -447,22 +768,47 @@ class Server:
             file = _web_file(path)
             if file is None:
                 return None
-        return file.read_bytes(), _content_type(file)
+        try:
+            return file.read_bytes(), _content_type(file)
+        except OSError:
+            return None
+
+    def _host_ok(self, host: str | None) -> bool:
+        """Host names a loopback name, the bound address or an --allow-host name."""
+        if not host:
+            return False
+        name = host.lower()
+        if name.startswith("["):  # [::1]:8765
+            name = name[1 : name.find("]")] if "]" in name else ""
+        elif name.count(":") == 1:
+            name = name.split(":")[0]
+        allowed = {*LOOPBACK_NAMES, *(h.lower() for h in self.config.allowed_hosts)}
+        bound = self.config.host.lower()
+        if bound not in ("", "0.0.0.0", "::"):
+            allowed.add(bound)
+        return name in allowed
 
     def _origin_ok(self, origin: str, host: str | None) -> bool:
         if origin in self.config.allowed_origins or "*" in self.config.allowed_origins:
             return True
-        netloc = urlsplit(origin).netloc
-        if host and netloc == host:
-            return True  # the viewer page this server served
+        try:
+            netloc = urlsplit(origin).netloc
+        except ValueError:
+            return False
+        if host and netloc.lower() == host.lower():
+            return True  # the viewer page this server served (its Host passed the rule)
         own = {f"localhost:{self.port}", f"127.0.0.1:{self.port}", f"[::1]:{self.port}"}
         return _is_loopback(self.config.host) and netloc in own
 
     def _token_ok(self, token) -> bool:
         if not self.config.token:
             return True
-        return isinstance(token, str) and hmac.compare_digest(
-            token.encode(), self.config.token.encode()
+        if not isinstance(token, str):
+            return False
+        # surrogatepass: a JSON string may hold a lone surrogate, which plain UTF-8 refuses
+        return hmac.compare_digest(
+            token.encode("utf-8", "surrogatepass"),
+            self.config.token.encode("utf-8", "surrogatepass"),
         )
 
     # ------------------------------------------------------------------ WebSocket sessions
@@ -470,19 +816,30 @@ class Server:
     async def _session(self, ws) -> None:
         sid = next(self._ids)
         peer = ws.remote_address
-        if len(self._sessions) >= self.config.max_sessions:
-            self.closes[CLOSE_TRY_LATER] += 1
-            await ws.close(CLOSE_TRY_LATER, f"server full ({self.config.max_sessions} sessions)")
-            return
-        self._sessions.add(ws)
-        session = _Session(self, ws, sid)
+        self._open.add(ws)
+        session = None
         try:
-            await session.run()
+            first = await self._first_message(ws)
+            if first is None:
+                return
+            if len(self._sessions) >= self.config.max_sessions:
+                raise _SessionError(
+                    CLOSE_TRY_LATER, f"server full ({self.config.max_sessions} sessions)"
+                )
+            self._sessions.add(ws)
+            self._conns.started(ws)
+            session = _Session(self, ws, sid)
+            await session.run(first)
             log.info("session %d from %s: done, %d frames", sid, peer, session.frames_sent)
         except _SessionError as exc:
             log.info("session %d from %s: closed %d (%s)", sid, peer, exc.code, exc.reason)
             self.closes[exc.code] += 1
             await self._close_ws(ws, exc.code, exc.reason)
+        except asyncio.CancelledError:
+            if session is None or session.failed is None:
+                raise
+            asyncio.current_task().uncancel()
+            await self._internal_error(ws, sid, peer, session.failed)
         except Exception as exc:  # a bug or a streamer failure: this session only
             if type(exc).__module__.startswith("websockets"):
                 sent = getattr(exc, "sent", None)
@@ -490,13 +847,43 @@ class Server:
                     self.closes[sent.code] += 1
                 log.info("session %d from %s: connection closed (%s)", sid, peer, exc)
             else:
-                log.exception("session %d from %s: internal error", sid, peer)
-                self.closes[CLOSE_INTERNAL] += 1
-                await self._close_ws(ws, CLOSE_INTERNAL, f"internal error: {type(exc).__name__}")
+                await self._internal_error(ws, sid, peer, exc)
         finally:
-            session.release()
-            await session.stop_sender()
+            if session is not None:
+                session.release()
+                await session.stop_sender()
             self._sessions.discard(ws)
+            self._open.discard(ws)
+            self._trim_soon()
+
+    async def _internal_error(self, ws, sid, peer, exc: BaseException) -> None:
+        log.error("session %d from %s: internal error", sid, peer, exc_info=exc)
+        self.closes[CLOSE_INTERNAL] += 1
+        await self._close_ws(ws, CLOSE_INTERNAL, f"internal error: {type(exc).__name__}")
+
+    async def _first_message(self, ws) -> dict | None:
+        """The connection's ``start`` (token checked), before it may take a session slot."""
+        from websockets.exceptions import ConnectionClosedOK
+
+        limit = self.config.start_timeout
+        left = limit - (time.monotonic() - getattr(ws, "avalips_t0", time.monotonic()))
+        try:
+            async with asyncio.timeout(max(0.0, left)):
+                message = await ws.recv()
+        except TimeoutError:
+            raise _SessionError(CLOSE_IDLE, f"no start message within {limit:g} s") from None
+        except ConnectionClosedOK:
+            return None
+        if isinstance(message, bytes):
+            raise _SessionError(CLOSE_AUDIO_BEFORE_START, "binary audio before the start message")
+        msg = _parse_control(message)
+        if msg["type"] == "end":
+            raise _SessionError(CLOSE_BAD_MESSAGE, "end before the start message")
+        if msg["type"] != "start":
+            raise _SessionError(CLOSE_BAD_MESSAGE, f"unknown message type {msg['type']!r}")
+        if not getattr(ws, "avalips_authed", False) and not self._token_ok(msg.get("token")):
+            raise _SessionError(CLOSE_POLICY, "missing or wrong token")
+        return msg
 
     async def _close_ws(self, ws, code: int, reason: str) -> None:
         """Close with ``code``; drop the TCP connection if a client that never reads blocks it."""
@@ -509,36 +896,67 @@ class Server:
         """The compute lane with the fewest sessions."""
         return min(self._lanes, key=lambda lane: lane.sessions)
 
+    def _trim_soon(self) -> None:
+        """Hand freed memory back to the OS a moment after sessions end (at most once a
+        second): glibc keeps the freed heap of many 1 MiB messages otherwise, and a server
+        stays hundreds of MB above its baseline after a burst of clients has gone."""
+        if self._trim_handle is None:
+            loop = asyncio.get_running_loop()
+            self._trim_handle = loop.call_later(1.0, self._trim)
+
+    def _trim(self) -> None:
+        self._trim_handle = None
+        _malloc_trim()
+
+
+@functools.cache
+def _libc():
+    try:
+        libc = ctypes.CDLL(None)
+        return libc if hasattr(libc, "malloc_trim") else None
+    except OSError:
+        return None
+
+
+def _malloc_trim() -> None:
+    libc = _libc()
+    if libc is not None:
+        libc.malloc_trim(0)
+
 
 class _Session:
-    """One client: waits for ``start``, streams, flushes on ``end``, may ``start`` again."""
+    """One client with a slot: streams, flushes on ``end``, may ``start`` again."""
+
+    ROOM_S = 0.5  # audio queued in the lane before the next message is read
 
     def __init__(self, server: Server, ws, sid: int) -> None:
         self.server, self.ws, self.sid = server, ws, sid
         self.cfg = server.config
-        self.queue: asyncio.Queue = asyncio.Queue(maxsize=self.cfg.send_queue)
+        self.out: collections.deque = collections.deque()  # encoded messages to send
+        self._out_ready = asyncio.Event()
+        self._progress = asyncio.Event()  # frames came, or a message went out
         self.sender: asyncio.Task | None = None
+        self.task = asyncio.current_task()
         self.lane = server.lane()
         self.lane.sessions += 1
         self.stream: int | None = None  # the open stream's key in the lane
         self.dtype = None
+        self.rate = 0
         self.output = "json"
         self.frames_sent = 0
+        self.received = 0  # samples of this utterance
+        self.t_start = 0.0
+        self.failed: BaseException | None = None
 
-    async def run(self) -> None:
+    async def run(self, first: dict) -> None:
         self.sender = asyncio.create_task(self._send_loop())
+        await self._start(first)
         while True:
             message = await self._recv()
             if message is None:
                 return  # the client closed
             if isinstance(message, bytes):
-                if self.stream is None:
-                    raise _SessionError(
-                        CLOSE_AUDIO_BEFORE_START, "binary audio before the start message"
-                    )
-                samples = self._decode(message)
-                frames = await self.lane.call("push", self.stream, samples)
-                await self._emit(frames)
+                await self._audio(message)
                 continue
             msg = _parse_control(message)
             if msg["type"] == "start":
@@ -547,9 +965,9 @@ class _Session:
                 if self.stream is None:
                     raise _SessionError(CLOSE_BAD_MESSAGE, "end before the start message")
                 key, self.stream = self.stream, None
-                frames = await self.lane.call("flush", key)
-                await self._emit(frames)
-                await self._put(json.dumps({"type": "end", "frames": self.frames_sent}))
+                frames = await self.lane.flush(key)
+                self._emit(frames)
+                self._put(json.dumps({"type": "end", "frames": self.frames_sent}))
             else:
                 raise _SessionError(CLOSE_BAD_MESSAGE, f"unknown message type {msg['type']!r}")
 
@@ -567,30 +985,13 @@ class _Session:
     async def _start(self, msg: dict) -> None:
         if self.stream is not None:
             raise _SessionError(CLOSE_BAD_MESSAGE, "start while streaming: send end first")
-        if not self.server._token_ok(msg.get("token")):
-            raise _SessionError(CLOSE_POLICY, "missing or wrong token")
-        rate = msg.get("sample_rate")
-        if (
-            isinstance(rate, bool)
-            or not isinstance(rate, (int, float))
-            or rate != int(rate)
-            or not MIN_SAMPLE_RATE <= rate <= MAX_SAMPLE_RATE
-        ):
-            raise _SessionError(
-                CLOSE_BAD_SAMPLE_RATE,
-                f"sample_rate {rate!r}: need a whole number {MIN_SAMPLE_RATE}..{MAX_SAMPLE_RATE}",
-            )
-        fmt = msg.get("format", "f32le")
-        if fmt not in FORMATS:
-            raise _SessionError(CLOSE_BAD_FORMAT, f"format {fmt!r}: need one of {list(FORMATS)}")
-        output = msg.get("output", "json")
-        if output not in OUTPUTS:
-            raise _SessionError(CLOSE_BAD_FORMAT, f"output {output!r}: need one of {list(OUTPUTS)}")
+        rate, fmt, output = _check_start(msg)
         key = next(self.server._keys)
         self.stream = key  # set before awaiting: a session ending meanwhile closes it
-        shapes, lookahead_ms = await self.lane.call("open", key, int(rate))
-        self.dtype, self.output, self.frames_sent = FORMATS[fmt], output, 0
-        await self._put(
+        shapes, lookahead_ms = await self.lane.open(key, rate, self._deliver)
+        self.dtype, self.rate, self.output, self.frames_sent = FORMATS[fmt], rate, output, 0
+        self.received, self.t_start = 0, time.monotonic()
+        self._put(
             json.dumps(
                 {
                     "type": "ready",
@@ -598,13 +999,58 @@ class _Session:
                     "shapes": shapes,
                     "fps": FPS,
                     "lookahead_ms": lookahead_ms,
-                    "sample_rate": int(rate),
+                    "sample_rate": rate,
                     "format": fmt,
                     "output": output,
                     "max_message_bytes": self.cfg.max_message_bytes,
+                    "max_ahead_s": self.cfg.max_ahead_s,
                 }
             )
         )
+
+    async def _audio(self, message: bytes) -> None:
+        if self.stream is None:
+            raise _SessionError(CLOSE_AUDIO_BEFORE_START, "binary audio before the start message")
+        samples = self._decode(message)
+        ahead = (self.received + len(samples)) / self.rate - (time.monotonic() - self.t_start)
+        if ahead > self.cfg.max_ahead_s:
+            raise _SessionError(
+                CLOSE_TOO_FAR_AHEAD,
+                f"audio {ahead:.1f} s ahead of real time (at most {self.cfg.max_ahead_s:g} s)",
+            )
+        await self._room()
+        self.received += len(samples)
+        self.lane.feed(self.stream, samples)
+
+    async def _room(self) -> None:
+        """Wait until the lane has taken most of this session's audio and the client reads
+        its frames; 4005 when the send queue stays full for send_timeout. Not reading the
+        socket meanwhile is what makes a fast sender wait (TCP flow control)."""
+        room = int(self.ROOM_S * self.rate)
+        full_since = None
+        while True:
+            if self.sender.done():
+                self.sender.result()  # re-raise why the sender stopped (connection lost)
+            full = len(self.out) >= self.cfg.send_queue
+            if not full and self.lane.queued(self.stream) < room:
+                return
+            timeout = None
+            if full:
+                now = time.monotonic()
+                full_since = full_since or now
+                timeout = full_since + self.cfg.send_timeout - now
+                if timeout <= 0:
+                    raise _SessionError(
+                        CLOSE_SLOW_READER,
+                        f"client not reading: {self.cfg.send_queue} frames unsent for "
+                        f"{self.cfg.send_timeout:g} s",
+                    )
+            else:
+                full_since = None
+            self._progress.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(timeout):
+                    await self._progress.wait()
 
     def _decode(self, message: bytes) -> np.ndarray:
         if len(message) % self.dtype.itemsize:
@@ -620,7 +1066,18 @@ class _Session:
             raise _SessionError(CLOSE_UNSUPPORTED, "NaN or infinite samples (is it really f32le?)")
         return x
 
-    async def _emit(self, frames) -> None:
+    def _deliver(self, frames, exc) -> None:
+        """The lane's callback: this tick's frames (or why the stream failed)."""
+        if exc is not None:
+            if self.failed is None:
+                self.failed = exc
+                if self.task is not None and not self.task.done():
+                    self.task.cancel()
+            return
+        self._emit(frames)
+        self._progress.set()
+
+    def _emit(self, frames) -> None:
         for f in frames:
             weights = np.asarray(f.weights, dtype=np.float32)
             if self.output == "binary":
@@ -637,34 +1094,28 @@ class _Session:
                         "weights": [round(float(w), 5) for w in weights],
                     }
                 )
-            await self._put(msg)
+            self._put(msg)
             self.frames_sent += 1
 
-    async def _put(self, msg) -> None:
-        if self.sender is not None and self.sender.done():
-            self.sender.result()  # re-raise why the sender stopped (connection lost)
-        if not self.queue.full():
-            self.queue.put_nowait(msg)
-            return
-        try:
-            async with asyncio.timeout(self.cfg.send_timeout):
-                await self.queue.put(msg)
-        except TimeoutError:
-            raise _SessionError(
-                CLOSE_SLOW_READER,
-                f"client not reading: {self.cfg.send_queue} frames unsent for "
-                f"{self.cfg.send_timeout:g} s",
-            ) from None
+    def _put(self, msg) -> None:
+        self.out.append(msg)
+        self._out_ready.set()
 
     async def _send_loop(self) -> None:
-        while True:
-            msg = await self.queue.get()
-            await self.ws.send(msg)
+        try:
+            while True:
+                while not self.out:
+                    self._out_ready.clear()
+                    await self._out_ready.wait()
+                await self.ws.send(self.out.popleft())
+                self._progress.set()
+        finally:
+            self._progress.set()  # a reader waiting for room learns the sender stopped
 
     def release(self) -> None:
         """Close this session's open stream, if any, and leave the lane."""
         if self.stream is not None:
-            self.lane.submit("close", self.stream)
+            self.lane.close(self.stream)
             self.stream = None
         self.lane.sessions -= 1
 
@@ -674,21 +1125,67 @@ class _Session:
             return
         if not self.sender.done() and self.ws.state.name == "OPEN":
             deadline = time.monotonic() + self.cfg.send_timeout
-            while not self.queue.empty() and not self.sender.done() and time.monotonic() < deadline:
+            while self.out and not self.sender.done() and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
         self.sender.cancel()
         with contextlib.suppress(BaseException):
             await self.sender
+        self.out.clear()
+
+
+def _check_start(msg: dict) -> tuple[int, str, str]:
+    """(sample rate, format, output) of a start message; its close code otherwise."""
+    rate = msg.get("sample_rate")
+    if isinstance(rate, float) and rate.is_integer():  # False for inf and NaN
+        rate = int(rate)
+    if isinstance(rate, bool) or not isinstance(rate, int):
+        raise _SessionError(
+            CLOSE_BAD_SAMPLE_RATE,
+            f"sample_rate {rate!r}: need a whole number {MIN_SAMPLE_RATE}..{MAX_SAMPLE_RATE}",
+        )
+    if not MIN_SAMPLE_RATE <= rate <= MAX_SAMPLE_RATE:
+        raise _SessionError(
+            CLOSE_BAD_SAMPLE_RATE,
+            f"sample_rate {rate}: need a whole number {MIN_SAMPLE_RATE}..{MAX_SAMPLE_RATE}",
+        )
+    fmt = msg.get("format", "f32le")
+    if not isinstance(fmt, str) or fmt not in FORMATS:
+        raise _SessionError(CLOSE_BAD_FORMAT, f"format {fmt!r:.40}: need one of {list(FORMATS)}")
+    output = msg.get("output", "json")
+    if not isinstance(output, str) or output not in OUTPUTS:
+        raise _SessionError(CLOSE_BAD_FORMAT, f"output {output!r:.40}: need one of {list(OUTPUTS)}")
+    return rate, fmt, output
 
 
 def _parse_control(message: str) -> dict:
+    if len(message) > MAX_CONTROL_CHARS:
+        raise _SessionError(
+            CLOSE_BAD_MESSAGE, f"a text message over {MAX_CONTROL_CHARS} characters"
+        )
     try:
         msg = json.loads(message)
-    except ValueError:
+    except (ValueError, RecursionError):
         raise _SessionError(CLOSE_BAD_MESSAGE, "malformed JSON in a text message") from None
     if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
         raise _SessionError(CLOSE_BAD_MESSAGE, 'a text message must be a JSON object with "type"')
     return msg
+
+
+def _bearer(value: str | None) -> str | None:
+    if value is None:
+        return None
+    scheme, _, token = value.partition(" ")
+    return token.strip() if scheme.lower() == "bearer" else None
+
+
+def _cookie(headers, name: str) -> str | None:
+    """The value of cookie ``name`` (percent-decoded) in the Cookie headers, if any."""
+    for line in headers.get_all("Cookie"):
+        for part in line.split(";"):
+            key, sep, value = part.strip().partition("=")
+            if sep and key == name:
+                return unquote(value.strip().strip('"'))
+    return None
 
 
 def _is_loopback(host: str) -> bool:
@@ -708,8 +1205,11 @@ def _web_file(path: str) -> Path | None:
     """The file under web/ for an URL path, never outside it."""
     rel = "index.html" if path in ("/", "") else path.lstrip("/")
     root = _web_root().resolve()
-    file = (root / rel).resolve()
-    if root not in file.parents or not file.is_file():
+    try:  # a NUL byte, a name too long: the OS refuses it, the client gets a 404
+        file = (root / rel).resolve()
+        if root not in file.parents or not file.is_file():
+            return None
+    except (OSError, ValueError):
         return None
     return file
 
@@ -752,6 +1252,8 @@ async def _serve_until_signal(config: ServerConfig) -> None:
     async with Server(config) as srv:
         ws_url = srv.url.replace("http://", "ws://") + WS_PATH.lstrip("/")
         print(f"avalips serve: viewer {srv.url}  WebSocket {ws_url}", flush=True)
+        if config.token:
+            print("avalips serve: the viewer asks for the token once (kept in a cookie)")
         if srv._avatar_path is None:
             print(f"avalips serve: --avatar {config.avatar} is not a .glb: viewer has no avatar")
         sig = await stop
@@ -774,11 +1276,10 @@ def cli_serve(args) -> int:
         avatar=args.avatar,
         max_sessions=args.max_sessions,
     )
-    for name in ("idle_timeout", "workers", "max_message_bytes"):
+    for name in ("idle_timeout", "workers", "max_message_bytes", "max_connections"):
         if getattr(args, name, None) is not None:
             setattr(config, name, getattr(args, name))
     config.allowed_origins = list(getattr(args, "allow_origin", None) or [])
-    if not math.isfinite(config.idle_timeout):
-        raise AvalipsError(f"--idle-timeout {config.idle_timeout}: must be finite")
+    config.allowed_hosts = list(getattr(args, "allow_host", None) or [])
     asyncio.run(_serve_until_signal(config))
     return 0
