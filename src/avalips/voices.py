@@ -46,8 +46,9 @@ MIN_QUIET_FRAMES = 5
 ACTIVITY_RATIO = 3.0  # "the mouth moves in speech": activity in speech >= 3x in silence
 CHILD_AGE = 15  # speechocean762: a speaker younger than this is a child
 PER_SPEAKER = 8  # utterances per speechocean762 speaker (of 20): the run stays under 15 min
-VAD_SPEECH_DB = 25.0  # energy VAD: speech within this many dB of the utterance's 95th pct
-VAD_SILENCE_DB = 40.0  # ... silence more than this far below it
+VAD_SPEECH_DB = 20.0  # energy VAD: speech within this many dB of the utterance's 95th pct,
+VAD_SILENCE_DB = 25.0  # silence more than this below it and within VAD_FLOOR_DB of its 5th
+VAD_FLOOR_DB = 6.0  # (LibriSpeech's noise floors lie 15-70 dB under its speech)
 SILENCE_MARGIN_FRAMES = 2  # a silent frame lies 80 ms (as DESIGN's rest frames) from speech
 WORD_MARGIN_S = 0.2  # audio kept either side of a word cut out for the contact sheet
 INNER_LIP_PAIRS = ((61, 67), (62, 66), (63, 65))  # upper, lower inner-lip points (0-based)
@@ -131,25 +132,29 @@ def mouth_opening(shapes: np.ndarray) -> np.ndarray:
 
 
 def correlation(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """Pearson's r of two series over ``valid`` frames; NaN when either is constant."""
+    """Pearson's r of two series over ``valid`` frames; NaN when either is constant (to
+    rounding) or fewer than two frames are left."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     v = np.isfinite(a) & np.isfinite(b)
     if valid is not None:
         v &= np.asarray(valid, bool)
-    a, b = a[v] - a[v].mean(), b[v] - b[v].mean()
-    den = np.sqrt((a * a).sum() * (b * b).sum())
-    return float((a * b).sum() / den) if den > 0 else float("nan")
+    a, b = a[v], b[v]
+    if any(len(s) < 2 or np.ptp(s) <= 1e-9 * np.abs(s).max() for s in (a, b)):
+        return float("nan")  # constant up to rounding: no correlation to speak of
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
 
 
 def energy_vad(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(speech [n], silence [n])`` bool from the audio alone: per frame the level of
-    :func:`hop_rms` in dB; speech is within VAD_SPEECH_DB of the utterance's 95th percentile
-    level, silence more than VAD_SILENCE_DB below it and SILENCE_MARGIN_FRAMES from any frame
-    that is not silent; frames in between are neither."""
+    """``(speech [n], silence [n])`` bool from the audio alone. Per frame the level of
+    :func:`hop_rms` in dB; speech: within VAD_SPEECH_DB of the utterance's 95th percentile
+    level; silence: below both its 5th percentile + VAD_FLOOR_DB (the noise floor, whatever
+    the room) and the 95th percentile − VAD_SILENCE_DB (clearly under speech), and
+    SILENCE_MARGIN_FRAMES from any frame that is not; frames in between are neither."""
     level = 20 * np.log10(np.maximum(hop_rms(x, n), 1e-10))
-    top = float(np.percentile(level, 95))
+    top, floor = (float(v) for v in np.percentile(level, [95, 5]))
     speech = level >= top - VAD_SPEECH_DB
-    quiet = level < top - VAD_SILENCE_DB
+    quiet = level < min(floor + VAD_FLOOR_DB, top - VAD_SILENCE_DB)
     return speech, _away_from(~quiet, quiet)
 
 
@@ -755,8 +760,9 @@ def _phone_segments(rec, start: float, end: float) -> list[tuple[str, float]]:
         edges = np.flatnonzero(np.diff(ids)) + 1
         starts = np.concatenate([[0], edges])
         ends = np.concatenate([edges, [len(ids)]])
+        # frame t shows the phone at t * 40 ms: a run of frames a..b-1 spans half a frame more
         phones = [
-            (PHONES[ids[a]], a * HOP_MS / 1000, b * HOP_MS / 1000)
+            (PHONES[ids[a]], (a - 0.5) * HOP_MS / 1000, (b - 0.5) * HOP_MS / 1000)
             for a, b in zip(starts, ends, strict=True)
         ]
     out = []
@@ -1105,8 +1111,9 @@ def report_markdown(res: VoicesResult, command: str = "") -> str:
         "Speech and silence: speechocean762 from its forced alignment (the prepared store; "
         "speech = phone frames, silence = `sil` frames ≥ 80 ms from any phone) where the store "
         "exists, else, and for LibriSpeech, an energy VAD (frame level = RMS of its own 40 ms in "
-        f"dB; speech within {VAD_SPEECH_DB:g} dB of the utterance's 95th percentile, silence more "
-        f"than {VAD_SILENCE_DB:g} dB below it and ≥ 80 ms from any frame that is not). "
+        f"dB; speech: within {VAD_SPEECH_DB:g} dB of the utterance's 95th percentile level; "
+        f"silence: below both its 5th percentile + {VAD_FLOOR_DB:g} dB and the 95th percentile "
+        f"− {VAD_SILENCE_DB:g} dB, and ≥ 80 ms from any frame that is not). "
         f"Children: speechocean762 speakers under {CHILD_AGE}; LibriSpeech's are all adults. "
         "A speaker with no silence frame cannot be judged ('judged' counts the others). "
         "'network' is the same without the silence gate. Median activities with the gate.",
