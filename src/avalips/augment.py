@@ -55,13 +55,15 @@ def _istft(X: np.ndarray, length: int) -> np.ndarray:
     win = np.hanning(N_FFT + 1)[:-1]
     frames = np.fft.irfft(X, n=N_FFT, axis=1) * win
     n = len(frames)
-    out = np.zeros(N_FFT + STFT_HOP * (n - 1))
+    # Overlap-add in hop-sized pieces: piece j of frame i lands on output piece i + j.
+    per = N_FFT // STFT_HOP
+    out = np.zeros((n + per - 1, STFT_HOP))
     norm = np.zeros_like(out)
-    for i in range(n):
-        s = i * STFT_HOP
-        out[s : s + N_FFT] += frames[i]
-        norm[s : s + N_FFT] += win**2
-    out = out / np.maximum(norm, 1e-8)
+    pieces, w2 = frames.reshape(n, per, STFT_HOP), (win**2).reshape(per, STFT_HOP)
+    for j in range(per):
+        out[j : j + n] += pieces[:, j]
+        norm[j : j + n] += w2[j]
+    out = (out / np.maximum(norm, 1e-8)).reshape(-1)
     return out[N_FFT // 2 : N_FFT // 2 + length]
 
 
@@ -70,16 +72,15 @@ def time_stretch(x: np.ndarray, rate: float) -> np.ndarray:
     X = _stft(x)
     steps = np.arange(0, len(X) - 1, rate)
     omega = 2 * np.pi * STFT_HOP * np.arange(X.shape[1]) / N_FFT
-    phase = np.angle(X[0])
-    out = np.empty((len(steps), X.shape[1]), complex)
-    for k, s in enumerate(steps):
-        i = int(s)
-        frac = s - i
-        mag = (1 - frac) * np.abs(X[i]) + frac * np.abs(X[i + 1])
-        out[k] = mag * np.exp(1j * phase)
-        dphi = np.angle(X[i + 1]) - np.angle(X[i]) - omega
-        dphi -= 2 * np.pi * np.round(dphi / (2 * np.pi))
-        phase = phase + omega + dphi
+    i = steps.astype(int)
+    frac = (steps - i)[:, None]
+    mag, ang = np.abs(X), np.angle(X)
+    out_mag = (1 - frac) * mag[i] + frac * mag[i + 1]
+    dphi = ang[i + 1] - ang[i] - omega
+    dphi -= 2 * np.pi * np.round(dphi / (2 * np.pi))
+    # output frame k takes the phase accumulated over the advances of frames 0 … k-1
+    phase = np.cumsum(np.vstack([ang[:1], omega + dphi[:-1]]), axis=0)
+    out = out_mag * np.exp(1j * phase)
     return _istft(out, int(round(len(x) / rate))).astype(np.float32)
 
 
@@ -196,8 +197,17 @@ def biquad_shelf(f0: float, gain_db: float, high: bool) -> tuple[np.ndarray, np.
 
 def biquad_response(b: np.ndarray, a: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Complex frequency response of one biquad at ``f`` Hz (25 kHz sampling)."""
-    z = np.exp(-2j * np.pi * np.asarray(f, np.float64) / SAMPLE_RATE)
-    return (b[0] + b[1] * z + b[2] * z**2) / (a[0] + a[1] * z + a[2] * z**2)
+    return _biquad_z(b, a, _unit_circle(f))
+
+
+def _unit_circle(f) -> np.ndarray:
+    """``z^-1 = exp(−iω)`` at ``f`` Hz, from cos and sin (numpy's complex exp is slower)."""
+    w = 2 * np.pi * np.asarray(f, np.float64) / SAMPLE_RATE
+    return np.cos(w) - 1j * np.sin(w)
+
+
+def _biquad_z(b: np.ndarray, a: np.ndarray, z: np.ndarray) -> np.ndarray:
+    return (b[0] + z * (b[1] + b[2] * z)) / (a[0] + z * (a[1] + a[2] * z))
 
 
 def random_eq(rng: np.random.Generator, max_db: float = 10.0, n_peaks: int = 3) -> list:
@@ -226,9 +236,10 @@ def mic_eq(x: np.ndarray, sections: list) -> np.ndarray:
     :func:`random_eq`), the causal IIR filter applied exactly by FFT with a padded tail."""
 
     def response(f):
+        z = _unit_circle(f)
         h = np.ones(len(f), complex)
         for b, a in sections:
-            h *= biquad_response(b, a, f)
+            h *= _biquad_z(b, a, z)
         return h
 
     return _fft_filter(x, response).astype(np.float32)
