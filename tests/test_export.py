@@ -123,7 +123,7 @@ def test_glb_loads_back_with_its_animation(tmp_path, anim, speech_dir):
                 checked += 1
     assert checked >= 2  # the face mesh carries viseme_aa and viseme_sil
     assert read_gltf(path).meshes  # the avatar loader still reads it
-    wav, rate = sf.read(tmp_path / "a.wav")
+    wav, rate = sf.read(tmp_path / "a.glb.wav")  # named after the .glb, never the input
     assert rate == 25000 and len(wav) / rate == pytest.approx(11.0, abs=0.01)
 
 

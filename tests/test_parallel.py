@@ -210,3 +210,57 @@ def test_the_worker_ends_when_its_parent_is_killed(speech_dir):
     else:
         os.kill(child, signal.SIGKILL)
         raise AssertionError("the feature worker outlived its killed parent")
+
+
+def test_a_child_whose_parent_is_gone_ends_quietly(capfd):
+    """Its answer cannot be sent (the pipe is broken): it returns, no traceback (the old
+    child sent again from its except branch, and printed BrokenPipeError twice)."""
+    import mmap
+    import multiprocessing
+
+    parent_end, child_end = multiprocessing.Pipe()
+    samples = mmap.mmap(-1, parallel.SLOTS * parallel._MAX_SAMPLES * 4)
+    out = mmap.mmap(-1, parallel.SLOTS * parallel.JOB_FRAMES * parallel._OUT_COLS * 4)
+    x = np.frombuffer(samples, np.float32).reshape(parallel.SLOTS, -1)
+    x[0, :7250] = np.random.default_rng(0).normal(size=7250) * 0.1
+    parent_end.send((0, 7250, 2))  # one job waiting, then the parent dies
+    parent_end.close()
+    sigint = signal.getsignal(signal.SIGINT)
+    try:
+        # (its copy of the parent's end, which it closes first, is a spare pipe's here)
+        parallel._serve(child_end, multiprocessing.Pipe()[0], samples, out)  # no exception
+    finally:
+        signal.signal(signal.SIGINT, sigint)
+    assert "Traceback" not in capfd.readouterr().err
+    feats = np.frombuffer(out, np.float32).reshape(parallel.SLOTS, parallel.JOB_FRAMES, -1)
+    np.testing.assert_array_equal(feats[0, :2, :-1], frames_features(x[0, :7250], 2)[0])
+
+
+def test_killing_the_worker_mid_file_falls_back_once_and_quietly(tmp_path, capfd):
+    """kill -9 of the worker while a 2-minute file is animated: the same weights as a run
+    without the worker, and nothing on stderr."""
+    x = (np.random.default_rng(1).normal(size=25000 * 120) * 0.1).astype(np.float32)
+    animate(x[: 25000 * 11], model="tiny-random", avatar=None)  # the worker is up
+    pid = parallel._WORKER._proc.pid
+    jobs = []
+
+    def kill_after_two_jobs(*a, **k):
+        jobs.append(1)
+        if len(jobs) == 2:
+            os.kill(pid, signal.SIGKILL)
+        return submit(*a, **k)
+
+    submit = parallel._WORKER.submit
+    parallel._WORKER.submit = kill_after_two_jobs
+    try:
+        got = animate(x, model="tiny-random", avatar=None)
+    finally:
+        del parallel._WORKER.submit
+    assert len(jobs) > 2
+    os.environ["AVALIPS_FEATURE_WORKER"] = "0"
+    try:
+        ref = animate(x, model="tiny-random", avatar=None)
+    finally:
+        del os.environ["AVALIPS_FEATURE_WORKER"]
+    np.testing.assert_array_equal(got.weights, ref.weights)
+    assert capfd.readouterr().err == ""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from avalips import __version__
@@ -18,6 +19,9 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
     p.add_argument("audio", nargs="?", help="audio or video file (default: the packaged sample)")
     p.add_argument("-o", "--output", help="output file; format from the suffix or --format")
     p.add_argument("--format", help="json, csv, arkit-csv, glb, rhubarb-tsv, rhubarb-json")
+    p.add_argument(
+        "--audio-out", metavar="WAV", help="the audio of a .glb export (default: OUT.wav)"
+    )
     p.add_argument(
         "--model", default="default", help="checkpoint folder or name (default, tiny-random)"
     )
@@ -193,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "train":
         args.overrides = list(args.overrides) + extra
     module_name = COMMANDS[args.command][0]
+    previous = _exit_on_terminate()
     try:
         try:
             module = importlib.import_module(module_name)
@@ -209,6 +214,27 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"avalips {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _terminate(signum, frame):
+    raise SystemExit(128 + signum)
+
+
+def _exit_on_terminate() -> dict:
+    """SIGTERM and SIGHUP exit through Python (SystemExit), so every ``finally`` runs and no
+    temporary file is left behind, as for Ctrl-C; the handlers they replace, to restore."""
+    previous = {}
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is None:
+            continue
+        try:
+            previous[sig] = signal.signal(sig, _terminate)
+        except ValueError:  # not the main thread: leave signals to the caller
+            break
+    return previous
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import stat
 import sys
 import tempfile
 from pathlib import Path
@@ -52,16 +53,54 @@ def require(module: str, extra: str) -> ModuleType:
     )
 
 
-def check_output(path) -> Path:
-    """``path`` as a Path when it can name a new output file: its folder exists and it is not
-    itself a folder; AvalipsError naming it otherwise. Call before any work is done."""
+def _same_file(a: Path, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):  # one is missing: the same file only by the same name
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def output_target(path) -> Path:
+    """Where writing ``path`` puts the bytes: a symlink is written through (its target gets
+    the new file, the link stays), anything else is itself."""
     path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
+def check_output(path, *, inputs=()) -> Path:
+    """``path`` as a Path when it can name an output file, checked before any work is done;
+    AvalipsError naming it otherwise. Refused: a folder; a device, FIFO or socket (outputs
+    are regular files only); a folder that does not exist or where no file can be made (a
+    probe file is made there and removed); the same file as any of ``inputs`` (by any name:
+    an export never writes over its input). A symlink is written through: its target is
+    checked and returned."""
+    path = Path(path)
+    target = output_target(path)
+    parent = target.parent if str(target.parent) else Path(".")
     if not parent.is_dir():
         raise AvalipsError(f"{path}: output folder {parent} does not exist")
-    if path.is_dir():
+    try:
+        info = os.stat(target)
+    except FileNotFoundError:
+        info = None
+    except OSError as exc:
+        raise AvalipsError(f"{path}: cannot write ({exc.strerror})") from None
+    if info is not None and stat.S_ISDIR(info.st_mode):
         raise AvalipsError(f"{path}: is a folder, expected an output file name")
-    return path
+    if info is not None and not stat.S_ISREG(info.st_mode):
+        raise AvalipsError(
+            f"{path}: not a regular file (a device, FIFO or socket); avalips writes only files"
+        )
+    for source in inputs:
+        if source is not None and str(source) and _same_file(target, source):
+            raise AvalipsError(f"{path}: is the input {source}; an output never replaces an input")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=TEMP_PREFIX + "probe-", dir=parent)
+    except OSError as exc:
+        raise AvalipsError(f"{path}: cannot write ({exc.strerror}) in folder {parent}") from None
+    os.close(fd)
+    os.unlink(probe)
+    return target
 
 
 def write_error(path, exc: OSError) -> AvalipsError:
@@ -77,21 +116,80 @@ def output_mode() -> int:
     return 0o666 & ~mask
 
 
+# Temporary files are named ".<output name>.avalips-<pid>-<random>.tmp" beside the output:
+# ours by the name, and whose by the pid, so a run can remove what a killed one left.
+TEMP_PREFIX = ".avalips-"
+
+
+def temp_beside(path) -> str:
+    """A new empty temporary file beside the output ``path`` (its name), after removing the
+    ones a killed avalips process (``kill -9``: no cleanup ran) left for the same output."""
+    path = Path(path)
+    remove_stale_temps(path)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}{TEMP_PREFIX[:-1]}-{os.getpid()}-", suffix=".tmp", dir=path.parent
+    )
+    os.close(fd)
+    return tmp
+
+
+def remove_stale_temps(path) -> list[Path]:
+    """Remove the temporary files of ``path`` (:func:`temp_beside`'s names) whose process is
+    gone; those of a live process are its own. Returns the removed."""
+    path = Path(path)
+    removed = []
+    stem = f".{path.name}{TEMP_PREFIX[:-1]}-"
+    try:
+        names = os.listdir(path.parent if str(path.parent) else ".")
+    except OSError:
+        return removed
+    for name in names:
+        if not (name.startswith(stem) and name.endswith(".tmp")):
+            continue
+        pid = name[len(stem) :].split("-", 1)[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        stale = path.parent / name
+        try:
+            if stat.S_ISREG(os.lstat(stale).st_mode):
+                stale.unlink()
+                removed.append(stale)
+        except OSError:
+            pass
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process: alive
+        return True
+    return True
+
+
 def write_atomic(path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file beside it and a rename, so a reader
     sees the old file or the whole new one, never a part; a failure leaves nothing behind and
-    is :func:`write_error` naming ``path``."""
-    path = Path(path)
+    is :func:`write_error` naming ``path``. A symlink is written through; a device, FIFO or
+    socket is refused (:func:`check_output`)."""
+    shown = path
+    path = output_target(path)
+    if path.exists() and not path.is_file():
+        check_output(shown)  # raises the one line that says what it is
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        tmp = temp_beside(path)
     except OSError as exc:
-        raise write_error(path, exc) from None
+        raise write_error(shown, exc) from None
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "wb") as f:
             f.write(data)
         os.chmod(tmp, output_mode())  # mkstemp makes 0600; an output is an ordinary file
         os.replace(tmp, path)
     except OSError as exc:
-        raise write_error(path, exc) from None
+        raise write_error(shown, exc) from None
     finally:
         Path(tmp).unlink(missing_ok=True)

@@ -10,7 +10,7 @@ arkit-csv      ``.arkit.csv``      Live Link Face recording layout: ``Timecode``
                                    rotations (0); visemes expanded through the ARKit recipe
 glb            ``.glb``            the avatar with a morph-weight animation (channel path
                                    ``weights``, LINEAR sampler, 25 fps); the audio is written
-                                   beside it as ``<name>.wav``
+                                   beside it as ``<name>.glb.wav`` (or as named)
 rhubarb-tsv    ``.tsv``            Rhubarb Lip Sync's TSV: ``start<TAB>shape`` per mouth cue
 rhubarb-json   ``.rhubarb.json``   Rhubarb's JSON: ``metadata`` and ``mouthCues``
 =============  ==================  ==========================================================
@@ -24,7 +24,10 @@ own description of each shape: ``sil→X`` (rest), ``PP→A`` (closed: P B M), `
 class; runs of one shape become one cue.
 
 Every writer writes to a temporary file beside the target and renames it: an error leaves
-nothing behind, and an output folder that does not exist is refused up front.
+nothing behind, and an output folder that does not exist or cannot be written, a device or
+FIFO, and an output that is one of the inputs (the audio, the avatar) are refused up front
+(:func:`errors.check_output`; a symlink is written through). The audio beside a ``.glb`` is
+named after the ``.glb`` (``talk.glb`` -> ``talk.glb.wav``), never after the input.
 """
 
 from __future__ import annotations
@@ -99,27 +102,52 @@ def resolve_format(path, format: str | None = None) -> str:
     )
 
 
-def check_output(path) -> Path:
-    """Refuse an output whose folder does not exist (before any work is done)."""
-    return errors.check_output(path)
+def check_output(path, *, inputs=()) -> Path:
+    """Refuse an output that cannot be written, or is one of ``inputs``, before any work is
+    done (:func:`errors.check_output`)."""
+    return errors.check_output(path, inputs=inputs)
 
 
-def save(anim, path, format: str | None = None, avatar=None, audio_path=None) -> Path:
+def audio_beside(path, audio_out=None) -> Path:
+    """Where the audio of a ``.glb`` export goes: ``audio_out`` when given, else the
+    ``.glb``'s own name plus ``.wav`` (``talk.glb.wav``: never the input's name)."""
+    path = Path(path)
+    return Path(audio_out) if audio_out else path.with_name(path.name + ".wav")
+
+
+def _input_of(avatar) -> str | None:
+    source = getattr(avatar, "source", None)
+    if source is None and isinstance(avatar, (str, Path)) and str(avatar) != "default":
+        source = str(avatar)
+    return source
+
+
+def save(
+    anim, path, format: str | None = None, avatar=None, audio_path=None, audio_out=None
+) -> Path:
     """Write ``anim`` to ``path`` as ``format`` (default: by suffix). Returns the path.
 
     ``avatar`` (Avatar, file or name; default the one the animation was made for) and
     ``audio_path`` (default the animation's source) are used by ``glb`` and ``arkit-csv``.
+    ``glb`` also writes the audio to ``audio_out`` (default :func:`audio_beside`). No output
+    may be an input (the audio, the avatar).
     """
     fmt = resolve_format(path, format)
-    path = check_output(path)
+    sound = audio_path or anim.source.get("audio")
+    inputs = (sound, _input_of(avatar if avatar is not None else anim.avatar))
+    shown = Path(path)
+    path = check_output(path, inputs=inputs)
+    wav = None
+    if fmt == "glb" and sound:
+        wav = check_output(audio_beside(shown, audio_out), inputs=(*inputs, path))
     try:
-        _save(anim, path, fmt, avatar, audio_path)
+        _save(anim, path, fmt, avatar, sound, wav)
     except OSError as exc:
-        raise errors.write_error(path, exc) from None
+        raise errors.write_error(shown, exc) from None
     return path
 
 
-def _save(anim, path: Path, fmt: str, avatar, audio_path) -> None:
+def _save(anim, path: Path, fmt: str, avatar, audio_path, wav=None) -> None:
     if fmt == "json":
         errors.write_atomic(path, to_json(anim).encode())
     elif fmt == "csv":
@@ -132,7 +160,7 @@ def _save(anim, path: Path, fmt: str, avatar, audio_path) -> None:
         sound = audio_path or anim.source.get("audio")
         errors.write_atomic(path, to_rhubarb_json(anim, sound).encode())
     else:
-        _save_glb(anim, path, avatar, audio_path)
+        _save_glb(anim, path, avatar, audio_path, wav)
 
 
 # --------------------------------------------------------------------------- json / csv
@@ -429,7 +457,7 @@ def animated_glb(anim, avatar) -> bytes:
     return _glb_bytes(doc, bytes(blob))
 
 
-def _save_glb(anim, path: Path, avatar, audio_path) -> None:
+def _save_glb(anim, path: Path, avatar, audio_path, wav: Path | None) -> None:
     if avatar is None:
         avatar = anim.avatar
     if avatar is None or isinstance(avatar, (str, Path)):
@@ -437,11 +465,9 @@ def _save_glb(anim, path: Path, avatar, audio_path) -> None:
 
         avatar = load_avatar(avatar or "default")
     data = animated_glb(anim, avatar)
-    audio_path = audio_path or anim.source.get("audio")
-    wav = path.with_suffix(".wav")
     tmp_wav = None
     try:
-        if audio_path:
+        if audio_path and wav is not None:
             tmp_wav = _write_wav_tmp(Path(audio_path), wav)
         errors.write_atomic(path, data)
         if tmp_wav is not None:
@@ -459,8 +485,7 @@ def _write_wav_tmp(audio_path: Path, wav: Path) -> str:
     from avalips.audio import iter_audio
     from avalips.timebase import SAMPLE_RATE
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{wav.name}.", suffix=".tmp", dir=wav.parent)
-    os.close(fd)
+    tmp = errors.temp_beside(wav)
     try:
         with soundfile.SoundFile(
             tmp, "w", samplerate=SAMPLE_RATE, channels=1, subtype="PCM_16", format="WAV"

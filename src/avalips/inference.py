@@ -23,6 +23,7 @@ import collections
 import functools
 import math
 import sys
+import threading
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ ENGINES = ("numpy", "torch")
 CHUNK_SECONDS = 4.0  # offline: audio decoded per piece (bounded memory; both cores kept busy)
 PIPELINE_SECONDS = 4.0  # offline: analysis of one piece overlaps the network on the one before
 WORKER_SECONDS = 10.0  # offline: audio this long has its features computed in a child process
+MAX_CHUNK_SECONDS = 3600.0  # a piece of an hour is 360 MB of samples: beyond, not "bounded"
 _GENERIC_SIL = "viseme_sil"
 
 
@@ -117,15 +119,20 @@ class Animation:
         rest = np.clip(1.0 - self.weights.sum(axis=1, keepdims=True), 0.0, 1.0)
         return np.concatenate([rest, self.weights], axis=1).astype(np.float32)
 
-    def save(self, path, format: str | None = None, avatar=None, audio=None) -> Path:
+    def save(
+        self, path, format: str | None = None, avatar=None, audio=None, audio_out=None
+    ) -> Path:
         """Write to ``path`` in ``format`` (default: from the suffix; see :mod:`avalips.export`).
 
         ``avatar`` (an Avatar or name) and ``audio`` (source file) are used by the ``glb``
-        format; they default to what the animation was made from.
+        format; they default to what the animation was made from. ``glb`` writes the audio
+        to ``audio_out`` (default ``<path>.wav``, e.g. ``talk.glb.wav``).
         """
         from avalips import export
 
-        return export.save(self, path, format=format, avatar=avatar, audio_path=audio)
+        return export.save(
+            self, path, format=format, avatar=avatar, audio_path=audio, audio_out=audio_out
+        )
 
     @classmethod
     def load(cls, path) -> Animation:
@@ -485,11 +492,29 @@ class _Stream:
         return self.finish(alpha, rms, last)
 
 
+def _check_number(name: str, value, *, low: float = 0.0, high: float = math.inf, low_ok=False):
+    """``value`` as a float when it is a real number in range, else AvalipsError naming
+    ``name`` (NaN, infinities, strings, lists: a wrong parameter, not a crash later)."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    v = float(value) if ok else math.nan
+    if not (math.isfinite(v) and (v >= low if low_ok else v > low) and v <= high):
+        bound = "" if low == -math.inf else f" {'>=' if low_ok else '>'} {low:g}"
+        bound += f" and <= {high:g}" if high < math.inf else ""
+        text = repr(value)
+        raise AvalipsError(
+            f"{name} {text if len(text) <= 40 else text[:37] + '...'}: must be a finite number"
+            + bound
+        )
+    return v
+
+
 def _post_args(rt: _Runtime, smoothing_ms, silence_gate_db, gains, clamp=True) -> dict:
+    if silence_gate_db is not None:
+        _check_number("silence_gate_db", silence_gate_db, low=-math.inf)
     return {
         "clamp": clamp,
         "silence_gate_db": silence_gate_db,
-        "smoothing_ms": float(smoothing_ms),
+        "smoothing_ms": _check_number("smoothing_ms", smoothing_ms, low_ok=True),
         "gains": rt.gains(gains),
     }
 
@@ -526,6 +551,7 @@ def animate(
     Equal, to float precision, to pushing the same audio through a :class:`Streamer` at
     the same rate in any chunking and calling ``flush()``.
     """
+    chunk_seconds = _check_number("chunk_seconds", chunk_seconds, high=MAX_CHUNK_SECONDS)
     rt = _runtime(model, avatar, viseme_set, engine)
     post = _post_args(rt, smoothing_ms, silence_gate_db, gains)
     if isinstance(audio, (str, Path)):
@@ -777,6 +803,10 @@ class Streamer:
 
     A bad chunk (not float32, not 1-D, NaN/inf) raises AvalipsError and changes nothing:
     the next good chunk continues as if the bad one never came.
+
+    Single-threaded: one stream is one sequence of pushes. A push, flush or reset while
+    another thread is inside one of them on the same Streamer raises AvalipsError (frames
+    would otherwise be numbered twice or lost); use one Streamer per thread or a lock.
     """
 
     def __init__(
@@ -797,6 +827,14 @@ class Streamer:
             self._rt, rate, _post_args(self._rt, smoothing_ms, silence_gate_db, gains)
         )
         self._compute = collections.deque(maxlen=512)  # seconds per frame, recent pushes
+        self._busy = threading.Lock()  # held by the one call inside push/flush/reset
+
+    def _enter(self, what: str) -> None:
+        if not self._busy.acquire(blocking=False):
+            raise AvalipsError(
+                f"Streamer.{what}: another thread is inside push/flush/reset of this Streamer;"
+                " a Streamer is single-threaded (one per thread, or a lock around it)"
+            )
 
     @property
     def sample_rate(self) -> int:
@@ -818,10 +856,16 @@ class Streamer:
     def push(self, chunk: np.ndarray) -> list[Frame]:
         """Add float32 mono samples (any count); the frames now complete, oldest first."""
         chunk = _check_chunk(chunk)
-        if self._stream.flushed:
-            raise AvalipsError("Streamer.push after flush(): call reset() to start a new stream")
-        t0 = time.perf_counter()
-        return self._emit(*self._stream.analyse(chunk), t0)
+        self._enter("push")
+        try:
+            if self._stream.flushed:
+                raise AvalipsError(
+                    "Streamer.push after flush(): call reset() to start a new stream"
+                )
+            t0 = time.perf_counter()
+            return self._emit(*self._stream.analyse(chunk), t0)
+        finally:
+            self._busy.release()
 
     @property
     def lookahead_ms(self) -> int:
@@ -830,14 +874,22 @@ class Streamer:
 
     def flush(self) -> list[Frame]:
         """End of stream: the remaining frames (the last windows padded with silence)."""
-        if self._stream.flushed:
-            return []
-        t0 = time.perf_counter()
-        return self._emit(*self._stream.analyse_end(), t0, last=True)
+        self._enter("flush")
+        try:
+            if self._stream.flushed:
+                return []
+            t0 = time.perf_counter()
+            return self._emit(*self._stream.analyse_end(), t0, last=True)
+        finally:
+            self._busy.release()
 
     def reset(self) -> None:
         """Forget everything: the next push starts a new stream at frame 0."""
-        self._stream.reset()
+        self._enter("reset")
+        try:
+            self._stream.reset()
+        finally:
+            self._busy.release()
 
     @property
     def latency(self) -> Latency:
@@ -1061,7 +1113,14 @@ def cli_animate(args) -> int:
     audio = Path(args.audio) if args.audio else sample_path()
     out = Path(args.output) if args.output else Path(audio.stem + ".json")
     fmt = export.resolve_format(out, args.format)  # fail on a bad format before any work
-    export.check_output(out)
+    # Every output checked before any work: writable, a regular file, not an input.
+    audio_out = getattr(args, "audio_out", None)
+    inputs = (audio, None if args.avatar == "default" else args.avatar)
+    target = export.check_output(out, inputs=inputs)
+    if fmt == "glb":
+        export.check_output(export.audio_beside(out, audio_out), inputs=(*inputs, target))
+    elif audio_out:
+        raise AvalipsError(f"--audio-out {audio_out}: only a .glb export writes audio")
     anim = animate(
         audio,
         model=args.model,
@@ -1073,6 +1132,6 @@ def cli_animate(args) -> int:
         engine=getattr(args, "engine", "numpy"),
         progress=not args.no_progress,
     )
-    written = export.save(anim, out, format=fmt, audio_path=audio)
+    written = export.save(anim, out, format=fmt, audio_path=audio, audio_out=audio_out)
     print(f"{written}: {anim.n_frames} frames x {len(anim.shapes)} shapes ({fmt})")
     return 0

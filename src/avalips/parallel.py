@@ -59,9 +59,13 @@ def _serve(conn, parent_end, samples_buf, out_buf) -> None:
             feats, rms = frames_features(samples[slot, :n], k, work)
             out[slot, :k, :FEATURE_DIM] = feats
             out[slot, :k, FEATURE_DIM] = rms
-            conn.send((slot, None))
+            answer = (slot, None)
         except Exception as exc:  # the parent recomputes this job itself
-            conn.send((slot, f"{type(exc).__name__}: {exc}"))
+            answer = (slot, f"{type(exc).__name__}: {exc}")
+        try:
+            conn.send(answer)
+        except OSError:  # the parent is gone (killed): nobody to answer, nothing to report
+            return
 
 
 class FeatureWorker:
