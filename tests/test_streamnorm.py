@@ -242,10 +242,12 @@ def test_engine_feeds_the_network_the_stream_normalised_features(models, speech)
     from avalips.engine import Engine
     from avalips.model import AvalipsNet
 
-    sn_ckpt, _ = models
+    sn_ckpt, plain = models
     raw = speech[1]
     x = (raw - sn_ckpt.feature_mean) / sn_ckpt.feature_std
     y, _ = S.apply(SN, x)
+    np.testing.assert_allclose(S.network_inputs(sn_ckpt, raw), y, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(S.network_inputs(plain, raw), x, rtol=1e-6, atol=1e-6)
     net = AvalipsNet.from_checkpoint(sn_ckpt).eval()
     with torch.no_grad():
         want = net(torch.from_numpy(y)[None])[0][0].numpy()

@@ -183,6 +183,15 @@ def step(sn: StreamNorm, x: np.ndarray, state: State) -> tuple[np.ndarray, State
     return _output(sn, x, stats), (k, stats)
 
 
+def network_inputs(ckpt, features: np.ndarray) -> np.ndarray:
+    """A checkpoint's network inputs for one stream's raw ``features [T, F]``, offline: the
+    training mean and std, then the checkpoint's stage where it has one (float32), what a
+    torch ``AvalipsNet`` of ``ckpt`` is fed (evaluation, validation)."""
+    x = ((np.asarray(features) - ckpt.feature_mean) / ckpt.feature_std).astype(np.float32)
+    sn = ckpt.config.stream_norm
+    return x if sn is None else apply(sn, x)[0]
+
+
 # ---------------------------------------------------------------- torch (training, ONNX)
 
 
