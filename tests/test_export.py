@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -74,19 +75,65 @@ def test_csv_round_trip(tmp_path, anim):
     np.testing.assert_allclose(table[:, 1:], anim.weights, atol=1e-6)
 
 
+def _unreal_llf_seconds(timecodes: list[str], version: str) -> np.ndarray:
+    """Unreal's Live Link Face CSV importer, its arithmetic re-implemented: ``HH:MM:SS:FF.mmm``
+    → seconds. 5.2 takes the frame field at 60 fps (FF / 60); 5.3+ infers the rate from
+    the largest FF in the file, 60 when it reaches 30, else 30. avalips writes the sub-frame
+    ``.mmm`` as 000, so how an importer reads it cannot matter."""
+    parts = [re.fullmatch(r"(\d\d):(\d\d):(\d\d):(\d\d)\.000", tc) for tc in timecodes]
+    assert all(parts), timecodes[:3]
+    hmsf = np.array([[int(g) for g in m.groups()] for m in parts])
+    if version == "5.2":
+        rate = 60
+    else:
+        rate = 60 if hmsf[:, 3].max() >= 30 else 30
+    return hmsf[:, 0] * 3600.0 + hmsf[:, 1] * 60 + hmsf[:, 2] + hmsf[:, 3] / rate
+
+
 def test_arkit_csv_is_live_link_face_layout(tmp_path, anim):
     rows = list(csv.reader(anim.save(tmp_path / "a.arkit.csv").open()))
     assert rows[0] == LLF_HEADER and len(rows[0]) == 63
     assert [n[0].upper() + n[1:] for n in ARKIT_NAMES] == LLF_HEADER[2:54]
-    assert len(rows) == anim.n_frames + 1
-    assert rows[1][:2] == ["00:00:00:00.000", "61"] and rows[27][0] == "00:00:01:01.000"
-    values = np.asarray([r[2:54] for r in rows[1:]], dtype=np.float64)
-    _, want = visemes_to_arkit(anim.weights[:, 1:], anim.shapes[1:])  # sil's recipe is empty
+    assert all(r[1] == "61" for r in rows[1:])
+    assert all(float(v) == 0.0 for r in rows[1:] for v in r[54:])
+    # a row per 60 fps frame, from 0 to the audio's end (jfk.wav: 11.0 s -> 661 rows)
+    n = len(rows) - 1
+    assert n == int(anim.duration_s * 60) + 1 == 661
+    assert rows[1][0] == "00:00:00:00.000" and rows[61][0] == "00:00:01:00.000"
+    assert rows[60][0] == "00:00:00:59.000"  # FF reaches 59: 5.3+ infers 60 fps
+
+
+@pytest.mark.parametrize("version", ["5.2", "5.3"])
+def test_arkit_csv_rows_land_on_their_times_in_unreal(tmp_path, anim, version):
+    """Unreal places row j at j / 60 s, and each row holds the animation's value at that
+    time: the 25 fps keys joined linearly (what a player does between keys), exactly the
+    keys where the two grids meet (every 12th row is every 5th key, 0.2 s)."""
+    rows = list(csv.reader(anim.save(tmp_path / "a.arkit.csv").open()))[1:]
+    seconds = _unreal_llf_seconds([r[0] for r in rows], version)
+    np.testing.assert_allclose(seconds, np.arange(len(rows)) / 60, rtol=0, atol=1e-9)
+    values = np.asarray([r[2:54] for r in rows], dtype=np.float64)
+    _, keys = visemes_to_arkit(anim.weights[:, 1:], anim.shapes[1:])  # sil's recipe is empty
+    want = np.stack([np.interp(seconds, anim.times, k) for k in keys.T], axis=1)
     np.testing.assert_allclose(values, want, atol=1e-6)
+    met = min(len(values[::12]), len(keys[::5]))  # 55: the keys up to 10.8 s
+    np.testing.assert_allclose(values[::12][:met], keys[::5][:met], atol=1e-6)
     jaw = LLF_HEADER.index("JawOpen") - 2
     aa = anim.shapes.index("viseme_aa")
-    assert values[:, jaw].max() > 0 and np.corrcoef(values[:, jaw], anim.weights[:, aa])[0, 1] > 0
-    assert all(float(v) == 0.0 for r in rows[1:] for v in r[54:])
+    assert values[:, jaw].max() > 0
+    assert np.corrcoef(values[::12, jaw][:met], anim.weights[::5, aa][:met])[0, 1] > 0
+
+
+def test_arkit_csv_of_a_short_clip_still_reads_at_60_fps(tmp_path):
+    """0.2 s of animation: its rows alone would end at FF 12, which 5.3+ reads as 30 fps;
+    rest-face rows (0) up to FF 59 keep the rate at 60."""
+    anim = _hand_animation(["sil", "PP", "aa", "aa", "sil"])
+    anim.source["duration_s"] = 0.2
+    rows = list(csv.reader(anim.save(tmp_path / "s.arkit.csv").open()))[1:]
+    assert len(rows) == 60
+    seconds = _unreal_llf_seconds([r[0] for r in rows], "5.3")
+    np.testing.assert_allclose(seconds, np.arange(60) / 60, rtol=0, atol=1e-9)
+    values = np.asarray([r[2:54] for r in rows], dtype=np.float64)
+    assert values[:13].max() > 0 and not values[13:].any()  # 0.2 s = frame 12, then rest
 
 
 def test_glb_loads_back_with_its_animation(tmp_path, anim, speech_dir):
@@ -141,14 +188,29 @@ def _hand_animation(classes):
     )
 
 
-def test_rhubarb_tsv_and_json(tmp_path):
+def _check_rhubarb_rules(tsv: list[str], doc: dict, duration: float) -> None:
+    """Rhubarb's documented output rules (README, "Output formats"): the first line at 0.00;
+    the last TSV line at the very end of the recording, truncated to 0.01 s, value X; the
+    JSON's duration the same, its cues contiguous (each end the next start) from 0 to it;
+    the TSV's other lines the cues' starts and values."""
+    cues = doc["mouthCues"]
+    assert doc["metadata"]["duration"] == duration
+    assert tsv[-1] == f"{duration:.2f}\tX"
+    assert tsv[:-1] == [f"{c['start']:.2f}\t{c['value']}" for c in cues]
+    assert cues[0]["start"] == 0.0 and cues[-1]["end"] == duration
+    for a, b in zip(cues[:-1], cues[1:], strict=True):
+        assert a["end"] == b["start"] and a["value"] != b["value"]
+    assert all(c["start"] < c["end"] for c in cues)
+    assert {c["value"] for c in cues} <= set("ABCDEFGHX")
+
+
+def test_rhubarb_tsv_and_json_of_a_clip_ending_in_silence(tmp_path):
     anim = _hand_animation(["sil", "sil", "PP", "PP", "PP", "aa", "U", "U", "sil"])
     tsv = anim.save(tmp_path / "a.tsv").read_text().splitlines()
-    assert tsv == ["0.00\tX", "0.08\tA", "0.20\tD", "0.24\tF", "0.32\tX"]
+    # the closing line comes after a final X cue too, as in Rhubarb's own 'Hi' example
+    assert tsv == ["0.00\tX", "0.08\tA", "0.20\tD", "0.24\tF", "0.32\tX", "0.36\tX"]
     doc = json.loads(anim.save(tmp_path / "a.rhubarb.json", audio="speech.wav").read_text())
-    assert doc["metadata"]["duration"] == 0.36 and doc["metadata"]["soundFile"].endswith(
-        "speech.wav"
-    )
+    assert doc["metadata"]["soundFile"].endswith("speech.wav")
     assert doc["mouthCues"] == [
         {"start": 0.0, "end": 0.08, "value": "X"},
         {"start": 0.08, "end": 0.2, "value": "A"},
@@ -156,8 +218,42 @@ def test_rhubarb_tsv_and_json(tmp_path):
         {"start": 0.24, "end": 0.32, "value": "F"},
         {"start": 0.32, "end": 0.36, "value": "X"},
     ]
+    _check_rhubarb_rules(tsv, doc, 0.36)
     assert set(export.RHUBARB_OCULUS) == set(OCULUS)
     assert set(export.RHUBARB_OCULUS.values()) <= set("ABCDEFGHX")
+
+
+def test_rhubarb_ends_at_the_truncated_duration_in_speech(tmp_path):
+    """Speech to the last frame, audio 0.3379 s: Rhubarb's duration is 0.33 (truncated, not
+    0.34 rounded), where the last cue ends, though the frame grid would end it at 0.36."""
+    anim = _hand_animation(["sil", "PP", "PP", "aa", "aa", "aa", "U", "U", "U"])
+    anim.source["duration_s"] = 0.3379
+    tsv = anim.save(tmp_path / "a.tsv").read_text().splitlines()
+    assert tsv == ["0.00\tX", "0.04\tA", "0.12\tD", "0.24\tF", "0.33\tX"]
+    doc = json.loads(anim.save(tmp_path / "a.rhubarb.json").read_text())
+    assert doc["mouthCues"][-1] == {"start": 0.24, "end": 0.33, "value": "F"}
+    _check_rhubarb_rules(tsv, doc, 0.33)
+    # a frame that starts at the truncated end is dropped, not a cue of length 0
+    anim.source["duration_s"] = 0.32
+    doc = json.loads(anim.save(tmp_path / "b.rhubarb.json").read_text())
+    assert doc["mouthCues"][-1] == {"start": 0.24, "end": 0.32, "value": "F"}
+
+
+@pytest.mark.parametrize("clip", ["english.wav", "arctic_a0009.wav", "jfk.wav"])
+def test_rhubarb_files_of_real_clips_follow_rhubarbs_rules(tmp_path, speech_dir, clip):
+    """Real clips through the default model (their animations end in X for the first two,
+    in a mouth shape for jfk.wav as this model runs; the hand-made clips above fix both
+    cases whatever a model does). The duration is Rhubarb's, from the sample count:
+    floor(samples * 100 / rate) / 100 (english.wav: 34 122 samples at 8 kHz, 4.26 s, where
+    rounding gave 4.27 and the frame grid 4.28)."""
+    info = sf.info(str(speech_dir / clip))
+    duration = (info.frames * 100 // info.samplerate) / 100
+    anim = animate(speech_dir / clip)
+    tsv = anim.save(tmp_path / "a.tsv").read_text().splitlines()
+    doc = json.loads(anim.save(tmp_path / "a.rhubarb.json").read_text())
+    _check_rhubarb_rules(tsv, doc, duration)
+    if clip == "english.wav":
+        assert duration == 4.26 and tsv[-1] == "4.26\tX"
 
 
 def test_formats_by_suffix_and_bad_outputs(tmp_path, anim, monkeypatch):

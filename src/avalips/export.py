@@ -5,14 +5,17 @@ format         suffix              what
 =============  ==================  ==========================================================
 json           ``.json``           DESIGN's animation contract (``format: avalips.animation``)
 csv            ``.csv``            ``time_s`` then one column per shape, one row per frame
-arkit-csv      ``.arkit.csv``      Live Link Face recording layout: ``Timecode``,
+arkit-csv      ``.arkit.csv``      Live Link Face recording layout: ``Timecode``
+                                   (frame field at 60 fps, a row per 60 fps frame),
                                    ``BlendShapeCount`` (61), ARKit's 52 shapes, 9 head/eye
                                    rotations (0); visemes expanded through the ARKit recipe
 glb            ``.glb``            the avatar with a morph-weight animation (channel path
                                    ``weights``, LINEAR sampler, 25 fps); the audio is written
                                    beside it as ``<name>.glb.wav`` (or as named)
-rhubarb-tsv    ``.tsv``            Rhubarb Lip Sync's TSV: ``start<TAB>shape`` per mouth cue
-rhubarb-json   ``.rhubarb.json``   Rhubarb's JSON: ``metadata`` and ``mouthCues``
+rhubarb-tsv    ``.tsv``            Rhubarb Lip Sync's TSV: ``start<TAB>shape`` per mouth cue,
+                                   then ``<duration><TAB>X`` at the recording's end
+rhubarb-json   ``.rhubarb.json``   Rhubarb's JSON: ``metadata`` and ``mouthCues``; duration
+                                   truncated to 0.01 s, the last cue ending there
 =============  ==================  ==========================================================
 
 Rhubarb's mouth shapes (A–F basic, G, H, X extended) per Oculus viseme, following Rhubarb's
@@ -36,6 +39,7 @@ import collections
 import csv
 import io
 import json
+import math
 import os
 import struct
 import tempfile
@@ -239,18 +243,44 @@ def arkit_weights(anim) -> tuple[list[str], np.ndarray]:
     return visemes_to_arkit(anim.weights[:, cols], [anim.shapes[i] for i in cols])
 
 
-def _timecode(seconds: float, fps: int) -> str:
-    frames = int(round(seconds * fps))
-    s, f = divmod(frames, fps)
+ARKIT_FPS = 60  # the Timecode's frame field counts at 60 fps, as Live Link Face records
+
+
+def _timecode(frame: int, fps: int = ARKIT_FPS) -> str:
+    """``HH:MM:SS:FF.mmm`` of frame number ``frame`` at ``fps`` (FF 0 … fps-1; the
+    sub-frame ``.mmm`` is 000: every row lies on a frame)."""
+    s, f = divmod(frame, fps)
     m, s = divmod(s, 60)
     h, m = divmod(m, 60)
     return f"{h:02d}:{m:02d}:{s:02d}:{f:02d}.000"
 
 
-def to_arkit_csv(anim) -> str:
-    """Live Link Face's CSV: Timecode ``HH:MM:SS:FF.mmm`` at the animation's fps,
-    BlendShapeCount 61, the 52 ARKit shapes, then the 9 rotations (0: no head motion)."""
+def arkit_rows(anim) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(ARKit's 52 names, row frame numbers ``[J]`` at 60 fps, values ``[J, 52]``): the
+    25 fps keys resampled to rows at 60 fps from ``start_s`` (rounded to 1/60 s) to the
+    audio's end, linearly between keys as an importer plays them. The rows reach frame 59
+    at least (padded with 0, the rest face): Unreal 5.3+ infers the rate from the largest
+    FF, and a file whose FF stays below 30 would read as 30 fps."""
     names, values = arkit_weights(anim)
+    first = int(round(anim.start_s * ARKIT_FPS))
+    n_rows = int(np.floor(anim.duration_s * ARKIT_FPS + 1e-6)) + 1 if anim.n_frames else 0
+    frames = first + np.arange(max(n_rows, ARKIT_FPS - first % ARKIT_FPS) if n_rows else 0)
+    t = frames / ARKIT_FPS
+    rows = np.zeros((len(frames), len(names)), np.float32)
+    if anim.n_frames:
+        live = frames < first + n_rows
+        for j in range(len(names)):
+            rows[live, j] = np.interp(t[live], anim.times, values[:, j])
+    return names, frames, rows
+
+
+def to_arkit_csv(anim) -> str:
+    """Live Link Face's CSV: Timecode ``HH:MM:SS:FF.mmm`` with FF at 60 fps (one row per
+    60 fps frame, :func:`arkit_rows`), BlendShapeCount 61, the 52 ARKit shapes, then the 9
+    rotations (0: no head motion). The file declares no rate of its own: the frame field
+    implies it, and Unreal's importer reads FF / 60 (5.2) or infers 60 from FF reaching 59
+    (5.3+), so both place every row at its time."""
+    names, frames, values = arkit_rows(anim)
     header = ["Timecode", "BlendShapeCount", *(n[0].upper() + n[1:] for n in names)]
     header += LLF_ROTATIONS
     buf = io.StringIO()
@@ -258,8 +288,8 @@ def to_arkit_csv(anim) -> str:
     w.writerow(header)
     zeros = ["0.0"] * len(LLF_ROTATIONS)
     count = str(len(names) + len(LLF_ROTATIONS))
-    for t, row in zip(anim.times.tolist(), values.tolist(), strict=True):
-        w.writerow([_timecode(t, anim.fps), count, *(f"{v:.6f}" for v in row), *zeros])
+    for frame, row in zip(frames.tolist(), values.tolist(), strict=True):
+        w.writerow([_timecode(frame), count, *(f"{v:.6f}" for v in row), *zeros])
     return buf.getvalue()
 
 
@@ -282,36 +312,51 @@ def rhubarb_shapes(anim) -> list[str]:
     return ["X"] + [v.most_common(1)[0][0] if v else "B" for v in votes[1:]]
 
 
+def rhubarb_duration(anim) -> float:
+    """The recording's length as Rhubarb states it: truncated to a multiple of 0.01 s
+    (4.268 s → 4.26), never rounded up past the audio."""
+    return math.floor(anim.duration_s * 100 + 1e-6) / 100  # 1e-6: 4.26 stored as 4.2599…
+
+
 def rhubarb_cues(anim) -> list[tuple[float, float, str]]:
-    """``(start_s, end_s, shape)`` runs of the strongest class's Rhubarb shape."""
+    """``(start_s, end_s, shape)`` runs of the strongest class's Rhubarb shape, contiguous
+    from 0 to :func:`rhubarb_duration` (the last cue ends there, as Rhubarb's do; a frame
+    starting at or after it is dropped)."""
     shapes = rhubarb_shapes(anim)
     strongest = anim.alpha().argmax(axis=1)
     per_frame = [shapes[c] for c in strongest.tolist()]
+    end = rhubarb_duration(anim)
     cues = []
     start = 0
     for t in range(1, len(per_frame) + 1):
         if t == len(per_frame) or per_frame[t] != per_frame[start]:
-            t0 = anim.start_s + start / anim.fps
-            cues.append((round(t0, 2), round(anim.start_s + t / anim.fps, 2), per_frame[start]))
+            t0 = round(anim.start_s + start / anim.fps, 2)
+            if t0 >= end:
+                break
+            cues.append((t0, round(anim.start_s + t / anim.fps, 2), per_frame[start]))
             start = t
+    if cues:
+        cues[-1] = (cues[-1][0], end, cues[-1][2])
     return cues
 
 
 def to_rhubarb_tsv(anim) -> str:
-    """One ``start<TAB>shape`` line per cue, and a closing ``end<TAB>X`` as Rhubarb writes."""
+    """Rhubarb's TSV: one ``start<TAB>shape`` line per cue, then always the closing line
+    ``<duration><TAB>X`` at the recording's end (truncated to 0.01 s), as Rhubarb writes it
+    ("the last output line in TSV format is special"), also after a final X cue."""
     cues = rhubarb_cues(anim)
     lines = [f"{s:.2f}\t{v}" for s, _, v in cues]
-    if cues and cues[-1][2] != "X":
-        lines.append(f"{cues[-1][1]:.2f}\tX")
+    lines.append(f"{rhubarb_duration(anim):.2f}\tX")
     return "\n".join(lines) + "\n"
 
 
 def to_rhubarb_json(anim, sound_file=None) -> str:
-    """Rhubarb's JSON: ``{"metadata": {"soundFile", "duration"}, "mouthCues": [...]}``."""
+    """Rhubarb's JSON: ``{"metadata": {"soundFile", "duration"}, "mouthCues": [...]}``,
+    the duration truncated to 0.01 s and the last cue ending there."""
     doc = {
         "metadata": {
             "soundFile": str(Path(sound_file).resolve()) if sound_file else "",
-            "duration": round(anim.duration_s, 2),
+            "duration": rhubarb_duration(anim),
         },
         "mouthCues": [{"start": s, "end": e, "value": v} for s, e, v in rhubarb_cues(anim)],
     }
