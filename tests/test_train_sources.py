@@ -151,3 +151,21 @@ def test_agreement_counts_speech_frames_whose_largest_weight_is_the_class():
     speech = np.concatenate([u.classes for u in items]) > 0
     ones = np.concatenate([u.classes for u in items]) == 1
     assert val["agreement"] == pytest.approx(1 - ones.sum() / speech.sum())
+
+
+def test_stream_norm_reaches_the_checkpoint_and_the_training_input(tmp_path):
+    from avalips.checkpoint import load_checkpoint
+
+    best = T.train(
+        "synthetic",
+        tmp_path / "run",
+        config=_cfg(epochs=2, stream_norm="ema:tau_s=2"),
+        avatar=FakeAvatar(),
+        viseme_set=FakeMap(),
+        progress=False,
+        store=make_store(n_utt=10),
+    )
+    sn = load_checkpoint(best).config.stream_norm
+    assert sn is not None and sn.tau_s == 2.0
+    with pytest.raises(AvalipsError, match="stream_norm"):
+        T.parse_overrides(["--stream-norm=ema:tau_s=zero"])

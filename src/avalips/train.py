@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from avalips.errors import AvalipsError, require
+from avalips.streamnorm import apply_torch as stream_norm_torch
+from avalips.streamnorm import parse as parse_stream_norm
 from avalips.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets
 from avalips.timebase import FPS, HOP_MS, LOOKAHEAD_MS
 
@@ -88,6 +90,14 @@ class TrainConfig:
     aug_formant: bool = False
     aug_copies: int = 2  # precomputed augmented copies per utterance and kind
     aug_prob: float = 0.5  # chance that an utterance is replaced by an augmented copy
+    # random chains of voice/room/channel steps (augment.CHAIN_KINDS), comma-separated, e.g.
+    # "pitch,formant,reverb,noise,gain,eq,band,codec"; empty: none
+    augment_kinds: str = ""
+    augment_copies: int = 4  # chain copies per utterance of a corpus with video
+    augment_cache: str = ""  # folder shared by runs (default: the run's augment_cache)
+    augment_workers: int = 2  # processes computing the copies
+    # DESIGN step 1's causal per-stream normalisation (streamnorm.parse), e.g. "ema:tau_s=3"
+    stream_norm: str = ""
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -103,6 +113,7 @@ class TrainConfig:
             n_classes=n_classes,
             phoneme_head=self.phoneme_reg,
             delay_frames=self.delay_frames,
+            stream_norm=parse_stream_norm(self.stream_norm),
         )
 
 
@@ -145,6 +156,8 @@ def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> Tr
 
 
 def _check_config(cfg: TrainConfig) -> None:
+    parse_stream_norm(cfg.stream_norm)  # refuses a malformed one with its own message
+    parse_source_weights(cfg.source_weights)
     if cfg.normalisation not in NORMALISATIONS:
         raise AvalipsError(f"--normalisation must be one of {', '.join(NORMALISATIONS)}")
     if cfg.align not in ALIGN_SUBSETS:
@@ -162,7 +175,7 @@ def _check_config(cfg: TrainConfig) -> None:
 
 
 # options a resumed run may change: they do not alter what was learnt so far
-RESUMABLE = frozenset({"epochs", "early_stop", "threads"})
+RESUMABLE = frozenset({"epochs", "early_stop", "threads", "augment_workers", "augment_cache"})
 
 
 # ---------------------------------------------------------------- splits
@@ -636,13 +649,20 @@ def train(
     iod = float(np.linalg.norm(P[0, EYE_OUTER[0]] - P[0, EYE_OUTER[1]]))
 
     augmenter = None
-    if any((cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)):
+    singles = (cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)
+    if any(singles) or cfg.augment_kinds:
         from avalips.augment import Augmenter
 
-        rest = [u.targets[rest_mask_of(u) & u.valid] for u in train_u]
+        # Copies of the utterances with video only: they carry what the augmentation is for
+        # (landmark targets under another voice and channel); audio-only corpora bring voices.
+        video_u = [u for u in train_u if u.video]
+        rest = [u.targets[rest_mask_of(u) & u.valid] for u in video_u]
         rest_target = np.concatenate(rest).mean(axis=0) if sum(map(len, rest)) else P[0]
-        augmenter = Augmenter(cfg, run_dir / "augment_cache", rest_target=rest_target)
-        augmenter.prepare(train_u, progress=progress and rank == 0)
+        cache = Path(cfg.augment_cache) if cfg.augment_cache else run_dir / "augment_cache"
+        augmenter = Augmenter(cfg, cache, rest_target=rest_target)
+        augmenter.prepare(
+            video_u, progress=progress and rank == 0, workers=max(1, cfg.augment_workers)
+        )
         train_u = train_u + augmenter.extra
     # Several corpora (or set weights): draws by source weight and speaker, with replacement;
     # one corpus keeps the plain permutation of every utterance once an epoch.
@@ -716,6 +736,8 @@ def train(
             if augmenter is not None:
                 items = [augmenter.pick(u, rng) for u in items]
             x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
+            if model_cfg.stream_norm is not None:
+                x = stream_norm_torch(model_cfg.stream_norm, x)
             alpha, logp = model(x)
             loss, parts = total_loss(
                 alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1], iod=iod
@@ -830,6 +852,9 @@ def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device, iod: float
         for i in range(0, len(utts), batch_size):
             items = utts[i : i + batch_size]
             x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
+            sn = getattr(getattr(net, "cfg", None), "stream_norm", None)
+            if sn is not None:
+                x = stream_norm_torch(sn, x)
             alpha, logp = net(x)
             has = torch.tensor([u.video for u in items], device=device)
             if bool(has.any()):
