@@ -378,3 +378,15 @@ def test_onnx_step_applies_the_stage(models, speech, tmp_path):
         state = dict(zip(names, out[1:], strict=True))
     want = Engine(sn_ckpt).run(raw)
     assert np.abs(np.array(got[: len(raw)]) - want).max() <= 1e-4
+
+
+def test_model_config_takes_the_stage_as_a_string_or_a_dict():
+    from avalips.checkpoint import ModelConfig
+
+    want = S.StreamNorm(tau_s=2.0)
+    assert ModelConfig(stream_norm="ema:tau_s=2").stream_norm == want
+    assert ModelConfig(stream_norm={"kind": "ema", "tau_s": 2}).stream_norm == want
+    assert ModelConfig(stream_norm="").stream_norm is None
+    assert ModelConfig.from_dict(ModelConfig(stream_norm=want).to_dict()).stream_norm == want
+    with pytest.raises(AvalipsError, match="model config: stream_norm: kind 'x' unknown"):
+        ModelConfig(stream_norm={"kind": "x"})

@@ -74,10 +74,13 @@ class ModelConfig:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if f.name == "stream_norm":
-                if value is not None and not isinstance(value, StreamNorm):
-                    raise AvalipsError(
-                        f"model config: stream_norm must be a StreamNorm, not {value!r}"
-                    )
+                # a dict (config.json's) or a string ("ema:tau_s=3", a command line's) is
+                # parsed; "" and {} are off
+                if not isinstance(value, (StreamNorm, type(None))):
+                    try:
+                        object.__setattr__(self, f.name, parse_stream_norm(value))
+                    except AvalipsError as exc:
+                        raise AvalipsError(f"model config: {exc}") from None
             elif f.name == "phoneme_head":
                 if not isinstance(value, bool):
                     raise AvalipsError(
@@ -132,8 +135,6 @@ class ModelConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise AvalipsError(f"model config: unknown key(s) {', '.join(unknown)}")
-        if "stream_norm" in d:
-            d = dict(d, stream_norm=parse_stream_norm(d["stream_norm"]))
         return cls(**d)
 
 
