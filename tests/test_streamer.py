@@ -198,3 +198,60 @@ def test_batched_delayed_streams_equal_their_own_streamers(speech_dir):
         want = np.stack([f.weights for f in s.push(x) + s.flush()])
         assert [f.index for f in got[sid]] == list(range(len(want)))
         np.testing.assert_allclose(np.stack([f.weights for f in got[sid]]), want, atol=1e-5)
+
+
+def test_a_second_thread_inside_push_is_refused_and_frames_stay_in_order(speech_dir):
+    """A Streamer is single-threaded: while one thread is inside push, another's push (or
+    flush, reset) is one AvalipsError, and the stream's frames stay 0, 1, 2, ... with no
+    index twice (unguarded, two threads duplicated and dropped indices)."""
+    import threading
+
+    x = sf.read(speech_dir / "english.wav", dtype="float32")[0][: SAMPLE_RATE * 2]
+    s = Streamer(**KW)
+    inside, release = threading.Event(), threading.Event()
+    analyse = s._stream.analyse
+
+    def slow(chunk):  # the first push holds still inside, while the test pushes again
+        inside.set()
+        release.wait(10)
+        return analyse(chunk)
+
+    s._stream.analyse = slow
+    got: list = []
+    first = threading.Thread(target=lambda: got.extend(s.push(x[:SAMPLE_RATE])))
+    first.start()
+    assert inside.wait(10)
+    for call in (lambda: s.push(x[:100]), s.flush, s.reset):
+        with pytest.raises(AvalipsError, match="single-threaded"):
+            call()
+    release.set()
+    first.join(10)
+    s._stream.analyse = analyse
+    got += s.push(x[SAMPLE_RATE:]) + s.flush()
+    ref = Streamer(**KW)
+    want = ref.push(x) + ref.flush()
+    assert [f.index for f in got] == list(range(len(want)))
+    np.testing.assert_allclose([f.weights for f in got], [f.weights for f in want], atol=1e-6)
+
+
+def test_two_threads_pushing_at_once_never_duplicate_a_frame(speech_dir):
+    import threading
+
+    x = sf.read(speech_dir / "english.wav", dtype="float32")[0][: SAMPLE_RATE * 4]
+    s = Streamer(**KW)
+    indices: list[int] = []
+    refused = []
+
+    def pusher(part):
+        for i in range(0, len(part), 400):
+            try:
+                indices.extend(f.index for f in s.push(part[i : i + 400]))
+            except AvalipsError:
+                refused.append(1)
+
+    threads = [threading.Thread(target=pusher, args=(x,)) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert len(indices) == len(set(indices)) and indices == sorted(indices)
