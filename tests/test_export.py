@@ -150,28 +150,50 @@ def test_glb_loads_back_with_its_animation(tmp_path, anim, speech_dir):
         off = (view.byteOffset or 0) + (acc.byteOffset or 0)
         return np.frombuffer(blob, "<f4", acc.count, off)
 
+    wav, rate = sf.read(tmp_path / "a.glb.wav")  # named after the .glb, never the input
+    assert rate == 25000 and len(wav) / rate == pytest.approx(11.0, abs=0.01)
+    n_keys = anim.n_frames + 1  # the frames, then the audio's end
     checked = 0
     for c in a.channels:
         s = a.samplers[c.sampler]
         assert s.interpolation in ("LINEAR", "STEP")
         times = read(s.input)
-        np.testing.assert_allclose(times, np.arange(anim.n_frames) / 25, atol=1e-6)
+        np.testing.assert_allclose(times[:-1], np.arange(anim.n_frames) / 25, atol=1e-6)
+        # the clip is as long as the audio beside it (11.00 s, not the last frame's 10.96)
+        assert times[-1] == pytest.approx(len(wav) / rate, abs=1e-6)
+        assert g.accessors[s.input].max == [pytest.approx(len(wav) / rate, abs=1e-6)]
         mesh = g.meshes[g.nodes[c.target.node].mesh]
         names = mesh.extras["targetNames"]
         assert len(names) == len(mesh.primitives[0].targets)
-        out = read(s.output).reshape(anim.n_frames, len(names))  # count == T * K
-        assert g.accessors[s.output].count == anim.n_frames * len(names)
+        out = read(s.output).reshape(n_keys, len(names))  # count == keys * K
+        assert g.accessors[s.output].count == n_keys * len(names)
+        np.testing.assert_array_equal(out[-1], out[-2])  # the last frame held to the end
         for shape in ("viseme_aa", "viseme_sil"):
             if shape in names:
                 k = anim.shapes.index(shape)
                 np.testing.assert_allclose(
-                    out[:, names.index(shape)], anim.weights[:, k], atol=1e-6
+                    out[:-1, names.index(shape)], anim.weights[:, k], atol=1e-6
                 )
                 checked += 1
     assert checked >= 2  # the face mesh carries viseme_aa and viseme_sil
+    # channels with the same weights share a sampler: no two samplers hold the same data
+    data = [read(s.output).tobytes() for s in a.samplers]
+    assert len(set(data)) == len(data)
+    assert len(a.samplers) < len(a.channels)  # the default avatar's meshes share targets
+    # buffer views: vertex data ARRAY_BUFFER, indices ELEMENT_ARRAY_BUFFER, animation none
+    for mesh in g.meshes:
+        for prim in mesh.primitives:
+            attrs = [v for v in vars(prim.attributes).values() if isinstance(v, int)]
+            attrs += [v for t in prim.targets or [] for v in t.values()]
+            for acc in attrs:  # (sparse morph targets have no view of their own)
+                if g.accessors[acc].bufferView is not None:
+                    assert g.bufferViews[g.accessors[acc].bufferView].target == 34962
+            if prim.indices is not None:
+                assert g.bufferViews[g.accessors[prim.indices].bufferView].target == 34963
+    for s in a.samplers:
+        for acc in (s.input, s.output):
+            assert g.bufferViews[g.accessors[acc].bufferView].target is None
     assert read_gltf(path).meshes  # the avatar loader still reads it
-    wav, rate = sf.read(tmp_path / "a.glb.wav")  # named after the .glb, never the input
-    assert rate == 25000 and len(wav) / rate == pytest.approx(11.0, abs=0.01)
 
 
 def _hand_animation(classes):

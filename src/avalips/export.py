@@ -435,7 +435,13 @@ def _target_curves(anim, avatar, names: list[str]) -> np.ndarray | None:
 
 def animated_glb(anim, avatar) -> bytes:
     """The avatar's .glb with one animation "avalips": every node whose mesh has morph
-    targets gets a ``weights`` channel (LINEAR, one key per frame, ``T * K`` outputs)."""
+    targets gets a ``weights`` channel (LINEAR, one key per frame, ``T * K`` outputs).
+
+    The clip lasts as long as the audio: a last key at the audio's end holds the last
+    frame (frame keys alone end 40 ms or less before it). Channels whose weights are the
+    same (meshes with the same targets) share one sampler, so the data is stored once.
+    Every buffer view the meshes read gets its ``target`` (vertex data or indices), as the
+    Khronos validator asks; the animation's views have none (they are not GPU buffers)."""
     source = getattr(avatar, "source", None)
     if source and Path(source).suffix.lower() == ".glb" and Path(source).is_file():
         doc, blob = _read_glb(Path(source))
@@ -466,9 +472,11 @@ def animated_glb(anim, avatar) -> bytes:
         doc["accessors"].append(acc)
         return len(doc["accessors"]) - 1
 
-    times = add(anim.times.astype(np.float32), "SCALAR", minmax=True) if anim.n_frames else None
+    key_times, hold = _clip_times(anim)
+    times = add(key_times, "SCALAR", minmax=True) if anim.n_frames else None
     samplers, channels = [], []
     curves_of_mesh: dict[int, int] = {}
+    sampler_of_curves: dict[bytes, int] = {}
     for ni, node in enumerate(doc.get("nodes", [])):
         mi = node.get("mesh")
         if mi is None:
@@ -484,11 +492,16 @@ def animated_glb(anim, avatar) -> bytes:
             curves = _target_curves(anim, avatar, names)
             if curves is None:
                 continue
-            samplers.append(
-                {"input": times, "output": add(curves.reshape(-1), "SCALAR"),
-                 "interpolation": "LINEAR"}
-            )  # fmt: skip
-            curves_of_mesh[mi] = len(samplers) - 1
+            if hold:
+                curves = np.concatenate([curves, curves[-1:]])
+            data = np.ascontiguousarray(curves, "<f4").tobytes()
+            if data not in sampler_of_curves:
+                samplers.append(
+                    {"input": times, "output": add(curves.reshape(-1), "SCALAR"),
+                     "interpolation": "LINEAR"}
+                )  # fmt: skip
+                sampler_of_curves[data] = len(samplers) - 1
+            curves_of_mesh[mi] = sampler_of_curves[data]
         channels.append({"sampler": curves_of_mesh[mi], "target": {"node": ni, "path": "weights"}})
     if not channels or times is None:
         raise AvalipsError(
@@ -498,8 +511,49 @@ def animated_glb(anim, avatar) -> bytes:
     doc["animations"] = [{"name": "avalips", "samplers": samplers, "channels": channels}] + [
         a for a in doc.get("animations", []) if a.get("name") != "avalips"
     ]
+    _set_buffer_view_targets(doc)
     doc["buffers"][0]["byteLength"] = len(blob)
     return _glb_bytes(doc, bytes(blob))
+
+
+def _clip_times(anim) -> tuple[np.ndarray, bool]:
+    """The key times ``[T (+1)]`` float32 and whether a last key at the audio's end was
+    added (when the audio lasts past the last frame's time: 11.00 s against 10.96 s)."""
+    times = anim.times.astype(np.float32)
+    end = np.float32(anim.start_s + anim.duration_s)
+    if anim.n_frames and end > times[-1]:
+        return np.append(times, end), True
+    return times, False
+
+
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963  # glTF bufferView.target
+
+
+def _set_buffer_view_targets(doc: dict) -> None:
+    """``target`` on every buffer view that only mesh vertex attributes (morph targets
+    included) or only indices read, where the avatar's file left it out; a view with other
+    readers (animation, images, sparse data) or both kinds keeps none."""
+    accessors = doc.get("accessors", [])
+    kind_of: dict[int, int] = {}  # accessor -> the target its mesh use asks for
+    for mesh in doc.get("meshes", []):
+        for prim in mesh.get("primitives", []):
+            attrs = [*prim.get("attributes", {}).values()]
+            attrs += [a for t in prim.get("targets", []) for a in t.values()]
+            for acc in attrs:
+                kind_of[acc] = ARRAY_BUFFER
+            if "indices" in prim:
+                kind_of[prim["indices"]] = ELEMENT_ARRAY_BUFFER
+    uses: dict[int, set] = collections.defaultdict(set)
+    for i, acc in enumerate(accessors):
+        if "bufferView" in acc:
+            uses[acc["bufferView"]].add(kind_of.get(i, "other"))
+        for part in ("indices", "values"):
+            if part in acc.get("sparse", {}):
+                uses[acc["sparse"][part]["bufferView"]].add("other")
+    for i, view in enumerate(doc.get("bufferViews", [])):
+        kinds = uses.get(i, set())
+        if "target" not in view and len(kinds) == 1 and "other" not in kinds:
+            view["target"] = next(iter(kinds))
 
 
 def _save_glb(anim, path: Path, avatar, audio_path, wav: Path | None) -> None:
