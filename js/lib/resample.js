@@ -1,0 +1,148 @@
+// The low-delay streaming resampler of avalips.audio.StreamResampler, sample for sample:
+// a polyphase Kaiser-windowed sinc for the exact ratio sr_out / sr_in (80 dB, linear phase,
+// ~2 ms of input lookahead). Each output is the same weighted sum of the same inputs
+// whatever the chunking, in float64 rounded to float32, so the browser's 25 kHz samples are
+// the Python streamer's and animate's.
+
+export const RESAMPLE_DELAY_MS = 2.0;
+export const RESAMPLE_STOPBAND_DB = 80.0;
+const TRANSITION_MAX = 0.15; // of the lower Nyquist frequency
+
+function gcd(a, b) {
+  while (b) [a, b] = [b, a % b];
+  return a;
+}
+
+// Modified Bessel function of the first kind, order 0 (power series: exact to double
+// precision for the Kaiser window's arguments, which stay below 10).
+function i0(x) {
+  let sum = 1, term = 1;
+  const q = (x * x) / 4;
+  for (let k = 1; k < 200; k++) {
+    term *= q / (k * k);
+    sum += term;
+    if (term < sum * 1e-17) break;
+  }
+  return sum;
+}
+
+function sinc(x) {
+  if (x === 0) return 1;
+  const y = Math.PI * x;
+  return Math.sin(y) / y;
+}
+
+const cache = new Map();
+
+function polyphase(srIn, srOut) {
+  const key = `${srIn}:${srOut}`;
+  if (cache.has(key)) return cache.get(key);
+  const g = gcd(srIn, srOut);
+  const up = srOut / g, down = srIn / g;
+  const nyquist = Math.min(srIn, srOut) / 2;
+  const a = RESAMPLE_STOPBAND_DB;
+  const delayS = Math.max(
+    RESAMPLE_DELAY_MS / 1000,
+    (a - 8) / (2.285 * 4 * Math.PI * TRANSITION_MAX * nyquist),
+  );
+  const half = delayS * srIn;
+  const transition = (a - 8) / (2.285 * 4 * Math.PI * delayS);
+  const cutoff = (nyquist - transition / 2) / srIn;
+  const beta = 0.1102 * (a - 8.7);
+  const k0 = Math.ceil(half);
+  const nTaps = 2 * k0 + 1;
+  const base = new Int32Array(up);
+  const taps = new Float64Array(up * nTaps);
+  const i0b = i0(beta);
+  for (let p = 0; p < up; p++) {
+    base[p] = Math.floor((p * down) / up);
+    const frac = (p * down) / up - base[p];
+    let sum = 0;
+    for (let m = 0; m < nTaps; m++) {
+      const u = frac + k0 - m;
+      const r = u / half;
+      const inside = Math.max(0, 1 - r * r);
+      let t = (2 * cutoff * sinc(2 * cutoff * u) * i0(beta * Math.sqrt(inside))) / i0b;
+      if (Math.abs(u) > half) t = 0;
+      taps[p * nTaps + m] = t;
+      sum += t;
+    }
+    for (let m = 0; m < nTaps; m++) taps[p * nTaps + m] /= sum; // every phase passes DC
+  }
+  const fir = { up, down, k0, nTaps, base, taps };
+  cache.set(key, fir);
+  return fir;
+}
+
+export class StreamResampler {
+  constructor(srIn, srOut = 25000) {
+    if (!Number.isInteger(srIn) || srIn <= 0 || !Number.isInteger(srOut) || srOut <= 0)
+      throw new Error(`sample rate ${srIn}: must be a positive whole number of Hz`);
+    this.srIn = srIn;
+    this.srOut = srOut;
+    this.fir = srIn === srOut ? null : polyphase(srIn, srOut);
+    this.delayMs = this.fir ? (1000 * this.fir.k0) / srIn : 0;
+    this.reset();
+  }
+
+  reset() {
+    const k0 = this.fir ? this.fir.k0 : 0;
+    this.buf = new Float32Array(Math.max(1024, 4 * k0)); // inputs from index this.start on
+    this.fill = k0; // zeros before the signal
+    this.start = -k0;
+    this.nIn = 0;
+    this.nOut = 0;
+  }
+
+  /** The output samples whose inputs have all arrived (Float32Array). */
+  push(x) {
+    if (!this.fir) return Float32Array.from(x);
+    if (this.fill + x.length > this.buf.length) {
+      const grown = new Float32Array(Math.max(2 * this.buf.length, this.fill + x.length));
+      grown.set(this.buf.subarray(0, this.fill));
+      this.buf = grown;
+    }
+    this.buf.set(x, this.fill);
+    this.fill += x.length;
+    this.nIn += x.length;
+    const { up, down, k0 } = this.fir;
+    const ready = Math.max(0, Math.ceil(((this.nIn - k0) * up) / down));
+    return this._emit(ready);
+  }
+
+  /** The outputs left (the signal continued by zeros); the resampler then starts over. */
+  flush() {
+    if (!this.fir) return new Float32Array(0);
+    const { up, down } = this.fir;
+    const total = Math.floor((2 * this.nIn * up + down) / (2 * down)); // round(n * up / down)
+    const y = this._emit(total);
+    this.reset();
+    return y;
+  }
+
+  _emit(upto) {
+    const j0 = this.nOut;
+    if (upto <= j0) return new Float32Array(0);
+    const { up, down, k0, nTaps, base, taps } = this.fir;
+    const out = new Float32Array(upto - j0);
+    const buf = this.buf, fill = this.fill, start = this.start;
+    for (let j = j0; j < upto; j++) {
+      const q = Math.floor(j / up), p = j - q * up;
+      const first = q * down + base[p] - k0 - start; // index into buf of tap 0
+      const t = p * nTaps;
+      let s = 0;
+      const mEnd = Math.min(nTaps, fill - first); // inputs past what arrived are zeros
+      for (let m = 0; m < mEnd; m++) s += buf[first + m] * taps[t + m];
+      out[j - j0] = s;
+    }
+    this.nOut = upto;
+    const keep = Math.floor(upto / up) * down - k0; // first input the next outputs read
+    const drop = keep - start;
+    if (drop > 0) {
+      buf.copyWithin(0, drop, fill);
+      this.fill = fill - drop;
+      this.start = keep;
+    }
+    return out;
+  }
+}

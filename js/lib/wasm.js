@@ -1,0 +1,167 @@
+// The network of network.js with its matrix products in WebAssembly SIMD (kernels.wat):
+// the same state and numbers (float32 sums instead of float64: ~1e-6 apart), 4-8x faster
+// than the plain-JS products. The LSTM cell and the alpha head (a few hundred values) stay
+// in JS. Created by createNetwork() where the browser validates the SIMD module.
+
+import { KERNELS_BASE64 } from "./kernels.wasm.js";
+import { Network } from "./network.js";
+
+const BLOCK = 4; // frames per mm4 pass
+let MODULE;
+
+function decodeBase64(s) {
+  const table = new Uint8Array(128);
+  const abc = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+  for (let i = 0; i < 64; i++) table[abc.charCodeAt(i)] = i;
+  const n = s.replace(/=+$/, "").length;
+  const out = new Uint8Array(Math.floor((n * 3) / 4));
+  let bits = 0, acc = 0, j = 0;
+  for (let i = 0; i < n; i++) {
+    acc = (acc << 6) | table[s.charCodeAt(i)];
+    bits += 6;
+    if (bits >= 8) {
+      bits -= 8;
+      out[j++] = (acc >> bits) & 0xff;
+    }
+  }
+  return out;
+}
+
+function wasmModule() {
+  if (MODULE === undefined) {
+    const bytes = decodeBase64(KERNELS_BASE64);
+    MODULE = typeof WebAssembly === "object" && WebAssembly.validate(bytes) ? new WebAssembly.Module(bytes) : null;
+  }
+  return MODULE;
+}
+
+/** A WasmNetwork where WebAssembly SIMD runs, else the plain-JS Network. */
+export function createNetwork(model, { wasm = true } = {}) {
+  if (wasm && model.config.channels % 4 === 0 && wasmModule()) return new WasmNetwork(model);
+  return new Network(model);
+}
+
+const ceil4 = (n) => (n + 3) & ~3;
+
+export class WasmNetwork {
+  constructor(model) {
+    const cfg = model.config, t = model.tensors;
+    this.kind = "wasm-simd";
+    this.nFeatures = cfg.n_features;
+    this.k = cfg.kernel_size;
+    this.channels = cfg.channels;
+    this.hidden = cfg.lstm_hidden;
+    this.nClasses = cfg.n_classes;
+    this.delayFrames = cfg.delay_frames || 0;
+    this.mean = t.feature_mean;
+    this.invStd = t.feature_inv_std;
+    const k = this.k, C = this.channels, H = this.hidden;
+    // memory plan (byte offsets, 16-aligned)
+    let top = 16;
+    const alloc = (floats) => {
+      const at = top;
+      top += ceil4(floats + 4) * 4; // + one zero vector: rows read up to their padded length
+      return at;
+    };
+    this.layers = [];
+    for (let l = 0; l < cfg.conv_layers; l++) {
+      const nIn = l === 0 ? cfg.n_features : C;
+      const len = k * nIn, stride = ceil4(len);
+      this.layers.push({ nIn, len, stride, w: alloc(C * stride), b: alloc(C), x: alloc((k - 1 + BLOCK) * nIn) });
+    }
+    this.yLast = alloc(BLOCK * C);
+    this.xhLen = ceil4(C + H);
+    this.wLstm = alloc(4 * H * this.xhLen);
+    this.bLstm = alloc(4 * H);
+    this.xh = alloc(this.xhLen);
+    this.gatesAt = alloc(4 * H);
+    const instance = new WebAssembly.Instance(wasmModule(), {});
+    const mem = instance.exports.memory;
+    const pages = Math.ceil(top / 65536);
+    if (pages > mem.buffer.byteLength / 65536) mem.grow(pages - mem.buffer.byteLength / 65536);
+    this.mv = instance.exports.mv;
+    this.mm4 = instance.exports.mm4;
+    this.f32 = new Float32Array(mem.buffer);
+    const f = this.f32;
+    const putRows = (at, src, rows, len, stride) => {
+      for (let r = 0; r < rows; r++) f.set(src.subarray(r * len, (r + 1) * len), at / 4 + r * stride);
+    };
+    this.layers.forEach((L, l) => {
+      putRows(L.w, t[`conv.${l}.w`], C, L.len, L.stride);
+      f.set(t[`conv.${l}.b`], L.b / 4);
+    });
+    putRows(this.wLstm, t["lstm.w"], 4 * H, C + H, this.xhLen);
+    f.set(t["lstm.b"], this.bLstm / 4);
+    this.wAlpha = t["alpha.w"];
+    this.bAlpha = t["alpha.b"];
+    this.gates = f.subarray(this.gatesAt / 4, this.gatesAt / 4 + 4 * H);
+    this.logits = new Float64Array(this.nClasses);
+    this.c = new Float64Array(H);
+    this.reset();
+  }
+
+  reset() {
+    const f = this.f32;
+    for (const L of this.layers) f.fill(0, L.x / 4, L.x / 4 + (this.k - 1 + BLOCK) * L.nIn + 4);
+    f.fill(0, this.xh / 4, this.xh / 4 + this.xhLen);
+    this.c.fill(0);
+  }
+
+  step(raw, rawOffset, out, outOffset = 0) {
+    this._frames(raw, rawOffset, 1, out, outOffset);
+  }
+
+  run(raw, n, out) {
+    for (let t0 = 0; t0 < n; t0 += BLOCK) {
+      const m = Math.min(BLOCK, n - t0);
+      this._frames(raw, t0 * this.nFeatures, m, out, t0 * this.nClasses);
+    }
+  }
+
+  // m <= BLOCK consecutive frames through the convolutions, then the LSTM frame by frame
+  _frames(raw, rawOffset, m, out, outOffset) {
+    const f = this.f32, k = this.k, C = this.channels, F = this.nFeatures;
+    const x0 = this.layers[0].x / 4 + (k - 1) * F;
+    for (let t = 0; t < m; t++)
+      for (let i = 0; i < F; i++)
+        f[x0 + t * F + i] = (raw[rawOffset + t * F + i] - this.mean[i]) * this.invStd[i];
+    const L = this.layers;
+    for (let l = 0; l < L.length; l++) {
+      const { nIn, stride, w, b, x } = L[l];
+      const dst = l + 1 < L.length ? L[l + 1].x + (k - 1) * C * 4 : this.yLast;
+      if (m === BLOCK) this.mm4(w, stride, x, nIn, stride, b, dst, C, C, 1);
+      else for (let t = 0; t < m; t++) this.mv(w, stride, x + t * nIn * 4, stride, b, dst + t * C * 4, C, 1);
+      // keep the last k-1 inputs at the front for the next frames
+      f.copyWithin(x / 4, x / 4 + m * nIn, x / 4 + (k - 1 + m) * nIn);
+    }
+    const H = this.hidden, xh = this.xh / 4, y = this.yLast / 4, g = this.gates, c = this.c;
+    for (let t = 0; t < m; t++) {
+      f.copyWithin(xh, y + t * C, y + (t + 1) * C);
+      this.mv(this.wLstm, this.xhLen, this.xh, this.xhLen, this.bLstm, this.gatesAt, 4 * H, 0);
+      // torch's gate order: i, f, g, o
+      for (let j = 0; j < H; j++) {
+        const ig = 1 / (1 + Math.exp(-g[j])), fg = 1 / (1 + Math.exp(-g[H + j]));
+        const gg = Math.tanh(g[2 * H + j]), og = 1 / (1 + Math.exp(-g[3 * H + j]));
+        const cj = Math.fround(fg * c[j] + ig * gg);
+        c[j] = cj;
+        f[xh + C + j] = og * Math.tanh(cj);
+      }
+      this._head(out, outOffset + t * this.nClasses);
+    }
+  }
+
+  _head(out, outOffset) {
+    const H = this.hidden, h = this.xh / 4 + this.channels, f = this.f32, w = this.wAlpha;
+    const z = this.logits;
+    let max = -Infinity;
+    for (let j = 0; j < this.nClasses; j++) {
+      let s = this.bAlpha[j];
+      for (let i = 0; i < H; i++) s += w[j * H + i] * f[h + i];
+      z[j] = s;
+      if (s > max) max = s;
+    }
+    let s = 0;
+    for (let j = 0; j < this.nClasses; j++) s += z[j] = Math.exp(z[j] - max);
+    for (let j = 0; j < this.nClasses; j++) out[outOffset + j] = z[j] / s;
+  }
+}

@@ -1,0 +1,137 @@
+"""avalips-web (js/): the browser package against the Python package.
+
+The converter re-run on the current default checkpoint must give the shipped model file
+byte for byte (after retraining: ``.venv/bin/python tools/export_web_model.py``). In
+headless Chromium (tests/browser/web_check.mjs, served by ``python -m http.server`` from a
+plain folder), the JS output on the shared speech clips must equal ``avalips.animate``'s
+within 1e-3 per weight: offline, pushed in 128-sample render quanta, through the plain-JS
+network, and through the AudioWorklet in an OfflineAudioContext; and the no-server viewer,
+served the same way, must move the mouth in speech and return to neutral in silence.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from test_browser import BROWSER_DIR, _need_browser
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "js" / "models" / "default.avalips.bin"
+CLIPS = ("jfk", "english", "arctic_a0009")
+TOLERANCE = 1e-3  # per weight: the shipped matrices are float16 (the rest is float32 exact)
+
+
+def _export(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "export_web_model.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_shipped_web_model_is_the_default_checkpoint(tmp_path):
+    out = tmp_path / "default.avalips.bin"
+    run = _export("-o", str(out))
+    assert run.returncode == 0, run.stderr
+    assert out.read_bytes() == SHIPPED.read_bytes(), (
+        "js/models/default.avalips.bin is stale: run .venv/bin/python tools/export_web_model.py"
+    )
+    from avalips.checkpoint import load_checkpoint
+
+    header = json.loads(out.read_bytes()[8 : 8 + int.from_bytes(out.read_bytes()[4:8], "little")])
+    assert header["source_sha256"] == load_checkpoint("default").sha256
+
+
+def test_export_refuses_a_missing_checkpoint(tmp_path):
+    run = _export("--model", str(tmp_path / "nope"), "-o", str(tmp_path / "x.bin"))
+    assert run.returncode == 1
+    assert run.stderr.count("\n") == 1 and "nope" in run.stderr, run.stderr
+    assert not (tmp_path / "x.bin").exists()
+
+
+@pytest.fixture()
+def static_server(tmp_path):
+    """``python -m http.server`` on a free port over ``tmp_path/www``; yields (url, www)."""
+    www = tmp_path / "www"
+    www.mkdir()
+    (www / "js").symlink_to(ROOT / "js", target_is_directory=True)
+    page = '<!doctype html><meta charset=utf-8><link rel="icon" href="data:,"><title>t</title>'
+    (www / "page.html").write_text(page)
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-m", "http.server", "0", "--bind", "127.0.0.1"],
+        cwd=www,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    line = proc.stdout.readline()
+    try:
+        port = int(line.split(" port ")[1].split()[0])
+        yield f"http://127.0.0.1:{port}/", www
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def write_clips(www: Path, speech_dir: Path, names=CLIPS) -> None:
+    """Each clip as soundfile reads it (mono float32 at its own rate): the browser gets
+    exactly the samples avalips.animate reads."""
+    (www / "clips").mkdir(exist_ok=True)
+    for name in names:
+        x, sr = sf.read(speech_dir / f"{name}.wav", dtype="float32", always_2d=True)
+        x.mean(axis=1, dtype=np.float32).astype("<f4").tofile(www / "clips" / f"{name}.f32")
+        (www / "clips" / f"{name}.json").write_text(json.dumps({"sr": sr}))
+
+
+def run_check(url: str, task: str, out: Path, env: dict | None = None) -> dict:
+    run = subprocess.run(
+        ["node", "web_check.mjs", url, task, str(out)],
+        cwd=BROWSER_DIR,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, **(env or {})},
+    )
+    result = json.loads((out / "result.json").read_text())
+    assert run.returncode == 0, run.stderr
+    assert result["errors"] == [], result["errors"]
+    return result
+
+
+@pytest.mark.slow
+def test_js_equals_animate_offline_quanta_and_worklet(static_server, speech_dir, tmp_path):
+    _need_browser()
+    url, www = static_server
+    write_clips(www, speech_dir)
+    result = run_check(url, "match", tmp_path, {"CLIPS": json.dumps(CLIPS)})
+
+    import avalips
+
+    assert result["network"] == "wasm-simd" and result["jsNetwork"] == "js"
+    for name in CLIPS:
+        path = speech_dir / f"{name}.wav"
+        want = avalips.animate(path)
+        assert result["shapes"] == want.shapes
+        n = sf.info(path).frames
+        got = result["clips"][name]
+        # the worklet saw the clip in whole render quanta of 128 samples
+        assert got["quantaSeen"] == math.ceil(n / 128)
+        for way in ("offline", "quanta", "plain", "worklet"):
+            rows = np.array(got[way], dtype=np.float64)
+            assert rows.shape == (want.n_frames, 2 + len(want.shapes)), (name, way, rows.shape)
+            np.testing.assert_array_equal(rows[:, 0], np.arange(want.n_frames))
+            np.testing.assert_allclose(rows[:, 1], want.times, atol=1e-12)
+            err = np.abs(rows[:, 2:] - want.weights).max()
+            assert err < TOLERANCE, (name, way, err)
+            # weights on the simplex as the Python post-processing leaves them
+            assert np.all(rows[:, 2:] >= 0) and np.all(rows[:, 2:].sum(axis=1) < 1 + 1e-5)
