@@ -342,3 +342,39 @@ def test_bomb_avatars_fail_in_one_line_in_bounded_memory(tmp_path):
             assert str(path) in lines[0]
             assert peak_mb < 200, (name, peak_mb)
             assert not (tmp_path / "grid.png").exists()
+
+
+def test_texture_dimensions_and_data_uris_are_bounded(tmp_path, monkeypatch):
+    import zlib
+
+    from avalips.avatar import safety
+
+    def png(w, h):  # a header that declares the size; the pixels are not needed to refuse
+        ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+        chunk = b"IHDR" + ihdr
+        crc = struct.pack(">I", zlib.crc32(chunk))
+        return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(ihdr)) + chunk + crc
+
+    def textured(image: bytes):
+        doc, blob = _tiny()
+        doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(image)})
+        doc["buffers"][0]["byteLength"] = len(blob) + len(image)
+        doc["images"] = [{"bufferView": 3, "mimeType": "image/png"}]
+        doc["textures"] = [{"source": 0}]
+        doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
+        doc["meshes"][0]["primitives"][0]["material"] = 0
+        return _glb(tmp_path / "tex.glb", doc, blob + image)
+
+    assert read_gltf(textured(png(64, 32))).meshes[0].texture[:4] == b"\x89PNG"
+    with pytest.raises(AvalipsError, match=r"images\[0\] is 100000 x 100000 pixels"):
+        read_gltf(textured(png(100_000, 100_000)))  # a decompression bomb for the renderer
+    doc, blob = _tiny()
+    doc["buffers"][0]["uri"] = (
+        "data:application/octet-stream;base64," + base64.b64encode(blob * 2000).decode()
+    )
+    doc["buffers"][0]["byteLength"] = len(blob)
+    (tmp_path / "big.gltf").write_text(json.dumps(doc))
+    assert read_gltf(tmp_path / "big.gltf").meshes
+    monkeypatch.setattr(safety, "MEMORY_BUDGET", 500_000)  # text, parse, 240 kB decoded: ~1.2 MB
+    with pytest.raises(AvalipsError, match=r"big\.gltf: .*over the avatar memory budget"):
+        read_gltf(tmp_path / "big.gltf")
