@@ -169,3 +169,14 @@ def test_stream_norm_reaches_the_checkpoint_and_the_training_input(tmp_path):
     assert sn is not None and sn.tau_s == 2.0
     with pytest.raises(AvalipsError, match="stream_norm"):
         T.parse_overrides(["--stream-norm=ema:tau_s=zero"])
+
+
+def test_class_mean_targets_average_each_class_over_video_frames():
+    grid, audio, _ = _utts()
+    av = FakeAvatar()
+    tpl = T.class_mean_targets(grid + audio, 3, av.P[0])
+    # the synthetic targets are the avatar's class shapes exactly (rest-normalised to P0)
+    assert np.allclose(tpl, av.P, atol=1e-4)
+    u = T.with_class_targets(audio[0], tpl)
+    assert u.valid.all() and np.allclose(u.targets, av.P[audio[0].classes], atol=1e-4)
+    assert T.with_class_targets(grid[0], tpl) is grid[0]

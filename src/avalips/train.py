@@ -98,6 +98,9 @@ class TrainConfig:
     augment_workers: int = 2  # processes computing the copies
     # DESIGN step 1's causal per-stream normalisation (streamnorm.parse), e.g. "ema:tau_s=3"
     stream_norm: str = ""
+    # landmark targets for audio-only frames: "none" (DESIGN step 8: L_ph and L_reg only) or
+    # "class_mean" (each frame's viseme class's mean target over the training video frames)
+    audio_targets: str = "none"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -158,6 +161,8 @@ def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> Tr
 def _check_config(cfg: TrainConfig) -> None:
     parse_stream_norm(cfg.stream_norm)  # refuses a malformed one with its own message
     parse_source_weights(cfg.source_weights)
+    if cfg.audio_targets not in ("none", "class_mean"):
+        raise AvalipsError("--audio-targets must be none or class_mean")
     if cfg.normalisation not in NORMALISATIONS:
         raise AvalipsError(f"--normalisation must be one of {', '.join(NORMALISATIONS)}")
     if cfg.align not in ALIGN_SUBSETS:
@@ -319,6 +324,30 @@ def split_sources(utts: list[Utterance], cfg: TrainConfig) -> dict[str, list[str
             for k in out:
                 out[k] += part[k]
     return out
+
+
+def class_mean_targets(utts: list[Utterance], n_classes: int, neutral: np.ndarray) -> np.ndarray:
+    """``[C, 68, 2]``: per viseme class, the mean target over the valid video frames of
+    ``utts`` (the neutral shape for a class no frame shows)."""
+    sums = np.zeros((n_classes, 68, 2))
+    counts = np.zeros(n_classes)
+    for u in utts:
+        if u.video:
+            keep = u.valid
+            np.add.at(sums, u.classes[keep], u.targets[keep])
+            counts += np.bincount(u.classes[keep], minlength=n_classes)
+    out = np.repeat(np.asarray(neutral, np.float64)[None], n_classes, axis=0)
+    seen = counts > 0
+    out[seen] = sums[seen] / counts[seen, None, None]
+    return out.astype(np.float32)
+
+
+def with_class_targets(u: Utterance, templates: np.ndarray) -> Utterance:
+    """An audio-only utterance with its classes' mean targets on every frame (video ones
+    unchanged)."""
+    if u.video:
+        return u
+    return dataclasses.replace(u, targets=templates[u.classes], valid=np.ones(len(u.classes), bool))
 
 
 def parse_source_weights(text: str) -> dict[str, float]:
@@ -593,6 +622,9 @@ def train(
     train_u = [by_id[i] for i in split["train"]]
     val_u = [by_id[i] for i in split["val"]]
     mean, std = feature_stats(train_u)
+    if cfg.audio_targets == "class_mean":
+        templates = class_mean_targets(train_u, vmap.n_classes, P[0])
+        train_u = [with_class_targets(u, templates) for u in train_u]
 
     resolved = {
         "format": "avalips.run",
