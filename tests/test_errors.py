@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -24,3 +25,45 @@ def test_a_folder_of_the_same_name_is_not_the_package(tmp_path, monkeypatch):
 
 def test_an_installed_package_is_returned():
     assert require("numpy", "train").__name__ == "numpy"
+
+
+def test_write_atomic_leaves_only_the_output_and_says_which(tmp_path):
+    import os
+
+    from avalips.errors import AvalipsError, output_mode, temp_beside, write_atomic
+
+    out = tmp_path / "a.json"
+    write_atomic(out, b"{}")
+    assert out.read_bytes() == b"{}" and [p.name for p in tmp_path.iterdir()] == ["a.json"]
+    assert out.stat().st_mode & 0o777 == output_mode()  # an ordinary file, not mkstemp's 0600
+    tmp = temp_beside(out)  # ours by name, whose by pid
+    assert Path(tmp).name.startswith(f".a.json.avalips-{os.getpid()}-") and tmp.endswith(".tmp")
+    Path(tmp).unlink()
+    with pytest.raises(AvalipsError, match=r"missing/a\.json: cannot write"):
+        write_atomic(tmp_path / "missing" / "a.json", b"{}")
+
+
+def test_only_temporaries_of_gone_processes_are_removed(tmp_path):
+    import os
+    import subprocess
+
+    from avalips.errors import remove_stale_temps
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    out = tmp_path / "x.glb"
+    names = {
+        f".x.glb.avalips-{gone.pid}-a.tmp": False,  # a killed run's: removed
+        f".x.glb.avalips-{os.getpid()}-b.tmp": True,  # this process's: kept
+        ".x.glb.avalips-1-c.tmp": True,  # init's, alive
+        f".x.glb.{gone.pid}.tmp": True,  # not our naming
+        f".y.glb.avalips-{gone.pid}-d.tmp": True,  # another output's
+        "x.glb": True,
+    }
+    for name in names:
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / f".x.glb.avalips-{gone.pid}-dir.tmp").mkdir()  # not a file: left alone
+    removed = remove_stale_temps(out)
+    assert [p.name for p in removed] == [f".x.glb.avalips-{gone.pid}-a.tmp"]
+    for name, kept in names.items():
+        assert (tmp_path / name).exists() == kept, name
