@@ -261,22 +261,6 @@ def test_process_pool_gives_the_same_records(prepared, corpus, tmp_path):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
 
 
-@pytest.mark.slow
-def test_ray_local(prepared, corpus, tmp_path):
-    ray = pytest.importorskip("ray", reason="ray is an optional extra: pip install 'avalips[ray]'")
-    out, _ = prepared
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
-    try:
-        rows = prepare_corpus(corpus, tmp_path / "ray", ray="local", limit=1, progress=False)
-    finally:
-        ray.shutdown()
-    assert [r["status"] for r in rows] == ["ok"]
-    a = load_record(record_path(out, "s1", GOOD[0]))
-    b = load_record(record_path(tmp_path / "ray", "s1", GOOD[0]))
-    np.testing.assert_array_equal(a.landmarks, b.landmarks)
-    np.testing.assert_array_equal(a.phones, b.phones)
-
-
 # ---------------------------------------------------------------- audio-only corpora
 
 SO_GOOD = ("000010011", "000010035", "000010075")  # speaker 0001 (m, 6 years), split train
@@ -431,16 +415,24 @@ def test_generic_audio_folder_through_the_cli(speech_dir, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_ray_local_audio_only(so_prepared, so762, tmp_path):
+def test_ray_local(prepared, corpus, so_prepared, so762, tmp_path):
+    """GRID and an audio-only corpus on one local Ray instance (one start: a second in the same
+    process is slow and was flaky on a loaded machine)."""
     ray = pytest.importorskip("ray", reason="ray is an optional extra: pip install 'avalips[ray]'")
-    out, _ = so_prepared
+    out, _ = prepared
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:
-        rows = prepare_corpus(so762, tmp_path / "ray", ray="local", limit=1, progress=False)
+        rows = prepare_corpus(corpus, tmp_path / "ray", ray="local", limit=1, progress=False)
+        so_rows = prepare_corpus(so762, tmp_path / "so", ray="local", limit=1, progress=False)
     finally:
         ray.shutdown()
-    assert [(r["id"], r["status"]) for r in rows] == [(SO_GOOD[0], "ok")]
-    a = load_record(record_path(out, "0001", SO_GOOD[0]))
-    b = load_record(record_path(tmp_path / "ray", "0001", SO_GOOD[0]))
+    assert [(r["id"], r["status"]) for r in so_rows] == [(SO_GOOD[0], "ok")]
+    a = load_record(record_path(so_prepared[0], "0001", SO_GOOD[0]))
+    b = load_record(record_path(tmp_path / "so", "0001", SO_GOOD[0]))
     np.testing.assert_array_equal(a.phones, b.phones)
     np.testing.assert_array_equal(a.features, b.features)
+    assert [r["status"] for r in rows] == ["ok"]
+    a = load_record(record_path(out, "s1", GOOD[0]))
+    b = load_record(record_path(tmp_path / "ray", "s1", GOOD[0]))
+    np.testing.assert_array_equal(a.landmarks, b.landmarks)
+    np.testing.assert_array_equal(a.phones, b.phones)
