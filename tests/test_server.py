@@ -9,6 +9,7 @@ The real model behind the server is checked by test_real_streamer_through_server
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import logging
@@ -710,27 +711,50 @@ class _PlanFeed:
         lane._feeds[key] = feed
 
 
-def test_each_tick_serves_live_streams_first_and_bounds_the_floods():
+def test_each_tick_serves_real_time_first_and_bounds_the_floods():
     """Issue 16 (6): every session got 0.2 s of audio per tick however small a live client's
-    chunks were, so 20 flooders took 20 x 0.2 s per tick. Now (at t = 10 s into the streams):
-    the live stream (served 9.98 s) gets all it has; 20 flooders 30 s ahead share SPARE_S,
-    the least ahead first; one that paused is owed at most MAX_CREDIT_S."""
+    chunks were, so 20 flooders took 20 x 0.2 s per tick. Now, 10 s into the streams: the
+    live stream (served 9.98 s) gets all it sent; floods get what keeps them at real time
+    and share SPARE_S, the least ahead first; one that paused is owed MAX_CREDIT_S only."""
     from avalips.server import _Lane
 
     lane = _Lane(loop=None, factory=StandIn)
     _PlanFeed(lane, 1, queued_s=0.02, served_s=9.98)  # live: behind real time
     for k in range(20):
-        _PlanFeed(lane, 100 + k, queued_s=16.0, served_s=40.0 + k)  # floods, ahead
+        _PlanFeed(lane, 100 + k, queued_s=16.0, served_s=12.0 + k)  # floods, ahead
     _PlanFeed(lane, 2, queued_s=5.0, served_s=0.0)  # sent nothing for 10 s, then a file
-    plan = dict(lane._plan(now=110.0))
-    assert len(plan[1]) == 320  # all of the live stream's 20 ms
-    assert len(plan[2]) == int(_Lane.SLICE_S * 16000)  # due: one slice
-    floods = {k: len(x) for k, x in plan.items() if k >= 100}
-    assert sum(floods.values()) == int(_Lane.SPARE_S * 16000)
-    assert sorted(floods) == [100, 101]  # least ahead first
-    paused = lane._feeds[2]  # its clock moved up: it is owed MAX_CREDIT_S, not 10 s
+    _PlanFeed(lane, 3, queued_s=5.0, served_s=10.05)  # a file, just at real time
+
+    def served(now):
+        out = collections.Counter()
+        for key, x in lane._plan(now):
+            out[key] += len(x) / 16000
+        return {k: pytest.approx(v, abs=1e-4) for k, v in out.items()}
+
+    S = _Lane.SLICE_S
+    assert _Lane.SPARE_S == pytest.approx(5 * S)  # the numbers below count slices
+    # live: all it sent. Paused (behind): a slice to catch up, then the spare's first (it is
+    # the least ahead); the file: 0.05 s to TARGET_LEAD_S, then a slice; three floods one
+    assert served(110.0) == {1: 0.02, 2: 2 * S, 3: 0.05 + S, 100: S, 101: S, 102: S}
+    paused = lane._feeds[2]  # its clock moved up: it was owed MAX_CREDIT_S, not 10 s
     assert paused.t0 == pytest.approx(110.0 - _Lane.MAX_CREDIT_S)
-    assert paused.served / 16000 - (110.0 - paused.t0) == pytest.approx(0.2 - _Lane.MAX_CREDIT_S)
+    del lane._feeds[2], lane._feeds[3], lane._feeds[1]
+
+    def short_by_10_ms():
+        for k in range(20):
+            lane._feeds[100 + k].served = int((10.0 + _Lane.TARGET_LEAD_S - 0.01) * 16000)
+
+    # floods alone, each 10 ms short of TARGET_LEAD_S: 10 ms each, the spare to the first 5
+    short_by_10_ms()
+    want = {100 + k: 0.01 + (S if k < 5 else 0) for k in range(20)}
+    assert served(110.0) == want
+    # on a machine where the last ticks took 0.05 s per second of audio, the spare is cut
+    # to what SPARE_TIME_S computes: 0.2 s
+    lane._cost = 0.05
+    short_by_10_ms()
+    want = {100 + k: 0.01 for k in range(20)}
+    want.update({100: 0.01 + S, 101: 0.01 + S, 102: 0.01 + 0.2 - 2 * S})
+    assert served(110.0) == want
 
 
 # ------------------------------------------------------------------------ the real streamer

@@ -10,7 +10,7 @@ the start deadline; only then does it take one of ``max_sessions`` slots.
 Each session owns one stream of an :class:`avalips.inference.BatchedStreamer` on a compute
 lane (a :class:`_Lane`). The session's reader queues the audio it receives; each tick of
 the lane takes from every stream the audio it is due by audio time (a stream less than
-``DUE_LEAD_S`` ahead of real time gets its slice first; streams further ahead share what
+``TARGET_LEAD_S`` ahead of real time gets what it needs first; streams further ahead share what
 is left of the tick's budget, least ahead first), analyses it, steps all the networks in
 one batched call and hands each session its frames. A session that runs more than
 ``max_ahead_s`` ahead of real time is closed. The protocol, the limits and the close codes
@@ -181,14 +181,16 @@ class _Lane:
 
     Sessions queue audio with :meth:`feed` (never waiting) and get their frames through the
     ``deliver(frames, exc)`` callback they opened the stream with, on the event loop. Each
-    tick: first the streams *due* (served less than ``DUE_LEAD_S`` ahead of real time: a live
-    client always is) get up to ``SLICE_S`` of their queued audio each; then the streams
-    ahead of real time (a file or a flood) share ``SPARE_S`` of audio in all, least ahead
-    first, ``SLICE_S`` at most each. So a tick's work is bounded by what the live streams
-    need plus ``SPARE_S``, however much a flooder has queued, and ticks follow each other as
-    long as audio is queued. A stream that sent nothing for a while is not owed more than
-    ``MAX_CREDIT_S``. A stream that fails ends only its own session; a failed batched step
-    fails the sessions of that tick. ``factory`` set: one streamer per session instead.
+    tick first serves every stream the audio it needs to be ``TARGET_LEAD_S`` ahead of real
+    time (the time since its start), at most ``SLICE_S``: a live client gets all it sent,
+    a flooder the same share of real time. Then the streams that still have audio queued
+    (a file, a flood) share ``SPARE_S`` of audio in all (less when the last ticks show it
+    takes over ``SPARE_TIME_S`` to compute), least ahead first, ``SLICE_S`` at most each.
+    So a tick's work is what real time needs plus that spare, however much a flooder has
+    queued, and ticks follow each other while audio is queued. A stream that
+    sent nothing for a while is owed at most ``MAX_CREDIT_S``. A stream that fails ends
+    only its own session; a failed batched step fails the sessions of that tick.
+    ``factory`` set: one streamer per session instead.
 
     ``threaded`` False (the default): ticks run on the event loop itself, scheduled with
     ``call_soon``, so audio that arrives during one loop pass shares a tick and no GIL
@@ -196,10 +198,11 @@ class _Lane:
     ``call_soon_threadsafe`` per tick.
     """
 
-    DUE_LEAD_S = 0.5
-    SLICE_S = 0.2
+    TARGET_LEAD_S = 0.1
+    SLICE_S = 0.08  # two frames: a tick's engine calls are its longest slice's frames
     SPARE_S = 0.4
-    MAX_CREDIT_S = 1.0
+    SPARE_TIME_S = 0.01  # and no more spare audio than the last ticks did in this long
+    MAX_CREDIT_S = 0.5
 
     def __init__(
         self,
@@ -218,6 +221,7 @@ class _Lane:
         self._stopping = False
         self._scheduled = False
         self._fed = False  # audio was queued since the compute thread last looked
+        self._cost = 0.0  # compute seconds per second of audio served (running mean)
         self.sessions = 0  # sessions assigned (for picking the least loaded lane)
         self._thread = None
         if threaded:
@@ -319,6 +323,7 @@ class _Lane:
             plan = self._plan(time.monotonic())
         frames: dict[int, list] = {}
         failed: dict[int, Exception] = {}
+        t0 = time.perf_counter()
         for key, samples in plan:
             try:
                 got = self._push(key, samples)
@@ -335,6 +340,9 @@ class _Lane:
                 bids = {feed.handle: key for key, feed in self._feeds.items()}
                 for bid, got in out.items():
                     frames.setdefault(bids[bid], []).extend(got)
+        audio_s = sum(len(x) / self._feeds[key].rate for key, x in plan if key in self._feeds)
+        if audio_s > 0:
+            self._cost = 0.8 * self._cost + 0.2 * (time.perf_counter() - t0) / audio_s
         for key, exc in failed.items():
             feed = self._feeds.get(key)
             if feed is not None:
@@ -342,7 +350,7 @@ class _Lane:
                 if feed.flushing is not None:
                     results.append((_settle, (feed.flushing, exc, None)))
             self._drop(key)
-        for key, _ in plan:
+        for key in dict.fromkeys(key for key, _ in plan):  # a key may be served twice
             if key in self._feeds:
                 results.append((self._feeds[key].deliver, (frames.get(key, []), None)))
         for key in [k for k, f in self._feeds.items() if f.flushing is not None and not f.queued]:
@@ -360,7 +368,7 @@ class _Lane:
 
     def _plan(self, now: float) -> list[tuple[int, np.ndarray]]:
         """What each stream is served this tick (with self._wake held): see the class doc."""
-        due, ahead = [], []
+        plan, ahead = [], []
         for key, feed in self._feeds.items():
             if not feed.queued:
                 continue
@@ -368,13 +376,19 @@ class _Lane:
             if lead < -self.MAX_CREDIT_S:
                 feed.t0 = now - feed.served / feed.rate - self.MAX_CREDIT_S
                 lead = -self.MAX_CREDIT_S
-            (due if lead < self.DUE_LEAD_S else ahead).append((lead, key, feed))
-        plan = [(key, feed.take(int(self.SLICE_S * feed.rate))) for _, key, feed in due]
+            need = min(self.SLICE_S, self.TARGET_LEAD_S - lead)
+            if need > 0:
+                plan.append((key, feed.take(max(1, int(need * feed.rate)))))
+                lead += len(plan[-1][1]) / feed.rate
+            if feed.queued:
+                ahead.append((lead, key, feed))
         budget = self.SPARE_S
+        if self._cost > 0:  # a loaded machine computes less spare audio in the same time
+            budget = min(budget, self.SPARE_TIME_S / self._cost)
         for _, key, feed in sorted(ahead, key=lambda item: item[0]):
-            if budget <= 0:
+            if budget * feed.rate < 1:
                 break
-            x = feed.take(max(1, int(min(self.SLICE_S, budget) * feed.rate)))
+            x = feed.take(int(min(self.SLICE_S, budget) * feed.rate))
             budget -= len(x) / feed.rate
             plan.append((key, x))
         return plan
