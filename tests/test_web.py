@@ -135,3 +135,61 @@ def test_js_equals_animate_offline_quanta_and_worklet(static_server, speech_dir,
             assert err < TOLERANCE, (name, way, err)
             # weights on the simplex as the Python post-processing leaves them
             assert np.all(rows[:, 2:] >= 0) and np.all(rows[:, 2:].sum(axis=1) < 1 + 1e-5)
+
+
+SILENCE_S = 1.5
+
+
+@pytest.mark.slow
+def test_no_server_viewer_from_a_static_folder(static_server, speech_dir, assets_dir, tmp_path):
+    """The viewer folder written by ``export_web_model.py --site``, served by http.server:
+    a dropped file moves the mouth in speech and returns it to neutral in silence, in sync;
+    the microphone (chromium's fake device playing the speech clip) runs the AudioWorklet;
+    a dropped TalkingHead .glb binds every viseme target."""
+    _need_browser()
+    url, www = static_server
+    run = _export("--site", str(www / "site"))
+    assert run.returncode == 0, run.stderr
+    speech, sr = sf.read(speech_dir / "jfk.wav", dtype="float32")
+    audio = np.concatenate([speech, np.zeros(int(SILENCE_S * sr), np.float32)])
+    wav = tmp_path / "jfk_then_silence.wav"
+    sf.write(wav, audio, sr)
+    glb = assets_dir / "talkinghead" / "brunette-t.glb"
+    env = {"AUDIO": str(wav), "GLB": str(glb)}
+    result = run_check(url, "viewer", tmp_path, env)
+
+    from avalips.inference import Streamer
+
+    ref = Streamer(sample_rate=sr)
+    want = np.stack([f.weights for f in ref.push(audio) + ref.flush()])
+    shapes = ref.shapes
+    assert result["initial"]["shapes"] == shapes
+    assert result["initial"]["bound"] == shapes
+
+    f = result["file"]
+    assert f["frames"] == len(want) == math.ceil(len(audio) / sr * 25)
+    heard = np.array([h["heard"] for h in f["history"]])
+    mesh = np.array([h["weights"] for h in f["history"]], dtype=float)
+    speech_s = len(speech) / sr
+    talk = (heard > 0.3) & (heard < speech_s - 0.3)
+    quiet = (heard > speech_s + 0.4) & (heard < speech_s + SILENCE_S - 0.1)
+    assert talk.sum() >= 10 and quiet.sum() >= 2, f"too few rendered frames: {heard}"
+    visemes = mesh[:, 1:]  # all but viseme_sil
+    assert (visemes[talk].max(0) - visemes[talk].min(0)).max() > 0.05
+    assert visemes[talk].sum(1).mean() > 0.1
+    assert visemes[quiet].max() < 0.02, visemes[quiet].max()
+    # in sync with the Python streamer's weights for the moment heard (the browser decoded
+    # the file at its own rate, so the numbers differ a little: the 1e-3 test is above)
+    times = np.arange(len(want)) / 25
+
+    def error(lag_frames: int) -> float:
+        at = np.clip(heard[talk] + lag_frames / 25, 0, times[-1])
+        ref_at = np.stack([np.interp(at, times, want[:, k]) for k in range(len(shapes))], 1)
+        return float(np.abs(mesh[talk] - ref_at).mean())
+
+    errors = {lag: error(lag) for lag in range(-6, 7)}
+    assert abs(min(errors, key=errors.get)) <= 1, errors
+    assert errors[0] < 0.05, errors
+
+    assert result["mic"]["mode"] == "mic" and "AudioWorklet" in result["mic"]["status"]
+    assert result["glb"]["bound"] == shapes  # TalkingHead's viseme_* names
