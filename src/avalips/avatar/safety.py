@@ -36,6 +36,7 @@ _JSON_VALUE_BYTES = 48
 _OBJ_EXPANSION = 16  # Python's lists of floats while an OBJ file is parsed, per byte of text
 _STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
 _SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
+_NOT_BRACKETS = bytes(c for c in range(256) if c not in b"[]{}")
 
 
 class Budget:
@@ -144,14 +145,12 @@ def check_json(text: bytes, budget: Budget, what: str) -> None:
     budget.check(len(text), what + " JSON")
     bare = _STRING.sub(b'""', text)  # brackets and commas inside strings do not nest
     n_strings = text.count(b'"') // 2
-    arr = np.frombuffer(bare, np.uint8)
-    opens = (arr == ord("[")) | (arr == ord("{"))
-    closes = (arr == ord("]")) | (arr == ord("}"))
-    step = opens.astype(np.int32) - closes
-    depth = int(np.cumsum(step).max(initial=0))
+    brackets = np.frombuffer(bare.translate(None, _NOT_BRACKETS), np.uint8)
+    opens = (brackets == ord("[")) | (brackets == ord("{"))
+    depth = int(np.cumsum(np.where(opens, 1, -1)).max(initial=0))
     if depth > MAX_JSON_DEPTH:
         raise AvalipsError(f"{what}: JSON nested {depth} deep (at most {MAX_JSON_DEPTH})")
-    values = int(np.count_nonzero(arr == ord(","))) + int(np.count_nonzero(opens)) + 1
+    values = bare.count(b",") + int(np.count_nonzero(opens)) + 1
     budget.charge(_JSON_VALUE_BYTES * values + 2 * (len(text) - len(bare)) + 64 * n_strings, what)
 
 
