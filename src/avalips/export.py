@@ -352,15 +352,22 @@ def to_rhubarb_tsv(anim) -> str:
 
 def to_rhubarb_json(anim, sound_file=None) -> str:
     """Rhubarb's JSON: ``{"metadata": {"soundFile", "duration"}, "mouthCues": [...]}``,
-    the duration truncated to 0.01 s and the last cue ending there."""
-    doc = {
-        "metadata": {
-            "soundFile": str(Path(sound_file).resolve()) if sound_file else "",
-            "duration": rhubarb_duration(anim),
-        },
-        "mouthCues": [{"start": s, "end": e, "value": v} for s, e, v in rhubarb_cues(anim)],
-    }
-    return json.dumps(doc, indent=2) + "\n"
+    the duration truncated to 0.01 s and the last cue ending there; laid out as Rhubarb
+    prints it (times with two decimals, one cue per line)."""
+    sound = json.dumps(str(Path(sound_file).resolve()) if sound_file else "")
+    cues = ",\n".join(
+        f'    {{ "start": {s:.2f}, "end": {e:.2f}, "value": {json.dumps(v)} }}'
+        for s, e, v in rhubarb_cues(anim)
+    )
+    return (
+        "{\n"
+        '  "metadata": {\n'
+        f'    "soundFile": {sound},\n'
+        f'    "duration": {rhubarb_duration(anim):.2f}\n'
+        "  },\n"
+        '  "mouthCues": [\n' + (cues + "\n" if cues else "") + "  ]\n"
+        "}\n"
+    )
 
 
 # --------------------------------------------------------------------------- glb
