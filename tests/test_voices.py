@@ -335,3 +335,40 @@ def test_cli_voices_needs_a_report_folder(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is a file" in err[0]
     assert not list(tmp_path.glob("voices*"))
+
+
+def test_contact_sheet_cuts_the_word_and_shows_each_phone(speech_dir, assets_dir, vmap):
+    """A record saying "two" from 0.0 to 1.0 s (T 0.3-0.5, UW 0.5-0.8): the cut is animated
+    alone and each tile carries the weights of the frame nearest its phone's centre (T at
+    0.4 s: frame 10 of the cut; UW at 0.65 s: frame 16), with the viseme the phone needs."""
+    pytest.importorskip("moderngl", reason="the sheet needs the [render] extra")
+    from types import SimpleNamespace
+
+    from avalips.audio import load_audio
+    from avalips.checkpoint import load_checkpoint
+    from avalips.inference import animate
+
+    wav = speech_dir / "jfk.wav"
+    rec = SimpleNamespace(
+        id="u1",
+        speaker="s",
+        phones=np.zeros(50, int),
+        meta={
+            "words": [[0.0, 1.0, "two"]],
+            "alignment": {"phones": [["sil", 0, 0.3], ["T", 0.3, 0.5], ["UW", 0.5, 0.8]]},
+            "source": {"audio": str(wav)},
+        },
+    )
+    ckpt = load_checkpoint("default")
+    glb = assets_dir / "talkinghead" / "brunette-t.glb"
+    tiles, sheet, notes = V.contact_sheet_tiles(
+        {"two": (), "church": ()}, ckpt, vmap, glb, None, None, [rec], tile=64
+    )
+    assert notes == ['"church": in no record\'s word timings']
+    assert [(t.phone, t.expected) for t in tiles] == [("T", "DD"), ("UW", "U")]
+    cut = load_audio(wav)[: int(1.2 * SAMPLE_RATE)]  # the word plus its 200 ms margin
+    w = animate(cut, sample_rate=SAMPLE_RATE, avatar=None).weights
+    assert tiles[0].expected_weight == pytest.approx(w[10, vmap.classes.index("DD")], abs=1e-6)
+    assert tiles[1].expected_weight == pytest.approx(w[16, vmap.classes.index("U")], abs=1e-6)
+    assert tiles[1].top == vmap.classes[int(np.argmax(w[16]))]
+    assert sheet.ndim == 3 and sheet.shape[1] == V.SHEET_COLUMNS * 64

@@ -510,11 +510,9 @@ def _source(rec) -> str | None:
     return _record_source(rec)
 
 
-def _corpus_split(row: dict, rec=None) -> str | None:
-    for d in (row, getattr(rec, "meta", None) or {}):
-        if d.get("corpus_split"):
-            return str(d["corpus_split"])
-    return None
+def _corpus_split(rec, split: dict[str, str]) -> str | None:
+    """A record's corpus split: its meta's ``corpus_split``, else the corpus's ``split`` file."""
+    return (rec.meta or {}).get("corpus_split") or split.get(rec.id)
 
 
 def so762_activity(
@@ -523,7 +521,10 @@ def so762_activity(
     """Per-speaker activity on speechocean762 and, from the store, the held-out speakers'
     ``(alpha, classes)`` pairs for agreement. With a store: its records (features, frame
     phones: speech / silence from the alignment); without: the audio and :func:`energy_vad`."""
+    from avalips.audio import frame_rms, load_audio
+
     info = so762_speakers(root)
+    split = _read_table(root / "split")
     accs: dict[str, _Acc] = {}
     held_out = []
     labels = "alignment" if store else "energy VAD"
@@ -538,8 +539,6 @@ def so762_activity(
             src = _source(rec)
             if src is None:
                 raise AvalipsError(f"{store}: record {r['id']} names no source audio")
-            from avalips.audio import frame_rms, load_audio
-
             rms = frame_rms(load_audio(src))
             raw, post = animator(rec.features, rms)
             speech, silence = phone_speech_silence(rec.phones)
@@ -547,7 +546,7 @@ def so762_activity(
             acc.n += 1
             acc.add(speech, post, raw, acc.sp)
             acc.add(silence, post, raw, acc.si)
-            if _corpus_split(r, rec) == "test":
+            if _corpus_split(rec, split) == "test":
                 held_out.append((raw, post, np.asarray(rec.phones)))
     else:
         audio = root / "audio"
@@ -654,8 +653,9 @@ def _find_word(word: str, so762_root: Path | None, so762_store: Path | None, gri
     if so762_store is not None and so762_root is not None:
         text = _read_table(so762_root / "text")
         with_word = {u for u, t in text.items() if word.upper() in t.split()}
+        split = _read_table(so762_root / "split")
         rows = [r for r in _store_rows(so762_store) if r["id"] in with_word]
-        rows.sort(key=lambda r: (_corpus_split(r) != "test", r["id"]))
+        rows.sort(key=lambda r: (split.get(r["id"]) != "test", r["id"]))
         for r in rows:
             rec = _load(so762_store, r)
             for w, s, e in _words_of(rec.meta):
@@ -670,9 +670,9 @@ def _find_word(word: str, so762_root: Path | None, so762_store: Path | None, gri
 
 
 def mouth_camera(avatar, margin: float = 1.5):
-    """A frontal camera on the lower face: centred on the vertices the ``viseme_aa`` target
-    moves (the mouth and jaw), ``margin`` times their extent wide; the whole head when the
-    avatar has no such target."""
+    """A frontal camera on the mouth: centred on the top of the box of the vertices the
+    ``viseme_aa`` target moves (lips, jaw, chin), ``margin`` times the box's width across; the
+    whole head when the avatar has no such target."""
     from avalips.render import Camera, frame_camera, landmark_mesh_index
 
     cam = frame_camera(avatar)
@@ -683,9 +683,9 @@ def mouth_camera(avatar, margin: float = 1.5):
     d = np.linalg.norm(np.asarray(delta, np.float64), axis=1)
     moved = np.asarray(mesh.positions, np.float64)[d > 0.2 * d.max()]
     lo, hi = moved[:, :2].min(0), moved[:, :2].max(0)
-    centre = (lo + hi) / 2
     half = margin * float(max(hi - lo)) / 2
-    return Camera((float(centre[0]), float(centre[1])), half, cam.z_near, cam.z_far)
+    # the lips sit at the top of what the jaw-opening shape moves: centre the view there
+    return Camera((float(lo[0] + hi[0]) / 2, float(hi[1])), half, cam.z_near, cam.z_far)
 
 
 def contact_sheet_tiles(
@@ -733,10 +733,8 @@ def contact_sheet_tiles(
                 )
                 tiles.append(tile_)
                 row.append(r.render(dict(zip(names, w.astype(np.float32).tolist(), strict=True))))
-                labels.append(
-                    f"{word} {tile_.phone}: {expected} {tile_.expected_weight:.2f}"
-                    f" (max {tile_.top} {tile_.top_weight:.2f})"
-                )
+                weight = f"{tile_.expected_weight:.2f}".lstrip("0")
+                labels.append(f"{word} {tile_.phone}: {expected} {weight} ({tile_.top})")
             if not row:
                 notes.append(f'"{word}" ({rec.speaker}/{rec.id}): no phone inside its timing')
                 continue
@@ -745,7 +743,8 @@ def contact_sheet_tiles(
             labels += [""] * (SHEET_COLUMNS - len(row))
     if not images:
         return tiles, None, notes
-    sheet = contact_sheet(images, labels, columns=SHEET_COLUMNS, tile=tile)
+    title = "word phone: the viseme it needs, that weight (the largest weight)"
+    sheet = contact_sheet(images, labels, columns=SHEET_COLUMNS, tile=tile, title=title)
     return tiles, sheet, notes
 
 
