@@ -418,7 +418,7 @@ def test_generic_audio_folder_through_the_cli(speech_dir, tmp_path, capsys):
 def test_ray_local(prepared, corpus, so_prepared, so762, tmp_path):
     """GRID and an audio-only corpus on one local Ray instance (one start: a second in the same
     process is slow and was flaky on a loaded machine)."""
-    ray = pytest.importorskip("ray", reason="ray is an optional extra: pip install 'avalips[ray]'")
+    ray = pytest.importorskip("ray", reason="ray is an optional extra: pip install '.[ray]'")
     out, _ = prepared
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:
