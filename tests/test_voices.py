@@ -372,3 +372,12 @@ def test_contact_sheet_cuts_the_word_and_shows_each_phone(speech_dir, assets_dir
     assert tiles[1].expected_weight == pytest.approx(w[16, vmap.classes.index("U")], abs=1e-6)
     assert tiles[1].top == vmap.classes[int(np.argmax(w[16]))]
     assert sheet.ndim == 3 and sheet.shape[1] == V.SHEET_COLUMNS * 64
+
+
+def test_missing_inputs_fail_in_one_line_before_any_work(tmp_path, shared):
+    with pytest.raises(AvalipsError, match=r"nowhere: no such folder \(--wild"):
+        V.evaluate_voices("default", tmp_path, wild=tmp_path / "nowhere")
+    with pytest.raises(AvalipsError, match="not a prepared store"):
+        V.evaluate_voices("default", tmp_path, so762_store=tmp_path)
+    with pytest.raises(AvalipsError, match="no such avatar file"):
+        V.evaluate_voices("default", tmp_path, sheet_avatar=tmp_path / "x.glb")
