@@ -98,11 +98,7 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 
 def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="checkpoint or run folder")
-    p.add_argument(
-        "prepared",
-        nargs="+",
-        help="prepared store folder(s): several corpora train together (--source-weights)",
-    )
+    p.add_argument("prepared", help="prepared store folder")
     p.add_argument("--avatar", default="default")
     p.add_argument("--split", default="test")
     p.add_argument("--report", metavar="DIR", help="write the markdown report, plots and video")
