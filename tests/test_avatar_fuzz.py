@@ -1,8 +1,8 @@
 """Fuzzing the avatar loaders (issue 16): mutated real .glb files, a .gltf with an external
 buffer and a data: URI, and OBJ folders. Every load either gives an Avatar or fails with one
-AvalipsError line; none raises anything else, hangs, or holds more memory than the avatar
-budget (peak traced by tracemalloc, which sees numpy's arrays, under a budget lowered so
-that a mutation that slips past the accounting would show).
+AvalipsError line; none raises anything else (nor warns), hangs, or holds more memory than
+the avatar budget (peak traced by tracemalloc, which sees numpy's arrays, under a budget
+lowered so that a mutation that slips past the accounting would show).
 
 Derandomized (the same examples every run) and bounded: a few seconds in all.
 """
@@ -15,6 +15,7 @@ import os
 import signal
 import struct
 import tracemalloc
+import warnings
 from datetime import timedelta
 from pathlib import Path
 
@@ -192,7 +193,9 @@ def _load_bounded(path: Path, monkeypatch) -> None:
     signal.setitimer(signal.ITIMER_REAL, HANG_S)
     tracemalloc.start()
     try:
-        load_avatar(path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)  # overflow noise counts as a fault
+            load_avatar(path)
     except AvalipsError as exc:
         assert "\n" not in str(exc) and str(exc).strip(), repr(exc)
     finally:

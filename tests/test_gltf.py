@@ -105,10 +105,19 @@ def _broken(tmp_path, mutate, pos=POS, idx=IDX, target=JAW):
         (lambda d: d["asset"].update(version="1.0"), r"glTF version '1.0'"),
         (lambda d: d.update(extensionsRequired=["KHR_draco_mesh_compression"]), r"unsupported"),
         (lambda d: d["bufferViews"][0].update(byteStride=2), r"invalid byteStride"),
+        # the fuzzer's finds, each once a raw traceback
+        (lambda d: d["meshes"][0].update(primitives=[[0]]), r"primitives\[0\] is not an object"),
+        (lambda d: d["nodes"][0].update(translation=[0, 0]), r"translation must be 3 finite"),
+        (lambda d: d["nodes"][0].update(scale=[0, 0, 0]), None),  # singular: loads
+        (lambda d: d["nodes"][0].update(scale=[1e300] * 3), r"POSITION \(in world space\)"),
+        (lambda d: d.update(extras=[1]), None),
     ],
 )
 def test_malformed_gltf_names_file_and_fault(tmp_path, mutate, fault):
     path = _broken(tmp_path, mutate)
+    if fault is None:  # odd but loadable
+        assert read_gltf(path).meshes
+        return
     with pytest.raises(AvalipsError, match=r"bad\.glb: .*" + fault):
         load_avatar(path)
 

@@ -497,6 +497,13 @@ def read_gltf(path: str | Path, *, budget: safety.Budget | None = None, digest=N
     object to update with the file's bytes and its external buffers' (``sha256`` is its digest).
     """
     rd = _Reader(Path(path), budget, digest)
+    # A file's transforms may overflow (scales of 1e300): every result is checked for
+    # finite values after the arithmetic, so numpy's warnings would only be noise.
+    with np.errstate(all="ignore"):
+        return _read_content(rd)
+
+
+def _read_content(rd: _Reader) -> GltfContent:
     world = _world_matrices(rd)
     meshes: list[Mesh] = []
     annotation, names_seen = None, set()
@@ -518,6 +525,8 @@ def read_gltf(path: str | Path, *, budget: safety.Budget | None = None, digest=N
         first_index = len(meshes)
         for pi, prim in enumerate(prims):
             what = f"meshes[{mi}] '{base_name[:80]}' primitive {pi}"
+            if not isinstance(prim, dict):
+                raise rd.fail(f"meshes[{mi}].primitives[{pi}] is not an object")
             rd.primitives += 1
             if rd.primitives > MAX_PRIMITIVES:
                 raise rd.fail(f"more than {MAX_PRIMITIVES} mesh primitives in the scene")
