@@ -282,6 +282,15 @@ def test_special_files_are_not_read(tmp_path, kind):
         load_avatar(_crafted(folder, "buf.bin"))
 
 
+def test_a_link_loop_is_refused_in_one_line(tmp_path):
+    folder = tmp_path / "a"
+    folder.mkdir()
+    (folder / "x.bin").symlink_to(folder / "y.bin")
+    (folder / "y.bin").symlink_to(folder / "x.bin")
+    with pytest.raises(AvalipsError, match=r"buffers\[0\].*'x\.bin'"):
+        load_avatar(_crafted(folder, "x.bin"))
+
+
 def test_dev_zero_is_refused(tmp_path):
     with pytest.raises(AvalipsError, match="not a file inside the avatar's folder"):
         load_avatar(_crafted(tmp_path / "a", "/dev/zero"))

@@ -126,16 +126,24 @@ def inside(folder: Path, uri: str, what: str) -> Path:
             "(only relative names without '..', or data: URIs)"
         )
     root = folder.resolve()
-    target = (root / name).resolve()
-    if target != root and root not in target.parents:
+    target = _resolve(root / name)
+    if target is None or (target != root and root not in target.parents):
         raise AvalipsError(f"{what}: uri {uri[:200]!r} leads out of the avatar's folder (a link)")
     return target
 
 
 def file_inside(folder: Path, path: Path) -> bool:
     """Whether ``path`` (a link followed) is in ``folder``: OBJ shapes and landmark files."""
-    root = folder.resolve()
-    return root in path.resolve().parents
+    target = _resolve(path)
+    return target is not None and folder.resolve() in target.parents
+
+
+def _resolve(path: Path) -> Path | None:
+    """``path`` with every link followed; None for a link loop (nothing to read there)."""
+    try:
+        return path.resolve()
+    except (RuntimeError, OSError):  # RuntimeError: Python < 3.13's "Symlink loop"
+        return None
 
 
 def check_json(text: bytes, budget: Budget, what: str) -> None:
