@@ -136,3 +136,50 @@ def test_progress_bar_on_a_terminal_with_and_without_total(total):
     text = term.buf.getvalue()
     assert "animate" in text and "2.0" in text
     assert ("2.0/8.0 s" in text) == (total is not None)
+
+
+def _arguments(parser, path=()):
+    """Every (command path, argparse action) of the parser, subcommands included."""
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _arguments(sub, (*path, name))
+        elif not isinstance(action, (argparse._HelpAction, argparse._VersionAction)):
+            yield path, action
+
+
+def test_every_argument_has_help_and_model_options_name_every_model():
+    from avalips.checkpoint import MODEL_NAMES
+    from avalips.cli import build_parser
+
+    args = list(_arguments(build_parser()))
+    assert len(args) > 40
+    missing = [f"{' '.join(p)} {a.option_strings or a.dest}" for p, a in args if not a.help]
+    assert not missing
+    models = [a for p, a in args if a.dest == "model" and p[0] != "eval"]  # eval: a run folder
+    assert {p for p, a in args if a in models} >= {("animate",), ("render",), ("serve",)}
+    for action in models:
+        assert all(name in action.help for name in MODEL_NAMES), action.help
+    (onnx,) = [a for p, a in args if p == ("export-onnx",) and a.dest == "model"]
+    assert onnx.metavar == "MODEL" and onnx in models
+
+
+@pytest.mark.parametrize(
+    "command, option, says",
+    [
+        ("animate", "--smoothing-ms", ["milliseconds", "default: 0"]),
+        ("animate", "--output", ["default:", ".json"]),
+        ("animate", "--no-progress", ["stderr"]),
+        ("render", "--size", ["pixels", "default: 512"]),
+        ("serve", "--host", ["default: 127.0.0.1"]),
+        ("serve", "--port", ["default: 8765"]),
+    ],
+)
+def test_help_states_units_and_defaults(command, option, says):
+    from avalips.cli import build_parser
+
+    (action,) = [a for p, a in _arguments(build_parser()) if p == (command,)
+                 and option in a.option_strings]  # fmt: skip
+    assert all(s in action.help for s in says), action.help

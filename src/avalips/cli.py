@@ -14,28 +14,54 @@ import sys
 from avalips import __version__
 from avalips.errors import AvalipsError
 
+# checkpoint.MODEL_NAMES, spelt out so that --help imports nothing heavy (tests/test_cli.py
+# checks the two agree)
+MODEL_HELP = "checkpoint folder or name: default, fast, lowlat50, tiny-random (default: default)"
+AVATAR_HELP = "avatar .glb/.gltf/OBJ folder, or a packaged name (default: default, ICT-FaceKit)"
+
 
 def _add_animate(p: argparse.ArgumentParser) -> None:
     p.add_argument("audio", nargs="?", help="audio or video file (default: the packaged sample)")
-    p.add_argument("-o", "--output", help="output file; format from the suffix or --format")
+    p.add_argument(
+        "-o",
+        "--output",
+        help="output file; format from the suffix or --format (default: AUDIO's name with"
+        " .json, in the current folder)",
+    )
     p.add_argument("--format", help="json, csv, arkit-csv, glb, rhubarb-tsv, rhubarb-json")
     p.add_argument(
         "--audio-out", metavar="WAV", help="the audio of a .glb export (default: OUT.wav)"
     )
-    p.add_argument(
-        "--model", default="default", help="checkpoint folder or name (default, tiny-random)"
-    )
-    p.add_argument("--avatar", default="default", help="avatar file or name")
+    p.add_argument("--model", default="default", help=MODEL_HELP)
+    p.add_argument("--avatar", default="default", help=AVATAR_HELP)
     p.add_argument("--viseme-set", help="viseme map name or JSON (default: the model's)")
-    p.add_argument("--smoothing-ms", type=float, default=0.0, help="smoothing time constant")
-    p.add_argument("--no-silence-gate", action="store_true", help="keep weights in silence")
-    p.add_argument("--gain", action="append", default=[], metavar="SHAPE=G", help="per-shape gain")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--smoothing-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="smoothing time constant in milliseconds (default: 0, off)",
+    )
+    p.add_argument(
+        "--no-silence-gate", action="store_true", help="keep weights in silence (default: gated)"
+    )
+    p.add_argument(
+        "--gain",
+        action="append",
+        default=[],
+        metavar="SHAPE=G",
+        help="multiply one shape's or class's weight by G (repeatable; default: 1)",
+    )
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress on stderr (default: a bar on a terminal, a line every 10 s in a log)",
+    )
     p.add_argument(
         "--engine",
         default="numpy",
         choices=["numpy", "torch"],
-        help="inference engine: numpy (light runtime) or the torch reference",
+        help="inference engine: numpy (light runtime) or the torch reference (default: numpy)",
     )
 
 
@@ -43,9 +69,11 @@ def _add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("audio", nargs="?", help="audio file to animate and mux in")
     p.add_argument("-o", "--output", required=True, help="output .mp4")
     p.add_argument("--weights", help="animation JSON to render instead of running the model")
-    p.add_argument("--model", default="default")
-    p.add_argument("--avatar", default="default")
-    p.add_argument("--size", type=int, default=512, help="frame width and height in pixels")
+    p.add_argument("--model", default="default", help=MODEL_HELP + "; not with --weights")
+    p.add_argument("--avatar", default="default", help=AVATAR_HELP)
+    p.add_argument(
+        "--size", type=int, default=512, help="frame width and height in pixels (default: 512)"
+    )
     p.add_argument("--sheet", help="also write a PNG contact sheet of chosen frames")
     p.add_argument("--sheet-frames", default="", help="comma-separated frame numbers for --sheet")
 
@@ -53,11 +81,11 @@ def _add_render(p: argparse.ArgumentParser) -> None:
 def _add_avatar(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="avatar_command", required=True)
     i = sub.add_parser("inspect", help="list meshes and morph targets, render each viseme")
-    i.add_argument("avatar", nargs="?", default="default")
+    i.add_argument("avatar", nargs="?", default="default", help=AVATAR_HELP)
     i.add_argument("-o", "--output", help="viseme grid PNG (default: <avatar>_visemes.png)")
-    i.add_argument("--viseme-set", default="oculus15")
+    i.add_argument("--viseme-set", default="oculus15", help="viseme map (default: oculus15)")
     a = sub.add_parser("annotate", help="find the 68 landmark vertices with dlib on a render")
-    a.add_argument("avatar")
+    a.add_argument("avatar", help="avatar .glb/.gltf/OBJ folder (or a packaged name)")
     a.add_argument(
         "-o",
         "--output",
@@ -83,14 +111,14 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
     p.add_argument("--aligner", default="pocketsphinx", help="phone aligner")
     p.add_argument("--limit", type=int, help="only the first N utterances")
     p.add_argument("--report", metavar="DIR", help="also draw quality PNGs into DIR")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("prepared", help="prepared store folder")
     p.add_argument("-o", "--output", required=True, help="run folder")
-    p.add_argument("--avatar", default="default")
-    p.add_argument("--viseme-set", default="oculus15")
+    p.add_argument("--avatar", default="default", help=AVATAR_HELP)
+    p.add_argument("--viseme-set", default="oculus15", help="viseme map (default: oculus15)")
     p.add_argument("--no-phoneme-reg", action="store_true", help="the seed's baseline (no head)")
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
     p.add_argument("overrides", nargs="*", metavar="--key=value", help="config overrides")
@@ -99,8 +127,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="checkpoint or run folder")
     p.add_argument("prepared", help="prepared store folder")
-    p.add_argument("--avatar", default="default")
-    p.add_argument("--split", default="test")
+    p.add_argument("--avatar", default="default", help=AVATAR_HELP)
+    p.add_argument("--split", default="test", help="test, val or train (default: test)")
     p.add_argument("--report", metavar="DIR", help="write the markdown report, plots and video")
     p.add_argument(
         "--compare",
@@ -125,26 +153,30 @@ def _add_visemes(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="visemes_command", required=True)
     sub.add_parser("list", help="registered viseme maps")
     s = sub.add_parser("show", help="print one map")
-    s.add_argument("name")
+    s.add_argument("name", help="map name (see: avalips visemes list) or JSON file")
     d = sub.add_parser("derive", help="data-driven map from prepared records (Bear & Harvey)")
-    d.add_argument("prepared")
-    d.add_argument("-o", "--output", required=True)
+    d.add_argument("prepared", help="prepared store folder")
+    d.add_argument("-o", "--output", required=True, help="viseme map JSON to write")
     d.add_argument("--classes", type=int, default=12, help="classes including silence")
-    d.add_argument("--avatar", default="default")
+    d.add_argument("--avatar", default="default", help=AVATAR_HELP)
 
 
 def _add_export_onnx(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", nargs="?", default="default")
-    p.add_argument("-o", "--output", required=True, help="model.onnx")
+    p.add_argument("model", nargs="?", default="default", metavar="MODEL", help=MODEL_HELP)
+    p.add_argument("-o", "--output", required=True, help="the .onnx file to write")
 
 
 def _add_serve(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8765)
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1, loopback)"
+    )
+    p.add_argument("--port", type=int, default=8765, help="TCP port (default: 8765)")
     p.add_argument("--token", help="required from clients (needed to bind beyond loopback)")
-    p.add_argument("--model", default="default")
-    p.add_argument("--avatar", default="default")
-    p.add_argument("--max-sessions", type=int, default=200)
+    p.add_argument("--model", default="default", help=MODEL_HELP)
+    p.add_argument("--avatar", default="default", help=AVATAR_HELP)
+    p.add_argument(
+        "--max-sessions", type=int, default=200, help="concurrent sessions (default: 200)"
+    )
     p.add_argument("--idle-timeout", type=float, help="seconds without a message (default 30)")
     p.add_argument("--workers", type=int, help="compute threads (default 0: on the event loop)")
     p.add_argument("--allow-origin", action="append", metavar="URL", help="extra browser origin")
