@@ -349,14 +349,19 @@ def test_bomb_avatars_fail_in_one_line_in_bounded_memory(tmp_path):
     import sys
 
     for name, path in _bombs(tmp_path).items():
-        for argv in (["avatar", "inspect", str(path), "-o", str(tmp_path / "grid.png")],):
+        runs = [["avatar", "inspect", str(path), "-o", str(tmp_path / "grid.png")]]
+        if name == "count-300M":  # the second victim: animate --avatar
+            out = str(tmp_path / "grid.png")
+            fast = ["--format", "json", "--model", "tiny-random", "--no-progress"]
+            runs.append(["animate", "--avatar", str(path), "-o", out, *fast])
+        for argv in runs:
             run = subprocess.run(
                 [sys.executable, "-c", _PEAK, *argv], capture_output=True, text=True, timeout=120
             )
             peak_mb, code = map(int, run.stdout.split()[-2:])
             lines = run.stderr.strip().splitlines()
             assert code == 1, (name, run.stderr[-2000:])
-            assert len(lines) == 1 and lines[0].startswith("avalips avatar: error: "), (name, lines)
+            assert len(lines) == 1 and lines[0].startswith(f"avalips {argv[0]}: error: "), lines
             assert str(path) in lines[0]
             assert peak_mb < 200, (name, peak_mb)
             assert not (tmp_path / "grid.png").exists()
