@@ -6,7 +6,7 @@
 // in 128-sample pushes and through an AudioWorklet in an OfflineAudioContext), "bench" (the
 // figures of bench/bench_web.py), or "viewer" (the no-server viewer at /site/).
 // Writes OUT_DIR/result.json.
-import { writeFileSync } from "node:fs";
+import { readdirSync, readFileSync, writeFileSync } from "node:fs";
 import { join } from "node:path";
 import { chromium } from "playwright-core";
 
@@ -38,10 +38,12 @@ try {
   });
   if (task === "viewer") {
     await viewer(page);
+  } else if (task === "bench") {
+    await page.goto(url + "page.html");
+    await benchDriver(page);
   } else {
     await page.goto(url + "page.html");
-    const fn = task === "match" ? match : bench;
-    Object.assign(result, await page.evaluate(fn, { clips: JSON.parse(process.env.CLIPS || "[]") }));
+    Object.assign(result, await page.evaluate(match, { clips: JSON.parse(process.env.CLIPS || "[]") }));
   }
 } catch (e) {
   result.errors.push(`driver: ${e.message}`);
@@ -91,73 +93,115 @@ async function match({ clips }) {
   return out;
 }
 
-// In the page: the benchmark figures (see bench/bench_web.py for what each one means).
-async function bench({ clips }) {
-  const t0 = performance.now();
-  const mod = await import("/js/index.js");
-  const lipsCold = await mod.createLipSync();
-  const cold = { loadMs: performance.now() - t0 };
-  const out = { clips: {}, cold };
-  {
-    const pcm = new Float32Array(48000 * 0.4); // 400 ms of silence at 48 kHz
-    const t1 = performance.now();
-    let first = null;
-    for (let i = 0; i < pcm.length && first === null; i += 128) {
-      const f = lipsCold.push(pcm.subarray(i, i + 128), 48000);
-      if (f.length) first = performance.now() - t1;
+// CPU seconds of chromium's renderer processes (the page's main thread and its audio
+// thread live there): the machine is shared, so speed is CPU time, not only wall time.
+function rendererCpu() {
+  const ticks = new Map(); // pid -> utime + stime
+  for (const pid of readdirSync("/proc")) {
+    if (!/^\d+$/.test(pid)) continue;
+    try {
+      if (!readFileSync(`/proc/${pid}/cmdline`, "latin1").includes("--type=renderer")) continue;
+      const f = readFileSync(`/proc/${pid}/stat`, "latin1").split(") ")[1].split(" ");
+      ticks.set(pid, Number(f[11]) + Number(f[12]));
+    } catch {
+      /* gone */
     }
-    cold.firstFrameMs = first;
-    cold.totalMs = performance.now() - t0;
   }
-  for (const kind of [true, false]) {
-    const lips = await mod.createLipSync({ wasm: kind });
+  return ticks;
+}
+
+// CPU seconds between two readings, over the renderers alive at both
+function cpuSince(before) {
+  let t = 0;
+  for (const [pid, v] of rendererCpu()) if (before.has(pid)) t += v - before.get(pid);
+  return t / 100; // USER_HZ
+}
+
+async function timed(page, fn, arg) {
+  const c0 = rendererCpu();
+  const out = await page.evaluate(fn, arg);
+  return { ...out, cpuS: cpuSince(c0) };
+}
+
+// The benchmark figures (bench/bench_web.py says what each one means), one phase per
+// page.evaluate so that each phase's renderer CPU time can be read around it.
+async function benchDriver(page) {
+  const clips = JSON.parse(process.env.CLIPS || "[]");
+  result.cold = await page.evaluate(async () => {
+    const t0 = performance.now();
+    const mod = await import("/js/index.js");
+    const lips = await mod.createLipSync();
+    const loadMs = performance.now() - t0;
+    const pcm = new Float32Array(48000 * 0.4); // silence at 48 kHz, in render quanta
+    let firstFrameMs = null;
+    const t1 = performance.now();
+    for (let i = 0; i < pcm.length && firstFrameMs === null; i += 128)
+      if (lips.push(pcm.subarray(i, i + 128), 48000).length) firstFrameMs = performance.now() - t1;
+    window.mod = mod;
+    window.clips = {};
+    return { loadMs, firstFrameMs, totalMs: performance.now() - t0 };
+  });
+  await page.evaluate(async (clips) => {
     for (const name of clips) {
       const meta = await (await fetch(`/clips/${name}.json`)).json();
       const pcm = new Float32Array(await (await fetch(`/clips/${name}.f32`)).arrayBuffer());
-      const sec = pcm.length / meta.sr;
-      const r = (out.clips[`${name}:${lips.backend}`] = { seconds: sec });
-      // offline: the whole clip in one push (best of 3)
-      let best = Infinity;
-      for (let k = 0; k < 3; k++) {
+      window.clips[name] = { sr: meta.sr, pcm };
+    }
+    window.lipsBy = { true: await window.mod.createLipSync(), false: await window.mod.createLipSync({ wasm: false }) };
+  }, clips);
+  result.clips = {};
+  for (const wasm of [true, false]) {
+    for (const name of clips) {
+      const reps = 3;
+      const off = await timed(page, ({ name, wasm, reps }) => {
+        const lips = window.lipsBy[wasm], { sr, pcm } = window.clips[name];
+        let best = Infinity, frames = 0;
+        for (let k = 0; k < reps; k++) {
+          lips.reset();
+          const t = performance.now();
+          frames = lips.push(pcm, sr).length + lips.flush().length;
+          best = Math.min(best, performance.now() - t);
+        }
+        return { kind: lips.backend, offlineMs: best, frames, seconds: pcm.length / sr };
+      }, { name, wasm, reps });
+      const live = await timed(page, ({ name, wasm }) => {
+        const lips = window.lipsBy[wasm], { sr, pcm } = window.clips[name];
         lips.reset();
-        const t = performance.now();
-        lips.push(pcm, meta.sr);
-        lips.flush();
-        best = Math.min(best, performance.now() - t);
-      }
-      r.offlineMs = best;
-      // streaming: 128-sample quanta at 48 kHz (the clip resampled by the browser's own
-      // context is not needed: the cost is per 25 kHz frame), the time of each push
-      lips.reset();
-      const times = [];
-      const perFrame = [];
-      for (let i = 0; i < pcm.length; i += 128) {
-        const t = performance.now();
-        const f = lips.push(pcm.subarray(i, i + 128), meta.sr);
-        const dt = performance.now() - t;
-        times.push(dt);
-        if (f.length) perFrame.push(dt / f.length);
-      }
-      lips.flush();
-      times.sort((a, b) => a - b);
-      perFrame.sort((a, b) => a - b);
-      r.quantumBudgetMs = (128 / meta.sr) * 1000;
-      r.quanta = times.length;
-      r.quantumMaxMs = times[times.length - 1];
-      r.quantaOver = times.filter((t) => t > r.quantumBudgetMs).length;
-      r.frameMedianMs = perFrame[Math.floor(perFrame.length / 2)];
-      r.frameP99Ms = perFrame[Math.floor(perFrame.length * 0.99)];
+        const times = [], perFrame = [];
+        let frames = 0;
+        for (let i = 0; i < pcm.length; i += 128) {
+          const t = performance.now();
+          const f = lips.push(pcm.subarray(i, i + 128), sr);
+          const dt = performance.now() - t;
+          times.push(dt);
+          frames += f.length;
+          if (f.length) perFrame.push(dt / f.length);
+        }
+        frames += lips.flush().length;
+        times.sort((a, b) => a - b);
+        perFrame.sort((a, b) => a - b);
+        const budget = (128 / sr) * 1000;
+        return {
+          frames, quanta: times.length, quantumBudgetMs: budget, quantumMaxMs: times[times.length - 1],
+          quantaOver: times.filter((t) => t > budget).length,
+          frameMedianMs: perFrame[Math.floor(perFrame.length / 2)],
+          frameP99Ms: perFrame[Math.floor(perFrame.length * 0.99)],
+        };
+      }, { name, wasm });
+      result.clips[`${name}:${off.kind}`] = {
+        ...off, offlineCpuS: off.cpuS / reps, ...live, streamCpuS: live.cpuS,
+      };
     }
   }
-  // the AudioWorklet, one clip in an OfflineAudioContext: render time against audio time
-  for (const name of clips.slice(0, 1)) {
-    const meta = await (await fetch(`/clips/${name}.json`)).json();
-    const pcm = new Float32Array(await (await fetch(`/clips/${name}.f32`)).arrayBuffer());
+  // the AudioWorklet on the last clip (the live-rate one), 4 times over, in an
+  // OfflineAudioContext: render time against audio time
+  result.worklet = await timed(page, async (name) => {
+    const { sr, pcm } = window.clips[name];
     const reps = 4;
-    const ctx = new OfflineAudioContext(1, pcm.length * reps, meta.sr);
+    const ctx = new OfflineAudioContext(1, pcm.length * reps, sr);
     let n = 0;
-    const node = await mod.createLipSyncNode(ctx, { onframe: () => n++ });
-    const buf = ctx.createBuffer(1, pcm.length * reps, meta.sr);
+    const node = await window.mod.createLipSyncNode(ctx, { onframe: () => n++ });
+    const buf = ctx.createBuffer(1, pcm.length * reps, sr);
     for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
     const src = ctx.createBufferSource();
     src.buffer = buf;
@@ -165,11 +209,10 @@ async function bench({ clips }) {
     src.start();
     const t = performance.now();
     await ctx.startRendering();
-    const ms = performance.now() - t;
+    const renderMs = performance.now() - t;
     const stats = (await node.getStats()).stats;
-    out.worklet = { clip: name, seconds: (pcm.length * reps) / meta.sr, renderMs: ms, frames: n, ...stats };
-  }
-  return out;
+    return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, frames: n, ...stats };
+  }, clips[clips.length - 1]);
 }
 
 async function viewer(page) {

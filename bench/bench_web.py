@@ -1,0 +1,177 @@
+"""avalips-web in headless Chromium (issue 18): speed, streaming, glitches, size, cold start.
+
+    .venv/bin/python bench/bench_web.py
+
+Serves js/ and the shared speech clips from a temporary folder (``python -m http.server``)
+and runs tests/browser/web_check.mjs's ``bench`` task in Debian's chromium. Prints one line
+per figure:
+
+- offline real-time factor: a whole clip in one ``push`` on the page's main thread (one
+  core), 3 times, for the WebAssembly SIMD network and the plain-JS one; in CPU time (the
+  renderer processes' utime + stime from /proc, 10 ms ticks) and in wall time (best of 3);
+- the AudioWorklet's real-time factor: jfk at 48 kHz, 4 times over, rendered through an
+  OfflineAudioContext (the worklet's audio thread, one core), render time against audio;
+- streaming: the clip pushed in 128-sample render quanta at its own rate (and jfk at 48 kHz,
+  a browser's usual rate); CPU ms per 40 ms frame over all pushes, the wall time of the push
+  that completes a frame (features, network, post-processing), and quanta whose push took
+  longer than the quantum's own duration (a real-time audio thread would have dropped out:
+  a glitch; on a shared machine, mostly the process being descheduled);
+- package size: code (index.js, worklet.js, lib/*.js) and model, raw and gzipped (level 9);
+- cold start: import the module, fetch and parse the model, and push 48 kHz audio in
+  quanta until the first frame comes out.
+
+The machine is shared: the load average is printed with the figures, and the Python
+streamer's median compute per frame is measured right after for a same-load reference.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import soundfile as sf
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("AVALIPS_SHARED", ROOT.parent / "shared"))
+SPEECH = SHARED / "data" / "speech"
+BROWSER = ROOT / "tests" / "browser"
+JS = ROOT / "js"
+CLIPS = ("jfk", "english", "arctic_a0009")
+LIVE_RATE = 48000  # a browser's usual AudioContext rate: 128 samples are 2.67 ms
+
+
+def _serve(www: Path) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-m", "http.server", "0", "--bind", "127.0.0.1"],
+        cwd=www,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    port = int(proc.stdout.readline().split(" port ")[1].split()[0])
+    return proc, f"http://127.0.0.1:{port}/"
+
+
+def _sizes() -> None:
+    code = [JS / "index.js", JS / "worklet.js", *sorted((JS / "lib").glob("*.js"))]
+    model = JS / "models" / "default.avalips.bin"
+    raw_code = b"".join(p.read_bytes() for p in code)
+    raw_model = model.read_bytes()
+    gz = lambda b: len(gzip.compress(b, 9))  # noqa: E731
+    total, total_gz = len(raw_code) + len(raw_model), gz(raw_code) + gz(raw_model)
+    print(f"package code: {len(raw_code) / 1e3:.1f} KB ({gz(raw_code) / 1e3:.1f} KB gzipped)")
+    print(f"package model: {len(raw_model) / 1e6:.2f} MB ({gz(raw_model) / 1e6:.2f} MB gzipped)")
+    print(
+        f"package size (code + model): {total / 1e6:.2f} MB (target <= 6 MB), "
+        f"{total_gz / 1e6:.2f} MB gzipped (target <= 3 MB)"
+    )
+
+
+def x_first(path: Path) -> np.ndarray:
+    x, sr = sf.read(path, dtype="float32", always_2d=True)
+    assert sr == 16000, f"{path}: expected 16 kHz"
+    return x.mean(axis=1, dtype=np.float32)
+
+
+def _python_reference(seconds: float = 11.0) -> float:
+    """Median compute per frame of the Python Streamer (numpy engine) at 16 kHz in 20 ms
+    chunks, now: the same machine load as the browser figures."""
+    from avalips.inference import Streamer
+
+    x, sr = sf.read(SPEECH / "jfk.wav", dtype="float32")
+    s = Streamer(sample_rate=sr)
+    per = []
+    step = sr // 50
+    for i in range(0, len(x), step):
+        t = time.perf_counter()
+        frames = s.push(x[i : i + step])
+        if frames:
+            per.append((time.perf_counter() - t) / len(frames))
+    return float(np.median(per)) * 1000
+
+
+def main() -> int:
+    _sizes()
+    with tempfile.TemporaryDirectory() as tmp:
+        www = Path(tmp) / "www"
+        (www / "clips").mkdir(parents=True)
+        (www / "js").symlink_to(JS, target_is_directory=True)
+        (www / "page.html").write_text(
+            '<!doctype html><meta charset=utf-8><link rel="icon" href="data:,"><title>b</title>'
+        )
+        import soxr
+
+        for name in CLIPS:
+            x, sr = sf.read(SPEECH / f"{name}.wav", dtype="float32", always_2d=True)
+            x = x.mean(axis=1, dtype=np.float32)
+            x.astype("<f4").tofile(www / "clips" / f"{name}.f32")
+            (www / "clips" / f"{name}.json").write_text(json.dumps({"sr": sr}))
+        # the first clip as a microphone at 48 kHz would deliver it
+        live = soxr.resample(x_first(SPEECH / f"{CLIPS[0]}.wav"), 16000, LIVE_RATE)
+        live.astype("<f4").tofile(www / "clips" / f"{CLIPS[0]}@48k.f32")
+        (www / "clips" / f"{CLIPS[0]}@48k.json").write_text(json.dumps({"sr": LIVE_RATE}))
+        server, url = _serve(www)
+        try:
+            load = os.getloadavg()[0]
+            run = subprocess.run(
+                ["node", "web_check.mjs", url, "bench", tmp],
+                cwd=BROWSER,
+                capture_output=True,
+                text=True,
+                timeout=900,
+                env={**os.environ, "CLIPS": json.dumps([*CLIPS, f"{CLIPS[0]}@48k"])},
+            )
+            result = json.loads((Path(tmp) / "result.json").read_text())
+        finally:
+            server.terminate()
+            server.wait(timeout=10)
+    if run.returncode or result["errors"]:
+        print(f"bench_web: browser run failed: {result['errors']} {run.stderr[-2000:]}")
+        return 1
+    for key, r in result["clips"].items():
+        name, kind = key.split(":")
+        print(
+            f"offline {name} ({r['seconds']:.1f} s, {kind}): "
+            f"{r['seconds'] / r['offlineCpuS']:.1f}x real time in CPU time "
+            f"({r['seconds'] * 1000 / r['offlineMs']:.1f}x in wall time; target >= 50x)"
+        )
+    for key, r in result["clips"].items():
+        name, kind = key.split(":")
+        print(
+            f"streaming {name} ({kind}, 128-sample quanta): "
+            f"{r['streamCpuS'] * 1000 / r['frames']:.2f} ms CPU per 40 ms frame (all pushes), "
+            f"wall {r['frameMedianMs']:.2f} ms median for the push completing a frame, "
+            f"p99 {r['frameP99Ms']:.2f} (target <= 1 ms); {r['quantaOver']} of {r['quanta']} "
+            f"quanta over their {r['quantumBudgetMs']:.2f} ms (glitches), "
+            f"longest {r['quantumMaxMs']:.2f} ms"
+        )
+    w = result["worklet"]
+    print(
+        f"AudioWorklet (OfflineAudioContext, {w['clip']} x4, {w['seconds']:.1f} s): "
+        f"{w['seconds'] / w['cpuS']:.1f}x real time in CPU time "
+        f"({w['seconds'] * 1000 / w['renderMs']:.1f}x wall), {w['frames']} frames; "
+        f"{w['over']} of {w['quanta']} quanta over their budget, longest {w['maxMs']:.2f} ms"
+    )
+    c = result["cold"]
+    print(
+        f"cold start: import + fetch + parse model {c['loadMs']:.0f} ms, first frame "
+        f"{c['firstFrameMs']:.0f} ms later (the first 130 ms + one hop of audio), "
+        f"{c['totalMs']:.0f} ms in all"
+    )
+    ref = _python_reference()
+    print(
+        f"same-load reference: Python Streamer (numpy engine) {ref:.2f} ms per frame; "
+        f"load average {load:.1f} on {os.cpu_count()} CPUs at the start"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
