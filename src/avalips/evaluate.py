@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from avalips.errors import AvalipsError, write_error
+from avalips.streamnorm import network_inputs
 from avalips.timebase import HOP, WINDOW
 
 MOUTH = np.arange(48, 68)
@@ -197,7 +198,7 @@ def model_alpha(net, ckpt, features: np.ndarray):
     """``(alpha [T, C], phone class argmax [T] or None)`` of a torch model on raw features."""
     import torch
 
-    x = (features - ckpt.feature_mean) / ckpt.feature_std
+    x = network_inputs(ckpt, features)  # the training stats, then the stream norm if any
     with torch.no_grad():
         alpha, logp = net(torch.from_numpy(x[None].astype(np.float32)))
     cls = None if logp is None else logp[0].argmax(-1).numpy()
