@@ -3,19 +3,25 @@
 Each run is a fresh interpreter in which the extras cannot be imported (torch, dlib,
 pocketsphinx, moderngl, websockets, onnx, and PyAV, which is the [video] extra): if any code
 path of animate or an exporter reached for one, the command would fail here. Audio inside a
-video file needs PyAV: without it the command says so in one line naming `avalips[video]`.
+video file needs PyAV: without it the command says so in one line naming `avalips-lipsync[video]`
+(the distribution's name on PyPI: "avalips" there is another project's).
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
+from avalips.errors import DISTRIBUTION, MissingExtraError, install_hint, require
+
 _EXTRAS = ("torch", "dlib", "pocketsphinx", "moderngl", "websockets", "onnx", "onnxruntime")
-_BLOCKED = (*_EXTRAS, "av")  # the light runtime: `pip install avalips`, no extra
+_BLOCKED = (*_EXTRAS, "av")  # the light runtime: `pip install avalips-lipsync`, no extra
 
 
 def _run(blocked: tuple[str, ...]) -> str:
@@ -99,5 +105,75 @@ def test_video_audio_without_the_video_extra_names_it(tmp_path, grid_dir, source
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
-    assert str(src) in lines[0] and "pip install 'avalips[video]'" in lines[0]
+    assert str(src) in lines[0] and "pip install 'avalips-lipsync[video]'" in lines[0]
     assert not list(out_dir.iterdir())  # no output file, no temporary left
+
+
+# ----------------------------------------------------------------- the distribution's name
+
+ROOT = Path(__file__).resolve().parents[1]
+SRC = ROOT / "src" / "avalips"
+
+
+def _pyproject() -> dict:
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def _req_name(req: str) -> str:
+    """'dlib-bin>=19.24' → 'dlib-bin', normalised as PyPI does (PEP 503)."""
+    return re.sub(r"[-_.]+", "-", re.match(r"[A-Za-z0-9._-]+", req).group(0)).lower()
+
+
+def _sources() -> list[Path]:
+    return [p for p in SRC.rglob("*.py") if "vendor" not in p.parts]
+
+
+def test_pyproject_names_the_distribution_that_hints_name():
+    project = _pyproject()["project"]
+    assert project["name"] == DISTRIBUTION != "avalips"  # "avalips" on PyPI is not ours
+    assert project["scripts"] == {"avalips": "avalips.cli:main"}  # the command keeps its name
+    extras = project["optional-dependencies"]
+    (everything,) = extras["all"]
+    name, listed = re.fullmatch(r"([\w-]+)\[([\w,]+)\]", everything).groups()
+    assert name == DISTRIBUTION
+    assert set(listed.split(",")) == set(extras) - {"all", "test"}  # [all] is every extra
+
+
+def test_every_install_hint_names_this_distribution_and_a_real_extra():
+    """Hints are made only by errors.install_hint (no other "pip install" in the package),
+    every require()/install_hint() call names an extra of pyproject.toml that provides the
+    module it asks for, and the message a user sees names DISTRIBUTION."""
+    extras = _pyproject()["project"]["optional-dependencies"]
+    base = {_req_name(r) for r in _pyproject()["project"]["dependencies"]}
+    literal = [p.name for p in _sources() if "pip install" in p.read_text()]
+    assert literal == ["errors.py"]
+    calls = set()
+    for path in _sources():
+        text = path.read_text()
+        calls |= set(re.findall(r"require\(\s*\"([\w.]+)\",\s*\"(\w+)\"", text))
+        calls |= {(None, e) for e in re.findall(r"install_hint\(\s*[\"'](\w+)[\"']", text)}
+    assert ("av", "video") in calls and (None, "video") in calls  # the scan sees the calls
+    dists = importlib.metadata.packages_distributions()  # import name -> distributions
+    for module, extra in sorted(calls, key=str):
+        assert extra in extras, f"{module}: no extra [{extra}] in pyproject.toml"
+        if module is not None and module.split(".")[0] in dists:
+            provided = base | {_req_name(r) for r in extras[extra]}
+            owners = {_req_name(d) for d in dists[module.split(".")[0]]}
+            assert owners & provided, f"require({module!r}, {extra!r}): [{extra}] lacks it"
+        with pytest.raises(MissingExtraError) as exc:
+            require("avalips_no_such_module", extra)
+        assert f"pip install '{DISTRIBUTION}[{extra}]'" in str(exc.value)
+    assert install_hint() == f"pip install {DISTRIBUTION}"
+
+
+def test_readme_and_docs_install_this_distribution():
+    """No `pip install` in the README and docs installs the other project called avalips:
+    avalips is installed as this checkout (`.`, `-e .`) or as DISTRIBUTION, extras or not."""
+    ours = 0
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for target in re.findall(r"pip install\s+(?:-[-\w]+\s+)*([^\s`]+)", doc.read_text()):
+            name = re.match(r"[\w.-]*", target.strip("'\"")).group(0)
+            assert _req_name(name or "x") != "avalips", f"{doc.name}: pip install {target}"
+            ours += name in (".", DISTRIBUTION)
+    assert ours >= 3
