@@ -127,7 +127,7 @@ def test_resampled_16k_wav_equals_the_tone_and_resample_poly(tmp_path):
 
 @pytest.mark.parametrize("rate", [8000, 16000, 44100, 48000])
 def test_stream_resampler_is_chunk_invariant(rate):
-    """Any chunking, down to one sample per push, gives the one-shot samples bit for bit, and
+    """Any chunking, down to one sample per push, gives the one-shot samples (to 1 ULP), and
     every output comes out as soon as its inputs (delay_ms of lookahead) have arrived."""
     rng = np.random.default_rng(1)
     x = rng.standard_normal(rate).astype(np.float32)
@@ -146,7 +146,12 @@ def test_stream_resampler_is_chunk_invariant(rate):
             if i >= len(x):
                 break
         parts.append(rs.flush())
-        np.testing.assert_array_equal(np.concatenate(parts)[: len(whole)], whole)
+        # Each output is a float64 dot product rounded to float32. The chunking changes how
+        # many rows each product has, and a BLAS may order a row's sum by the row count
+        # (float64 rounding, ~1e-16 relative, 2**29 times below a float32 ULP): the rounding
+        # to float32 can then land one ULP apart, never more. (Equal here on OpenBLAS's
+        # default, Haswell, Zen and Sandybridge kernels; 1 ULP keeps other CPUs green.)
+        np.testing.assert_array_max_ulp(np.concatenate(parts)[: len(whole)], whole, maxulp=1)
     assert rs.delay_ms <= (4.3 if rate == 8000 else 2.2)
 
 
@@ -179,7 +184,8 @@ def test_iter_audio_equals_load_audio(shared, clip, chunk_seconds):
     whole = load_audio(path, low_delay=True)
     assert len(chunks) >= 2
     assert max(len(c) for c in chunks[:-1]) < 2 * chunk_seconds * SAMPLE_RATE + 5000
-    np.testing.assert_array_equal(np.concatenate(chunks), whole)
+    # the stream resampler in pieces against in one go: 1 float32 ULP, as above
+    np.testing.assert_array_max_ulp(np.concatenate(chunks), whole, maxulp=1)
 
 
 def _stream(x: np.ndarray, sizes) -> tuple[np.ndarray, FeatureStream]:

@@ -99,7 +99,9 @@ class StreamResampler:
     4.2 ms at 8 kHz) and emits each output as soon as that has arrived. Each output is
     computed from the same samples with the same weights whatever the chunking, in float64
     and rounded to float32, so any chunking gives :func:`resample` ``(low_delay=True)``'s
-    samples bit for bit; ``round(n_in * sr_out / sr_in)`` samples in all, as soxr gives.
+    samples: bit for bit where the BLAS sums a row alike whatever the product's row count
+    (OpenBLAS's kernels tried), else within one float32 ULP (a float64 rounding apart);
+    ``round(n_in * sr_out / sr_in)`` samples in all, as soxr gives.
     Passband ripple and stopband: 80 dB (1e-4); soxr's high quality is better (~3e-7 on a
     tone) and passes more of the band (to 91 % of the Nyquist frequency; this to 85-90 %).
     """
