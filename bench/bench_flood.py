@@ -201,7 +201,7 @@ def scenario_idle(args) -> None:
             for s in socks:
                 s.setblocking(False)
                 try:
-                    alive += s.recv(1) == b"" and 0 or 1
+                    s.recv(1)  # b"": closed by the server (nothing is ever sent to them)
                 except BlockingIOError:
                     alive += 1  # still open, nothing to read
                 except OSError:
@@ -212,6 +212,8 @@ def scenario_idle(args) -> None:
         log.seek(0)
         text = log.read()
     lines = text.splitlines()
+    if args.verbose:
+        print(text[-3000:])
     print(
         f"idle: ulimit -n 256, {args.idle} idle sockets ({failed} failed to connect,"
         f" {alive} still open after {args.hold:g} s)"

@@ -711,15 +711,16 @@ class _PlanFeed:
         lane._feeds[key] = feed
 
 
-def test_each_tick_serves_real_time_first_and_bounds_the_floods():
+def test_each_tick_serves_live_streams_first_and_floods_within_a_budget():
     """Issue 16 (6): every session got 0.2 s of audio per tick however small a live client's
-    chunks were, so 20 flooders took 20 x 0.2 s per tick. Now, 10 s into the streams: the
-    live stream (served 9.98 s) gets all it sent; floods get what keeps them at real time
-    and share SPARE_S, the least ahead first; one that paused is owed MAX_CREDIT_S only."""
+    chunks were, so 20 flooders took 20 x 0.2 s per tick and a live client waited 10 s.
+    Now, 10 s into the streams (slices S = 0.08 s, budget 0.4 s while no cost is known):"""
     from avalips.server import _Lane
 
+    S = _Lane.SLICE_S
+    assert (S, _Lane.SPARE_S, _Lane.TARGET_LEAD_S) == (0.08, 0.4, 0.1)  # the sums below
     lane = _Lane(loop=None, factory=StandIn)
-    _PlanFeed(lane, 1, queued_s=0.02, served_s=9.98)  # live: behind real time
+    _PlanFeed(lane, 1, queued_s=0.02, served_s=9.98)  # live: sent up to real time
     for k in range(20):
         _PlanFeed(lane, 100 + k, queued_s=16.0, served_s=12.0 + k)  # floods, ahead
     _PlanFeed(lane, 2, queued_s=5.0, served_s=0.0)  # sent nothing for 10 s, then a file
@@ -731,30 +732,32 @@ def test_each_tick_serves_real_time_first_and_bounds_the_floods():
             out[key] += len(x) / 16000
         return {k: pytest.approx(v, abs=1e-4) for k, v in out.items()}
 
-    S = _Lane.SLICE_S
-    assert _Lane.SPARE_S == pytest.approx(5 * S)  # the numbers below count slices
-    # live: all it sent. Paused (behind): a slice to catch up, then the spare's first (it is
-    # the least ahead); the file: 0.05 s to TARGET_LEAD_S, then a slice; three floods one
-    assert served(110.0) == {1: 0.02, 2: 2 * S, 3: 0.05 + S, 100: S, 101: S, 102: S}
-    paused = lane._feeds[2]  # its clock moved up: it was owed MAX_CREDIT_S, not 10 s
-    assert paused.t0 == pytest.approx(110.0 - _Lane.MAX_CREDIT_S)
-    del lane._feeds[2], lane._feeds[3], lane._feeds[1]
+    # the live stream: all it sent. Behind TARGET_LEAD_S: the paused one (owed its 0.5 s of
+    # credit, not 10 s) a slice, the file 0.05 s. The rest of the budget (0.25 s) in slices,
+    # least ahead first: the paused one, the file, then floods 100 and 101
+    assert served(110.0) == {1: 0.02, 2: 2 * S, 3: 0.05 + S, 100: S, 101: 0.25 - 3 * S}
+    assert lane._feeds[2].t0 == pytest.approx(110.0 - _Lane.MAX_CREDIT_S)
+    del lane._feeds[2], lane._feeds[3]
 
-    def short_by_10_ms():
+    def floods_short_by_10_ms():
+        lane._feeds[1].chunks.append(np.zeros(320, np.float32))  # the live client's next 20 ms
+        lane._feeds[1].queued = 320
+        lane._feeds[1].served = int(9.98 * 16000)
         for k in range(20):
             lane._feeds[100 + k].served = int((10.0 + _Lane.TARGET_LEAD_S - 0.01) * 16000)
 
-    # floods alone, each 10 ms short of TARGET_LEAD_S: 10 ms each, the spare to the first 5
-    short_by_10_ms()
-    want = {100 + k: 0.01 + (S if k < 5 else 0) for k in range(20)}
+    # the last ticks computed 0.4 s of audio in TICK_TIME_S: live 20 ms, every flood its
+    # 10 ms to real time (0.2 s), the spare (0.18 s) to the first floods
+    lane._cost = _Lane.TICK_TIME_S / 0.4
+    floods_short_by_10_ms()
+    want = {1: 0.02, **{100 + k: 0.01 for k in range(20)}}
+    want.update({100: 0.01 + S, 101: 0.01 + S, 102: 0.01 + 0.18 - 2 * S})
     assert served(110.0) == want
-    # on a machine where the last ticks took 0.05 s per second of audio, the spare is cut
-    # to what SPARE_TIME_S computes: 0.2 s
-    lane._cost = 0.05
-    short_by_10_ms()
-    want = {100 + k: 0.01 for k in range(20)}
-    want.update({100: 0.01 + S, 101: 0.01 + S, 102: 0.01 + 0.2 - 2 * S})
-    assert served(110.0) == want
+    # an overloaded machine: 0.02 s of audio per TICK_TIME_S. The live client still gets
+    # its 20 ms; the floods wait
+    lane._cost = _Lane.TICK_TIME_S / 0.02
+    floods_short_by_10_ms()
+    assert served(110.0) == {1: 0.02}
 
 
 # ------------------------------------------------------------------------ the real streamer

@@ -9,12 +9,12 @@ the start deadline; only then does it take one of ``max_sessions`` slots.
 
 Each session owns one stream of an :class:`avalips.inference.BatchedStreamer` on a compute
 lane (a :class:`_Lane`). The session's reader queues the audio it receives; each tick of
-the lane takes from every stream the audio it is due by audio time (a stream less than
-``TARGET_LEAD_S`` ahead of real time gets what it needs first; streams further ahead share what
-is left of the tick's budget, least ahead first), analyses it, steps all the networks in
-one batched call and hands each session its frames. A session that runs more than
-``max_ahead_s`` ahead of real time is closed. The protocol, the limits and the close codes
-are in docs/server.md; the numbers below are their defaults.
+the lane takes from every stream the audio it is due by audio time (live streams what keeps
+them at real time, whatever the load; then files and floods within a budget of compute
+time), analyses it, steps all the networks in one batched call and hands each session its
+frames. A session that runs more than ``max_ahead_s`` ahead of real time is closed. The
+protocol, the limits and the close codes are in docs/server.md; the numbers below are their
+defaults.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import collections
 import contextlib
 import ctypes
 import functools
+import gc
 import hmac
 import importlib.resources
 import ipaddress
@@ -181,16 +182,23 @@ class _Lane:
 
     Sessions queue audio with :meth:`feed` (never waiting) and get their frames through the
     ``deliver(frames, exc)`` callback they opened the stream with, on the event loop. Each
-    tick first serves every stream the audio it needs to be ``TARGET_LEAD_S`` ahead of real
-    time (the time since its start), at most ``SLICE_S``: a live client gets all it sent,
-    a flooder the same share of real time. Then the streams that still have audio queued
-    (a file, a flood) share ``SPARE_S`` of audio in all (less when the last ticks show it
-    takes over ``SPARE_TIME_S`` to compute), least ahead first, ``SLICE_S`` at most each.
-    So a tick's work is what real time needs plus that spare, however much a flooder has
-    queued, and ticks follow each other while audio is queued. A stream that
-    sent nothing for a while is owed at most ``MAX_CREDIT_S``. A stream that fails ends
-    only its own session; a failed batched step fails the sessions of that tick.
-    ``factory`` set: one streamer per session instead.
+    tick serves, in this order:
+
+    1. every *live* stream (what it has sent runs less than ``LIVE_LEAD_S`` ahead of real
+       time, the time since its start: a microphone, a paced TTS) the audio it needs to be
+       ``TARGET_LEAD_S`` ahead of real time, whatever the load;
+    2. every other stream behind that mark (a file, a flood), least far ahead in what it has
+       sent first, while the tick's budget lasts;
+    3. with what is left of the budget, at most ``SPARE_S``, the streams that still have
+       audio queued, least far ahead in what they were served first.
+
+    A stream gets at most ``SLICE_S`` in each step (a tick's engine calls are its longest
+    slice's frames). The budget is the audio the last ticks computed in ``TICK_TIME_S``, so
+    ticks stay short on a loaded machine and a flooder waits, however much it has queued;
+    ticks follow each other while audio is queued. A stream that sent nothing for a while
+    is owed at most ``MAX_CREDIT_S``. A stream that fails ends only its own session; a
+    failed batched step fails the sessions of that tick. ``factory`` set: one streamer per
+    session instead.
 
     ``threaded`` False (the default): ticks run on the event loop itself, scheduled with
     ``call_soon``, so audio that arrives during one loop pass shares a tick and no GIL
@@ -199,9 +207,10 @@ class _Lane:
     """
 
     TARGET_LEAD_S = 0.1
-    SLICE_S = 0.08  # two frames: a tick's engine calls are its longest slice's frames
+    LIVE_LEAD_S = 0.5
+    SLICE_S = 0.08
     SPARE_S = 0.4
-    SPARE_TIME_S = 0.01  # and no more spare audio than the last ticks did in this long
+    TICK_TIME_S = 0.01
     MAX_CREDIT_S = 0.5
 
     def __init__(
@@ -368,29 +377,42 @@ class _Lane:
 
     def _plan(self, now: float) -> list[tuple[int, np.ndarray]]:
         """What each stream is served this tick (with self._wake held): see the class doc."""
-        plan, ahead = [], []
+        plan, live, bulk, ahead = [], [], [], []
         for key, feed in self._feeds.items():
             if not feed.queued:
                 continue
-            lead = feed.served / feed.rate - (now - feed.t0)
-            if lead < -self.MAX_CREDIT_S:
+            elapsed = now - feed.t0
+            if feed.served / feed.rate - elapsed < -self.MAX_CREDIT_S:
                 feed.t0 = now - feed.served / feed.rate - self.MAX_CREDIT_S
-                lead = -self.MAX_CREDIT_S
+                elapsed = now - feed.t0
+            sent_lead = (feed.served + feed.queued) / feed.rate - elapsed
+            (live if sent_lead < self.LIVE_LEAD_S else bulk).append((sent_lead, key, feed))
+        budget = self.TICK_TIME_S / self._cost if self._cost > 0 else self.SPARE_S
+
+        def serve(key, feed, seconds) -> float:
+            x = feed.take(int(seconds * feed.rate))
+            plan.append((key, x))
+            return len(x) / feed.rate
+
+        for step, (_, key, feed) in itertools.chain(
+            zip(itertools.repeat(1), live), zip(itertools.repeat(2), sorted(bulk))
+        ):
+            if step == 2 and budget * feed.rate < 1:
+                break
+            lead = feed.served / feed.rate - (now - feed.t0)
             need = min(self.SLICE_S, self.TARGET_LEAD_S - lead)
-            if need > 0:
-                plan.append((key, feed.take(max(1, int(need * feed.rate)))))
-                lead += len(plan[-1][1]) / feed.rate
+            if step == 2:
+                need = min(need, budget)
+            if need * feed.rate >= 1:
+                budget -= serve(key, feed, need)
+        for key, feed in self._feeds.items():
             if feed.queued:
-                ahead.append((lead, key, feed))
-        budget = self.SPARE_S
-        if self._cost > 0:  # a loaded machine computes less spare audio in the same time
-            budget = min(budget, self.SPARE_TIME_S / self._cost)
-        for _, key, feed in sorted(ahead, key=lambda item: item[0]):
+                ahead.append((feed.served / feed.rate - (now - feed.t0), key, feed))
+        budget = min(budget, self.SPARE_S)
+        for _, key, feed in sorted(ahead):
             if budget * feed.rate < 1:
                 break
-            x = feed.take(int(min(self.SLICE_S, budget) * feed.rate))
-            budget -= len(x) / feed.rate
-            plan.append((key, x))
+            budget -= serve(key, feed, min(self.SLICE_S, budget))
         return plan
 
     def _open(self, key: int, arg):
@@ -632,6 +654,9 @@ class Server:
         self.max_connections = _fd_budget(config.max_connections)
         self._conns = _Connections(self.max_connections, config.max_connections_per_address)
         self._trim_handle = None
+        self._trimmed = -math.inf
+
+    TRIM_EVERY_S = 10.0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -911,15 +936,19 @@ class Server:
         return min(self._lanes, key=lambda lane: lane.sessions)
 
     def _trim_soon(self) -> None:
-        """Hand freed memory back to the OS a moment after sessions end (at most once a
-        second): glibc keeps the freed heap of many 1 MiB messages otherwise, and a server
-        stays hundreds of MB above its baseline after a burst of clients has gone."""
+        """Hand freed memory back to the OS a moment after sessions end (at most every
+        TRIM_EVERY_S): closed connections sit in reference cycles with their buffers until
+        a full collection, and glibc keeps a freed heap; a server stayed 100 MB above its
+        baseline after 100 clients that sent 3 MiB each had gone, +6 MB with this."""
         if self._trim_handle is None:
             loop = asyncio.get_running_loop()
-            self._trim_handle = loop.call_later(1.0, self._trim)
+            wait = max(1.0, self._trimmed + self.TRIM_EVERY_S - time.monotonic())
+            self._trim_handle = loop.call_later(wait, self._trim)
 
     def _trim(self) -> None:
         self._trim_handle = None
+        self._trimmed = time.monotonic()
+        gc.collect()
         _malloc_trim()
 
 
