@@ -5,11 +5,14 @@
 // nfft 8192, 26 filters 0-12 500 Hz, lifter 22). Arithmetic in float64, the features
 // rounded to float32 as avalips.audio.features rounds them.
 
+import { instantiate } from "./kernels.js";
+
 const EPS = 2.220446049250313e-16; // numpy's float eps: what psf puts in place of zero
 
 /** The analysis constants of a model header's "features" (tools/export_web_model.py). */
 export class FeatureExtractor {
-  constructor(f) {
+  /** `wasm`: the FFT in WebAssembly SIMD where it runs (the same arithmetic, ~1e-16 apart). */
+  constructor(f, { wasm = true } = {}) {
     this.rate = f.sample_rate;
     this.hop = f.hop;
     this.window = f.window;
@@ -47,9 +50,11 @@ export class FeatureExtractor {
         this.dct[n * this.nMfcc + c] = d * lift;
       }
     }
-    this.fft = new RealFFTPower(this.nfft);
-    this.frame = new Float64Array(this.nfft); // zero padding past the window stays zero
-    this.power = new Float64Array(nBins);
+    const inst = wasm ? instantiate() : null;
+    this.fft = inst ? new WasmRealFFTPower(this.nfft, inst) : new RealFFTPower(this.nfft);
+    // the FFT's input (zero padding past the window stays zero) and output
+    this.frame = this.fft.input || new Float64Array(this.nfft);
+    this.power = this.fft.output || new Float64Array(nBins);
     this.mel = new Float64Array(this.nFilt);
   }
 
@@ -191,6 +196,42 @@ export class RealFFTPower {
       const xi = ei + wr[k] * oi + wi[k] * or;
       out[k] = (xr * xr + xi * xi) * scale;
     }
+  }
+}
+
+/** RealFFTPower's arithmetic in WebAssembly SIMD (kernels.wat's fftpow), on its own memory:
+ * `input` and `output` are views of it, so power() copies nothing. */
+export class WasmRealFFTPower {
+  constructor(n, instance) {
+    const ref = new RealFFTPower(n); // the tables
+    const m = n / 2;
+    this.n = n;
+    this.m = m;
+    this.fftpow = instance.exports.fftpow;
+    const at = { x: 16 };
+    at.work = at.x + n * 8;
+    at.rev = at.work + m * 16;
+    at.tw = at.rev + m * 4;
+    at.ws = at.tw + m * 32;
+    at.out = at.ws + (m + 1) * 32;
+    const end = at.out + (m + 1) * 8;
+    const mem = instance.exports.memory;
+    if (end > mem.buffer.byteLength) mem.grow(Math.ceil((end - mem.buffer.byteLength) / 65536));
+    this.at = at;
+    const buf = mem.buffer;
+    new Int32Array(buf, at.rev, m).set(ref.rev);
+    const pair = (dst, wr, wi) => dst.set([wr, wr, -wi, wi]); // (wr, wr), (-wi, wi)
+    const tw = new Float64Array(buf, at.tw, m * 4);
+    for (let k = 1; k < m; k++) pair(tw.subarray(4 * k, 4 * k + 4), ref.twr[k], ref.twi[k]);
+    const ws = new Float64Array(buf, at.ws, (m + 1) * 4);
+    for (let k = 0; k <= m; k++) pair(ws.subarray(4 * k, 4 * k + 4), ref.wr[k], ref.wi[k]);
+    this.input = new Float64Array(buf, at.x, n);
+    this.output = new Float64Array(buf, at.out, m + 1);
+  }
+
+  power() {
+    const a = this.at;
+    this.fftpow(a.x, a.work, a.rev, a.tw, a.ws, a.out, this.m, 1 / this.n);
   }
 }
 

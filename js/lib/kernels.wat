@@ -100,4 +100,119 @@
       (local.set $wr (i32.add (local.get $wr) (local.get $sb)))
       (local.set $j (i32.add (local.get $j) (i32.const 1)))
       (br $rows))))
+
+  ;; The polyphase resampler's outputs j0..j1 (resample.js): output j = q*up + p is
+  ;; sum_m in[q*down + base[p] - k0 - start + m] * taps[p*ntaps + m], in float64 (two lanes,
+  ;; then one for an odd tap), rounded to float32 into out[j - j0]. in: float64 samples,
+  ;; zeros past the last one; base: int32 per phase.
+  (func (export "poly") (param $out i32) (param $in i32) (param $taps i32) (param $base i32)
+        (param $j0 i32) (param $j1 i32) (param $up i32) (param $down i32) (param $k0 i32)
+        (param $ntaps i32) (param $start i32)
+    (local $j i32) (local $q i32) (local $p i32) (local $first i32) (local $tp i32)
+    (local $m i32) (local $end i32) (local $acc v128) (local $s f64) (local $o i32)
+    (local.set $end (i32.shl (i32.and (local.get $ntaps) (i32.const -2)) (i32.const 3)))
+    (local.set $j (local.get $j0))
+    (local.set $o (local.get $out))
+    (block $done (loop $outs
+      (br_if $done (i32.ge_u (local.get $j) (local.get $j1)))
+      (local.set $q (i32.div_u (local.get $j) (local.get $up)))
+      (local.set $p (i32.sub (local.get $j) (i32.mul (local.get $q) (local.get $up))))
+      (local.set $first (i32.add (local.get $in) (i32.shl
+        (i32.sub (i32.sub (i32.add (i32.mul (local.get $q) (local.get $down))
+                                   (i32.load (i32.add (local.get $base) (i32.shl (local.get $p) (i32.const 2)))))
+                          (local.get $k0))
+                 (local.get $start))
+        (i32.const 3))))
+      (local.set $tp (i32.add (local.get $taps) (i32.shl (i32.mul (local.get $p) (local.get $ntaps)) (i32.const 3))))
+      (local.set $acc (v128.const i32x4 0 0 0 0))
+      (local.set $m (i32.const 0))
+      (block $mdone (loop $taps_
+        (br_if $mdone (i32.ge_u (local.get $m) (local.get $end)))
+        (local.set $acc (f64x2.add (local.get $acc)
+          (f64x2.mul (v128.load (i32.add (local.get $first) (local.get $m)))
+                     (v128.load (i32.add (local.get $tp) (local.get $m))))))
+        (local.set $m (i32.add (local.get $m) (i32.const 16)))
+        (br $taps_)))
+      (local.set $s (f64.add (f64x2.extract_lane 0 (local.get $acc)) (f64x2.extract_lane 1 (local.get $acc))))
+      (if (i32.and (local.get $ntaps) (i32.const 1))
+        (then (local.set $s (f64.add (local.get $s)
+          (f64.mul (f64.load (i32.add (local.get $first) (local.get $end)))
+                   (f64.load (i32.add (local.get $tp) (local.get $end))))))))
+      (f32.store (local.get $o) (f32.demote_f64 (local.get $s)))
+      (local.set $o (i32.add (local.get $o) (i32.const 4)))
+      (local.set $j (i32.add (local.get $j) (i32.const 1)))
+      (br $outs))))
+
+  ;; |FFT|^2 * scale of a real frame of 2m float64 samples at $x (features.js's RealFFTPower,
+  ;; the same operations in the same order, two lanes per complex number): the complex FFT
+  ;; of z[n] = x[2n] + i x[2n+1] in $work (m complex), loaded in bit-reversed order ($rev:
+  ;; int32 indices), radix-2 stages with twiddles $tw (per stage half h, entry h + j: the
+  ;; pair of vectors (wr, wr), (-wi, wi)), then the split into m + 1 bins with $ws (entry k:
+  ;; the same pair for e^{-2 pi i k / 2m}) into $out (float64).
+  (func $cmul (param $b v128) (param $tw i32) (result v128)
+    (f64x2.add (f64x2.mul (local.get $b) (v128.load (local.get $tw)))
+               (f64x2.mul (i8x16.shuffle 8 9 10 11 12 13 14 15 0 1 2 3 4 5 6 7 (local.get $b) (local.get $b))
+                          (v128.load offset=16 (local.get $tw)))))
+  (func (export "fftpow") (param $x i32) (param $work i32) (param $rev i32) (param $tw i32)
+        (param $ws i32) (param $out i32) (param $m i32) (param $scale f64)
+    (local $i i32) (local $h i32) (local $s i32) (local $j i32) (local $pa i32) (local $pb i32)
+    (local $a v128) (local $t v128) (local $z v128) (local $zc v128) (local $e v128) (local $o v128)
+    (local $hb i32) (local $mb i32) (local $k i32)
+    ;; bit-reversed load, fused with the first stage (h = 1: twiddle 1)
+    (block $d0 (loop $l0
+      (br_if $d0 (i32.ge_u (local.get $i) (local.get $m)))
+      (local.set $a (v128.load (i32.add (local.get $x) (i32.shl (i32.load (i32.add (local.get $rev) (i32.shl (local.get $i) (i32.const 2)))) (i32.const 4)))))
+      (local.set $t (v128.load (i32.add (local.get $x) (i32.shl (i32.load offset=4 (i32.add (local.get $rev) (i32.shl (local.get $i) (i32.const 2)))) (i32.const 4)))))
+      (local.set $pa (i32.add (local.get $work) (i32.shl (local.get $i) (i32.const 4))))
+      (v128.store (local.get $pa) (f64x2.add (local.get $a) (local.get $t)))
+      (v128.store offset=16 (local.get $pa) (f64x2.sub (local.get $a) (local.get $t)))
+      (local.set $i (i32.add (local.get $i) (i32.const 2)))
+      (br $l0)))
+    (local.set $mb (i32.shl (local.get $m) (i32.const 4)))
+    (local.set $h (i32.const 2))
+    (block $d1 (loop $stages
+      (br_if $d1 (i32.ge_u (local.get $h) (local.get $m)))
+      (local.set $hb (i32.shl (local.get $h) (i32.const 4)))
+      (local.set $s (i32.const 0))
+      (block $d2 (loop $groups
+        (br_if $d2 (i32.ge_u (local.get $s) (local.get $mb)))
+        (local.set $j (i32.const 0))
+        (block $d3 (loop $bfly
+          (br_if $d3 (i32.ge_u (local.get $j) (local.get $h)))
+          (local.set $pa (i32.add (local.get $work) (i32.add (local.get $s) (i32.shl (local.get $j) (i32.const 4)))))
+          (local.set $pb (i32.add (local.get $pa) (local.get $hb)))
+          (local.set $t (call $cmul (v128.load (local.get $pb))
+            (i32.add (local.get $tw) (i32.shl (i32.add (local.get $h) (local.get $j)) (i32.const 5)))))
+          (local.set $a (v128.load (local.get $pa)))
+          (v128.store (local.get $pb) (f64x2.sub (local.get $a) (local.get $t)))
+          (v128.store (local.get $pa) (f64x2.add (local.get $a) (local.get $t)))
+          (local.set $j (i32.add (local.get $j) (i32.const 1)))
+          (br $bfly)))
+        (local.set $s (i32.add (local.get $s) (i32.shl (local.get $hb) (i32.const 1))))
+        (br $groups)))
+      (local.set $h (i32.shl (local.get $h) (i32.const 1)))
+      (br $stages)))
+    ;; the split: X_k = E_k + W^k O_k, E = (Z_k + conj Z_{m-k}) / 2, O = (Z_k - conj Z_{m-k}) / 2i
+    (local.set $k (i32.const 0))
+    (block $d4 (loop $bins
+      (br_if $d4 (i32.gt_u (local.get $k) (local.get $m)))
+      (local.set $z (v128.load (i32.add (local.get $work) (i32.shl
+        (select (i32.const 0) (local.get $k) (i32.eq (local.get $k) (local.get $m))) (i32.const 4)))))
+      (local.set $zc (f64x2.mul (v128.load (i32.add (local.get $work) (i32.shl
+        (select (i32.const 0) (i32.sub (local.get $m) (local.get $k)) (i32.eqz (local.get $k))) (i32.const 4))))
+        (v128.const f64x2 1 -1)))
+      (local.set $e (f64x2.div (f64x2.add (local.get $z) (local.get $zc)) (v128.const f64x2 2 2)))
+      ;; (Z - conj) / 2i = (d_im / 2, -d_re / 2)
+      (local.set $o (f64x2.sub (local.get $z) (local.get $zc)))
+      (local.set $o (f64x2.div
+        (f64x2.mul (i8x16.shuffle 8 9 10 11 12 13 14 15 0 1 2 3 4 5 6 7 (local.get $o) (local.get $o)) (v128.const f64x2 1 -1))
+        (v128.const f64x2 2 2)))
+      (local.set $t (f64x2.add (local.get $e)
+        (call $cmul (local.get $o) (i32.add (local.get $ws) (i32.shl (local.get $k) (i32.const 5))))))
+      (local.set $t (f64x2.mul (local.get $t) (local.get $t)))
+      (f64.store (i32.add (local.get $out) (i32.shl (local.get $k) (i32.const 3)))
+        (f64.mul (f64.add (f64x2.extract_lane 0 (local.get $t)) (f64x2.extract_lane 1 (local.get $t))) (local.get $scale)))
+      (local.set $k (i32.add (local.get $k) (i32.const 1)))
+      (br $bins)))
+  )
 )

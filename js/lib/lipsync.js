@@ -38,9 +38,10 @@ export class LipSync {
     this.lookahead = model.features.window - model.features.history;
     this.first = silenceTarget ? 0 : 1; // viseme_sil receives alpha_0 when kept
     this.shapes = this.classes.slice(this.first).map((c) => `viseme_${c}`);
-    this.fx = new FeatureExtractor(model.features);
+    this.fx = new FeatureExtractor(model.features, { wasm });
     this.features = new FeatureStream(this.fx);
     this.net = createNetwork(model, { wasm });
+    this.useWasm = wasm;
     this.post = new PostProcess({ silenceGateDb, smoothingMs, gains: this._gains(gains) });
     this.sampleRate = sampleRate;
     this.reset();
@@ -93,7 +94,7 @@ export class LipSync {
       if (!Number.isFinite(pcm[i])) throw new Error("audio chunk: contains NaN or infinite samples");
     if (!this.resampler) {
       this.sampleRate = sampleRate;
-      this.resampler = new StreamResampler(sampleRate, this.rate);
+      this.resampler = new StreamResampler(sampleRate, this.rate, { wasm: this.useWasm });
     } else if (sampleRate !== this.resampler.srIn) {
       throw new Error(`sample rate ${sampleRate}: this stream started at ${this.resampler.srIn} Hz (reset() first)`);
     }

@@ -4,6 +4,8 @@
 // whatever the chunking, in float64 rounded to float32, so the browser's 25 kHz samples are
 // the Python streamer's and animate's.
 
+import { instantiate } from "./kernels.js";
+
 export const RESAMPLE_DELAY_MS = 2.0;
 export const RESAMPLE_STOPBAND_DB = 80.0;
 const TRANSITION_MAX = 0.15; // of the lower Nyquist frequency
@@ -74,19 +76,57 @@ function polyphase(srIn, srOut) {
   return fir;
 }
 
+const OUT_BATCH = 4096; // outputs per kernel call (WebAssembly path)
+
 export class StreamResampler {
-  constructor(srIn, srOut = 25000) {
+  /** `wasm`: the weighted sums in WebAssembly SIMD (float64, the same sums) where it runs. */
+  constructor(srIn, srOut = 25000, { wasm = true } = {}) {
     if (!Number.isInteger(srIn) || srIn <= 0 || !Number.isInteger(srOut) || srOut <= 0)
       throw new Error(`sample rate ${srIn}: must be a positive whole number of Hz`);
     this.srIn = srIn;
     this.srOut = srOut;
     this.fir = srIn === srOut ? null : polyphase(srIn, srOut);
     this.delayMs = this.fir ? (1000 * this.fir.k0) / srIn : 0;
+    this.wasm = this.fir && wasm ? instantiate() : null;
+    if (this.wasm) this._wasmInit();
     this.reset();
+  }
+
+  // memory: taps (float64) | base (int32) | OUT_BATCH outputs (float32) | inputs (float64, last:
+  // it grows)
+  _wasmInit() {
+    const { up, nTaps, taps, base } = this.fir;
+    this.tapsAt = 16;
+    this.baseAt = this.tapsAt + up * nTaps * 8;
+    this.outAt = (this.baseAt + up * 4 + 15) & ~15;
+    this.inAt = this.outAt + OUT_BATCH * 4;
+    this.capIn = 0;
+    this._capacity(1 << 16);
+    new Float64Array(this.mem.buffer, this.tapsAt, up * nTaps).set(taps);
+    new Int32Array(this.mem.buffer, this.baseAt, up).set(base);
+  }
+
+  _capacity(n) {
+    if (n <= this.capIn) return;
+    const mem = this.wasm.exports.memory;
+    const want = this.inAt + 8 * Math.max(n, 2 * this.capIn);
+    if (want > mem.buffer.byteLength) mem.grow(Math.ceil((want - mem.buffer.byteLength) / 65536));
+    this.mem = mem;
+    this.capIn = (mem.buffer.byteLength - this.inAt) / 8;
+    this.in64 = new Float64Array(mem.buffer, this.inAt, this.capIn);
+    this.out32 = new Float32Array(mem.buffer, this.outAt, OUT_BATCH);
   }
 
   reset() {
     const k0 = this.fir ? this.fir.k0 : 0;
+    if (this.wasm) {
+      this.in64.fill(0, 0, k0 + this.fir.nTaps + 2);
+      this.fill = k0;
+      this.start = -k0;
+      this.nIn = 0;
+      this.nOut = 0;
+      return;
+    }
     this.buf = new Float32Array(Math.max(1024, 4 * k0)); // inputs from index this.start on
     this.fill = k0; // zeros before the signal
     this.start = -k0;
@@ -97,6 +137,7 @@ export class StreamResampler {
   /** The output samples whose inputs have all arrived (Float32Array). */
   push(x) {
     if (!this.fir) return Float32Array.from(x);
+    if (this.wasm) return this._wasmPush(x);
     if (this.fill + x.length > this.buf.length) {
       const grown = new Float32Array(Math.max(2 * this.buf.length, this.fill + x.length));
       grown.set(this.buf.subarray(0, this.fill));
@@ -120,8 +161,41 @@ export class StreamResampler {
     return y;
   }
 
+  _wasmPush(x) {
+    const { up, down, k0, nTaps } = this.fir;
+    this._capacity(this.fill + x.length + nTaps + 2);
+    this.in64.set(x, this.fill);
+    this.fill += x.length;
+    this.in64.fill(0, this.fill, this.fill + nTaps + 2); // what the last outputs read past the end
+    this.nIn += x.length;
+    return this._emit(Math.max(0, Math.ceil(((this.nIn - k0) * up) / down)));
+  }
+
+  _wasmEmit(upto) {
+    const j0 = this.nOut;
+    const { up, down, k0, nTaps } = this.fir;
+    const out = new Float32Array(upto - j0);
+    const poly = this.wasm.exports.poly;
+    for (let j = j0; j < upto; j += OUT_BATCH) {
+      const j1 = Math.min(upto, j + OUT_BATCH);
+      poly(this.outAt, this.inAt, this.tapsAt, this.baseAt, j, j1, up, down, k0, nTaps, this.start);
+      out.set(this.out32.subarray(0, j1 - j), j - j0);
+    }
+    this.nOut = upto;
+    const keep = Math.floor(upto / up) * down - k0;
+    const drop = keep - this.start;
+    if (drop > 0) {
+      this.in64.copyWithin(0, drop, this.fill + nTaps + 2);
+      this.fill -= drop;
+      this.start = keep;
+    }
+    return out;
+  }
+
   _emit(upto) {
     const j0 = this.nOut;
+    if (upto <= j0) return new Float32Array(0);
+    if (this.wasm) return this._wasmEmit(upto);
     if (upto <= j0) return new Float32Array(0);
     const { up, down, k0, nTaps, base, taps } = this.fir;
     const out = new Float32Array(upto - j0);

@@ -3,41 +3,14 @@
 // than the plain-JS products. The LSTM cell and the alpha head (a few hundred values) stay
 // in JS. Created by createNetwork() where the browser validates the SIMD module.
 
-import { KERNELS_BASE64 } from "./kernels.wasm.js";
+import { instantiate, kernels } from "./kernels.js";
 import { Network } from "./network.js";
 
 const BLOCK = 4; // frames per mm4 pass
-let MODULE;
-
-function decodeBase64(s) {
-  const table = new Uint8Array(128);
-  const abc = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-  for (let i = 0; i < 64; i++) table[abc.charCodeAt(i)] = i;
-  const n = s.replace(/=+$/, "").length;
-  const out = new Uint8Array(Math.floor((n * 3) / 4));
-  let bits = 0, acc = 0, j = 0;
-  for (let i = 0; i < n; i++) {
-    acc = (acc << 6) | table[s.charCodeAt(i)];
-    bits += 6;
-    if (bits >= 8) {
-      bits -= 8;
-      out[j++] = (acc >> bits) & 0xff;
-    }
-  }
-  return out;
-}
-
-function wasmModule() {
-  if (MODULE === undefined) {
-    const bytes = decodeBase64(KERNELS_BASE64);
-    MODULE = typeof WebAssembly === "object" && WebAssembly.validate(bytes) ? new WebAssembly.Module(bytes) : null;
-  }
-  return MODULE;
-}
 
 /** A WasmNetwork where WebAssembly SIMD runs, else the plain-JS Network. */
 export function createNetwork(model, { wasm = true } = {}) {
-  if (wasm && model.config.channels % 4 === 0 && wasmModule()) return new WasmNetwork(model);
+  if (wasm && model.config.channels % 4 === 0 && kernels()) return new WasmNetwork(model);
   return new Network(model);
 }
 
@@ -75,7 +48,7 @@ export class WasmNetwork {
     this.bLstm = alloc(4 * H);
     this.xh = alloc(this.xhLen);
     this.gatesAt = alloc(4 * H);
-    const instance = new WebAssembly.Instance(wasmModule(), {});
+    const instance = instantiate();
     const mem = instance.exports.memory;
     const pages = Math.ceil(top / 65536);
     if (pages > mem.buffer.byteLength / 65536) mem.grow(pages - mem.buffer.byteLength / 65536);
