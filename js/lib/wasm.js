@@ -10,7 +10,8 @@ const BLOCK = 4; // frames per mm4 pass
 
 /** A WasmNetwork where WebAssembly SIMD runs, else the plain-JS Network. */
 export function createNetwork(model, { wasm = true } = {}) {
-  if (wasm && model.config.channels % 4 === 0 && kernels()) return new WasmNetwork(model);
+  const { channels, lstm_hidden: hidden } = model.config;
+  if (wasm && channels % 4 === 0 && hidden % 4 === 0 && kernels()) return new WasmNetwork(model);
   return new Network(model);
 }
 
@@ -43,10 +44,13 @@ export class WasmNetwork {
       this.layers.push({ nIn, len, stride, w: alloc(C * stride), b: alloc(C), x: alloc((k - 1 + BLOCK) * nIn) });
     }
     this.yLast = alloc(BLOCK * C);
-    this.xhLen = ceil4(C + H);
-    this.wLstm = alloc(4 * H * this.xhLen);
+    // the LSTM's input and recurrent products apart: offline, the input side of four frames
+    // is one mm4 pass (each weight read once for four frames), only W_hh h loops per frame
+    this.wIh = alloc(4 * H * C);
+    this.wHh = alloc(4 * H * H);
     this.bLstm = alloc(4 * H);
-    this.xh = alloc(this.xhLen);
+    this.gx = alloc(BLOCK * 4 * H); // b + W_ih y of each frame of a block
+    this.h = alloc(H);
     this.gatesAt = alloc(4 * H);
     const instance = instantiate();
     const mem = instance.exports.memory;
@@ -63,7 +67,11 @@ export class WasmNetwork {
       putRows(L.w, t[`conv.${l}.w`], C, L.len, L.stride);
       f.set(t[`conv.${l}.b`], L.b / 4);
     });
-    putRows(this.wLstm, t["lstm.w"], 4 * H, C + H, this.xhLen);
+    const wl = t["lstm.w"]; // [4H, C + H]: rows [W_ih | W_hh]
+    for (let r = 0; r < 4 * H; r++) {
+      f.set(wl.subarray(r * (C + H), r * (C + H) + C), this.wIh / 4 + r * C);
+      f.set(wl.subarray(r * (C + H) + C, (r + 1) * (C + H)), this.wHh / 4 + r * H);
+    }
     f.set(t["lstm.b"], this.bLstm / 4);
     this.wAlpha = t["alpha.w"];
     this.bAlpha = t["alpha.b"];
@@ -76,7 +84,7 @@ export class WasmNetwork {
   reset() {
     const f = this.f32;
     for (const L of this.layers) f.fill(0, L.x / 4, L.x / 4 + (this.k - 1 + BLOCK) * L.nIn + 4);
-    f.fill(0, this.xh / 4, this.xh / 4 + this.xhLen);
+    f.fill(0, this.h / 4, this.h / 4 + this.hidden);
     this.c.fill(0);
   }
 
@@ -107,24 +115,28 @@ export class WasmNetwork {
       // keep the last k-1 inputs at the front for the next frames
       f.copyWithin(x / 4, x / 4 + m * nIn, x / 4 + (k - 1 + m) * nIn);
     }
-    const H = this.hidden, xh = this.xh / 4, y = this.yLast / 4, g = this.gates, c = this.c;
+    const H = this.hidden, h = this.h / 4, g = this.gates, c = this.c;
+    if (m === BLOCK) this.mm4(this.wIh, C, this.yLast, C, C, this.bLstm, this.gx, 4 * H, 4 * H, 0);
+    else
+      for (let t = 0; t < m; t++)
+        this.mv(this.wIh, C, this.yLast + t * C * 4, C, this.bLstm, this.gx + t * 16 * H, 4 * H, 0);
     for (let t = 0; t < m; t++) {
-      f.copyWithin(xh, y + t * C, y + (t + 1) * C);
-      this.mv(this.wLstm, this.xhLen, this.xh, this.xhLen, this.bLstm, this.gatesAt, 4 * H, 0);
+      // gates = (b + W_ih y_t) + W_hh h
+      this.mv(this.wHh, H, this.h, H, this.gx + t * 16 * H, this.gatesAt, 4 * H, 0);
       // torch's gate order: i, f, g, o
       for (let j = 0; j < H; j++) {
         const ig = 1 / (1 + Math.exp(-g[j])), fg = 1 / (1 + Math.exp(-g[H + j]));
         const gg = Math.tanh(g[2 * H + j]), og = 1 / (1 + Math.exp(-g[3 * H + j]));
         const cj = Math.fround(fg * c[j] + ig * gg);
         c[j] = cj;
-        f[xh + C + j] = og * Math.tanh(cj);
+        f[h + j] = og * Math.tanh(cj);
       }
       this._head(out, outOffset + t * this.nClasses);
     }
   }
 
   _head(out, outOffset) {
-    const H = this.hidden, h = this.xh / 4 + this.channels, f = this.f32, w = this.wAlpha;
+    const H = this.hidden, h = this.h / 4, f = this.f32, w = this.wAlpha;
     const z = this.logits;
     let max = -Infinity;
     for (let j = 0; j < this.nClasses; j++) {
