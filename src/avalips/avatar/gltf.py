@@ -45,6 +45,7 @@ _ARRAYS = (
     "accessors", "bufferViews", "buffers", "images", "materials", "meshes", "nodes", "scenes",
     "skins", "textures",
 )  # fmt: skip
+_MAX_CHUNKS = 64  # GLB chunks: the spec defines two (JSON, BIN), readers skip others
 MAX_PRIMITIVES = 10_000  # mesh primitives decoded from one file (an avatar has tens)
 MAX_TARGETS = 1024  # morph targets of one primitive (ARKit's 52 and 15 visemes are 67)
 # Python's own objects per decoded primitive and per morph target, beyond their arrays
@@ -80,6 +81,7 @@ class _Reader:
         self.budget = budget or safety.Budget(path)
         self.bin: memoryview | None = None
         self.primitives = 0
+        self.skins: dict[int, np.ndarray] = {}  # skin index -> its joint matrices
         raw = safety.read_regular(path, self.budget, str(path))
         self.digest = hashlib.sha256() if digest is None else digest
         self.digest.update(raw)
@@ -132,6 +134,8 @@ class _Reader:
                 raise self.fail(f"GLB chunk at byte {pos} ({size} bytes) runs past the end")
             chunks.append((kind, raw[pos + 8 : pos + 8 + size]))
             pos += 8 + size
+            if len(chunks) > _MAX_CHUNKS:  # 8-byte empty chunks: a slow loop, not a model
+                raise self.fail(f"GLB has more than {_MAX_CHUNKS} chunks")
         if not chunks or chunks[0][0] != _JSON_CHUNK:
             raise self.fail("GLB does not start with a JSON chunk")
         bins = [c for k, c in chunks[1:] if k == _BIN_CHUNK]
@@ -417,23 +421,10 @@ def _triangles(rd: _Reader, prim: dict, n_vertices: int, what: str) -> np.ndarra
 
 def _skin_matrices(rd: _Reader, skin_index, world, prim, n, what) -> np.ndarray:
     """[V, 4, 4] rest-pose skinning matrix per vertex (linear blend of the joints)."""
-    skin = rd.item("skins", skin_index, what)
-    joints = rd.indices(skin, "joints", f"skins[{skin_index}]")
-    for j in joints:
-        rd.item("nodes", j, f"skins[{skin_index}].joints")
-    if "inverseBindMatrices" in skin:
-        ibm = rd.accessor(skin["inverseBindMatrices"], "inverseBindMatrices", ("MAT4",))
-        if len(ibm) < len(joints):
-            raise rd.fail(
-                f"skins[{skin_index}]: {len(ibm)} inverse bind matrices, {len(joints)} joints"
-            )
-        if not np.isfinite(ibm).all():
-            raise rd.fail(f"skins[{skin_index}]: an inverse bind matrix is NaN or infinite")
-        ibm = ibm.astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
-    else:
-        ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
-    rd.budget.charge(len(joints) * 256, f"skins[{skin_index}] joints")
-    jm = np.stack([world[j] @ ibm[k] for k, j in enumerate(joints)]) if joints else np.eye(4)[None]
+    jm = rd.skins.get(skin_index) if _is_uint(skin_index) else None
+    if jm is None:
+        jm = _joint_matrices(rd, skin_index, world, what)
+        rd.skins[skin_index] = jm  # one skin serves many primitives: computed once
     attrs = prim["attributes"]
     if "JOINTS_0" not in attrs or "WEIGHTS_0" not in attrs:
         return np.broadcast_to(np.eye(4), (n, 4, 4))
@@ -450,6 +441,29 @@ def _skin_matrices(rd: _Reader, skin_index, world, prim, n, what) -> np.ndarray:
     total = wv.sum(1, keepdims=True)
     wv = np.where(total > 0, wv / np.where(total > 0, total, 1), [[1, 0, 0, 0]])
     return np.einsum("vk,vkij->vij", wv, jm[jv])
+
+
+def _joint_matrices(rd: _Reader, skin_index, world, what) -> np.ndarray:
+    """[J, 4, 4] world @ inverse bind matrix of each joint of a skin ([1] identity if none)."""
+    skin = rd.item("skins", skin_index, what)
+    joints = rd.indices(skin, "joints", f"skins[{skin_index}]")
+    for j in joints:
+        rd.item("nodes", j, f"skins[{skin_index}].joints")
+    if "inverseBindMatrices" in skin:
+        ibm = rd.accessor(skin["inverseBindMatrices"], "inverseBindMatrices", ("MAT4",))
+        if len(ibm) < len(joints):
+            raise rd.fail(
+                f"skins[{skin_index}]: {len(ibm)} inverse bind matrices, {len(joints)} joints"
+            )
+        if not np.isfinite(ibm).all():
+            raise rd.fail(f"skins[{skin_index}]: an inverse bind matrix is NaN or infinite")
+        ibm = ibm.astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
+    else:
+        ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
+    rd.budget.charge(len(joints) * 256, f"skins[{skin_index}] joints")
+    if not joints:
+        return np.eye(4)[None]
+    return np.stack([world[j] @ ibm[k] for k, j in enumerate(joints)])
 
 
 def _texture_bytes(rd: _Reader, material: dict, what: str) -> bytes | None:
