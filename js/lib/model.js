@@ -64,15 +64,25 @@ export function parseModel(buffer, where = "model") {
     const start = base + t.offset;
     if (start + count * size > bytes.length) throw new Error(`${where}: tensor ${name} is truncated`);
     const out = new Float32Array(count);
+    const at = bytes.byteOffset + start;
+    // typed-array views where aligned (the converter aligns every tensor to 8 bytes; every
+    // browser is little-endian), DataView reads otherwise
     if (t.dtype === "float16") {
       const table = halfTable();
-      for (let i = 0; i < count; i++) out[i] = table[view.getUint16(start + 2 * i, true)];
+      if (at % 2 === 0) {
+        const h = new Uint16Array(bytes.buffer, at, count);
+        for (let i = 0; i < count; i++) out[i] = table[h[i]];
+      } else {
+        for (let i = 0; i < count; i++) out[i] = table[view.getUint16(start + 2 * i, true)];
+      }
     } else if (t.dtype === "float32") {
-      for (let i = 0; i < count; i++) out[i] = view.getFloat32(start + 4 * i, true);
+      if (at % 4 === 0) out.set(new Float32Array(bytes.buffer, at, count));
+      else for (let i = 0; i < count; i++) out[i] = view.getFloat32(start + 4 * i, true);
     } else {
       throw new Error(`${where}: tensor ${name} has dtype ${t.dtype}`);
     }
-    for (const v of out) if (!Number.isFinite(v)) throw new Error(`${where}: tensor ${name} is not finite`);
+    for (let i = 0; i < count; i++)
+      if (!Number.isFinite(out[i])) throw new Error(`${where}: tensor ${name} is not finite`);
     tensors[name] = out;
   }
   return {
