@@ -93,9 +93,9 @@ def write_clips(www: Path, speech_dir: Path, names=CLIPS) -> None:
         (www / "clips" / f"{name}.json").write_text(json.dumps({"sr": sr}))
 
 
-def run_check(url: str, task: str, out: Path, env: dict | None = None) -> dict:
+def run_check(url: str, task: str, out: Path, env: dict | None = None, *extra: str) -> dict:
     run = subprocess.run(
-        ["node", "web_check.mjs", url, task, str(out)],
+        ["node", "web_check.mjs", url, task, str(out), *extra],
         cwd=BROWSER_DIR,
         capture_output=True,
         text=True,
@@ -193,3 +193,28 @@ def test_no_server_viewer_from_a_static_folder(static_server, speech_dir, assets
 
     assert result["mic"]["mode"] == "mic" and "AudioWorklet" in result["mic"]["status"]
     assert result["glb"]["bound"] == shapes  # TalkingHead's viseme_* names
+
+
+@pytest.mark.slow
+def test_talkinghead_example_drives_visemes_from_the_microphone(
+    static_server, speech_dir, assets_dir, tmp_path
+):
+    """js/examples/talkinghead.html, served from the repository layout, with a TalkingHead
+    avatar (read from ../shared, never shipped) and chromium's fake microphone playing the
+    speech clip: every viseme_* target is bound and the applied weights move."""
+    _need_browser()
+    url, www = static_server
+    (www / "src").symlink_to(ROOT / "src", target_is_directory=True)
+    glb = assets_dir / "talkinghead" / "brunette-t.glb"
+    (www / "avatar").mkdir()
+    (www / "avatar" / glb.name).symlink_to(glb)
+    env = {"GLB_NAME": glb.name, "SECONDS": "4"}
+    result = run_check(url, "example", tmp_path, env, str(speech_dir / "jfk.wav"))
+    from avalips.inference import Streamer
+
+    assert result["bound"] == Streamer().shapes  # viseme_sil ... viseme_U on the avatar
+    assert result["frames"] >= 50, result["frames"]  # 25 a second from the worklet
+    frames = np.array(result["history"], dtype=float)
+    assert (frames[:, 1:].max(0) - frames[:, 1:].min(0)).max() > 0.05, "the mouth did not move"
+    # the render loop wrote them into the avatar's morphTargetInfluences
+    assert result["applied"] is not None and len(result["applied"]) == len(result["bound"])

@@ -38,6 +38,8 @@ try {
   });
   if (task === "viewer") {
     await viewer(page);
+  } else if (task === "example") {
+    await example(page);
   } else if (task === "bench") {
     await page.goto(url + "page.html");
     await benchDriver(page);
@@ -213,6 +215,21 @@ async function benchDriver(page) {
     const stats = (await node.getStats()).stats;
     return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, frames: n, ...stats };
   }, clips[clips.length - 1]);
+}
+
+// js/examples/talkinghead.html with the avatar from $GLB, the microphone (the fake device,
+// playing the file given after OUT_DIR) for $SECONDS: the frames it got, what it applied.
+async function example(page) {
+  await page.goto(`${url}js/examples/talkinghead.html?avatar=/avatar/${encodeURIComponent(process.env.GLB_NAME)}`);
+  await page.waitForFunction(() => /press Start/.test(document.getElementById("status").textContent), null, { timeout: 120000 });
+  await page.evaluate(() => document.getElementById("start").click()); // no wait on a busy page
+  await page.waitForFunction(() => window.avalipsExample.frames > 0, null, { timeout: 60000 });
+  await page.waitForTimeout(Number(process.env.SECONDS || 4) * 1000);
+  result.history = await page.evaluate(() => window.avalipsExample.history);
+  result.applied = await page.evaluate(() => window.avalipsExample.weights);
+  result.bound = await page.evaluate(() => window.avalipsExample.bound);
+  result.frames = await page.evaluate(() => window.avalipsExample.frames);
+  result.status = await page.evaluate(() => document.getElementById("status").textContent);
 }
 
 async function viewer(page) {
