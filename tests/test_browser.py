@@ -47,10 +47,12 @@ def _need_browser() -> None:
 
 
 @pytest.fixture()
-def serve():
-    """``avalips serve`` on a free port; yields its URL; SIGTERM must end it cleanly."""
+def serve(request):
+    """``avalips serve`` on a free port; yields its URL; SIGTERM must end it cleanly.
+    Parametrised indirectly with extra arguments (e.g. ``["--token", "T"]``)."""
+    extra = list(getattr(request, "param", []))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "avalips", "serve", "--port", "0", "--model", MODEL],
+        [sys.executable, "-m", "avalips", "serve", "--port", "0", "--model", MODEL, *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -134,3 +136,35 @@ def test_viewer_animates_the_avatar_in_sync(serve, speech_dir, assets_dir, tmp_p
     face = shot[150:450, 200:450]  # the centre of the 3-D view
     background = shot[10, 10]
     assert np.abs(face - background).sum(2).mean() > 60, "no face in the screenshot"
+
+
+TOKEN = "7f3a9c1e0b5d4e2a8c6b"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("serve", [["--token", TOKEN]], indirect=True)
+def test_viewer_asks_for_the_token_and_keeps_it_out_of_urls(serve, tmp_path):
+    """With --token the page asks for it once, keeps it in a SameSite cookie that the
+    handshake and the avatar request carry, and no request has it in its URL (an old
+    ?token= link is moved out of the address bar)."""
+    _need_browser()
+    run = subprocess.run(
+        ["node", "token_check.mjs", serve, TOKEN, str(tmp_path)],
+        cwd=BROWSER_DIR,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    result = json.loads((tmp_path / "token.json").read_text())
+    assert run.returncode == 0, run.stderr
+    assert result["errors"] == [], result["errors"]
+    assert "needs its token" in result["asked"]
+    assert "token" not in result["addressAfterOldLink"]
+    assert result["ready"]["formHidden"] and result["ready"]["status"].startswith("ready")
+    from avalips.inference import Streamer
+
+    shapes = Streamer(sample_rate=16000, model=MODEL, avatar="default").shapes
+    assert result["ready"]["shapes"] == shapes and result["ready"]["bound"] == shapes
+    assert result["statuses"]["/avatar.glb"] == 200 and result["statuses"]["/auth"] == 200
+    assert not [u for u in result["urls"] if TOKEN in u]
+    assert {"name": "avalips_token", "sameSite": "Strict"} in result["cookies"]

@@ -65,9 +65,47 @@ def test_errors_are_one_line(jfk):
         with avalips.client.connect(ws_url(srv)) as c:
             with pytest.raises(AvalipsError, match="1008 missing or wrong token"):
                 list(c.stream([jfk[:1600]], 16000))
-        with avalips.client.connect(ws_url(srv), token="t") as c:
-            assert len(list(c.stream([jfk[:16000]], 16000))) == 25
+        with pytest.raises(AvalipsError, match="handshake failed.*401"):
+            avalips.client.connect(ws_url(srv), token="wrong")
+        with pytest.raises(AvalipsError, match="token: must be"):
+            avalips.client.connect(ws_url(srv), token="t\r\nX-Evil: 1")
     with running() as srv, avalips.client.connect(ws_url(srv)) as c:
         with pytest.raises(AvalipsError, match="4002"):
             list(c.stream([jfk[:1600]], 1000))
     assert START  # the header the tests share
+
+
+def test_token_goes_in_a_header_not_the_url_or_the_start_message(jfk, monkeypatch):
+    """The server sees the token in the handshake's Authorization header, and in no
+    control message."""
+    from avalips import server as srvmod
+
+    headers, controls = [], []
+
+    def bearer(value, real=srvmod._bearer):
+        headers.append(value)
+        return real(value)
+
+    def parse(message, real=srvmod._parse_control):
+        controls.append(message)
+        return real(message)
+
+    monkeypatch.setattr(srvmod, "_bearer", bearer)
+    monkeypatch.setattr(srvmod, "_parse_control", parse)
+    with running(token="t0k") as srv:
+        with avalips.client.connect(ws_url(srv), token="t0k") as c:
+            assert len(list(c.stream([jfk[:16000]], 16000))) == 25
+    assert headers == ["Bearer t0k"]
+    assert len(controls) == 2 and not any("t0k" in m for m in controls)  # start, end
+
+
+def test_a_fast_stream_is_paced_within_the_servers_max_ahead(jfk):
+    """Without ``realtime`` the client sends ahead of real time, but stays AHEAD_MARGIN_S
+    inside ``max_ahead_s`` (the server would close it with 4006): 4 s of audio against a
+    server that allows 6 s, i.e. at most 1 s ahead."""
+    long = np.tile(jfk, 2)
+    with running(max_ahead_s=6.0) as srv, avalips.client.connect(ws_url(srv)) as c:
+        frames = list(c.stream([long[i : i + 1600] for i in range(0, len(long), 1600)], 16000))
+        assert c.max_ahead_s == 6.0
+        assert srv.closes[4006] == 0
+    assert len(frames) == 100

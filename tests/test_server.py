@@ -305,7 +305,7 @@ def test_token_guards_websocket_and_avatar(jfk, tmp_path, quiet_log):
         assert get(base + "/avatar.glb", Cookie="x=1; avalips_token=s3cret")[0] == 200
         assert get(base + "/avatar.glb", Cookie="avalips_token=nope")[0] == 401
         assert get(base + "/auth")[0] == 401
-        assert get(base + "/auth", Cookie="avalips_token=s3cret")[0] == 204
+        assert get(base + "/auth", Cookie="avalips_token=s3cret")[0] == 200
         assert get(base + "/")[0] == 200  # the page itself is public
         start = {"type": "start", "sample_rate": 16000}
         assert close_code_of(ws_url(srv), json.dumps(start))[0] == 1008
@@ -322,7 +322,7 @@ def test_token_guards_websocket_and_avatar(jfk, tmp_path, quiet_log):
         with pytest.raises(Exception, match="401"):
             ws_sync.connect(ws_url(srv), additional_headers={"Authorization": "Bearer nope"})
     with running() as srv:  # no token configured: none needed
-        assert get(f"http://127.0.0.1:{srv.port}/auth")[0] == 204
+        assert get(f"http://127.0.0.1:{srv.port}/auth")[0] == 200
 
 
 def test_foreign_origin_is_refused():

@@ -12,6 +12,7 @@ server's send queue. The protocol is in docs/server.md.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections.abc import Iterable, Iterator
@@ -22,6 +23,7 @@ import numpy as np
 from avalips.errors import AvalipsError, require
 
 FRAME_HEADER_BYTES = 8  # uint32 index, float32 time_s (little-endian), then K float32 weights
+AHEAD_MARGIN_S = 5.0  # a fast sender stays this far inside the server's max_ahead_s
 
 
 @dataclass
@@ -36,13 +38,13 @@ class Frame:
 class Client:
     """A connection to the server; make one with :func:`connect`."""
 
-    def __init__(self, ws, *, token: str | None, output: str) -> None:
+    def __init__(self, ws, *, output: str) -> None:
         self._ws = ws
-        self._token = token
         self._output = output
         self.shapes: list[str] = []
         self.fps: int | None = None
         self.lookahead_ms: int | None = None
+        self.max_ahead_s: float | None = None  # the server closes a stream run further ahead
 
     # ----------------------------------------------------------------- one utterance
 
@@ -54,8 +56,6 @@ class Client:
             "format": format,
             "output": self._output,
         }
-        if self._token:
-            header["token"] = self._token
         self._ws.send(json.dumps(header))
         ready = self._next_control()
         if ready.get("type") != "ready":
@@ -65,6 +65,7 @@ class Client:
             ready["fps"],
             ready["lookahead_ms"],
         )
+        self.max_ahead_s = ready.get("max_ahead_s")
         self._format = format
 
     def send(self, pcm) -> None:
@@ -100,6 +101,8 @@ class Client:
 
         ``format`` defaults from the first chunk's dtype (int16 → s16le, else f32le);
         ``realtime`` paces sending at the audio's own speed, as a live source would.
+        Otherwise sending runs ahead of real time, but never within ``AHEAD_MARGIN_S`` of
+        the server's ``max_ahead_s`` (past it the server closes the stream with 4006).
         """
         it = iter(chunks)
         first = next(it, None)
@@ -110,15 +113,22 @@ class Client:
         self.start(sample_rate, format)
         failure: list[BaseException] = []
 
+        limit = max(0.0, (self.max_ahead_s or math.inf) - AHEAD_MARGIN_S)
+
         def send_all() -> None:
             t0, sent = time.monotonic(), 0
             try:
                 for chunk in _chain(first, it):
                     data = _to_bytes(chunk, format)
+                    n = len(data) // (4 if format == "f32le" else 2)
+                    if realtime:  # this chunk leaves when its first sample is due
+                        wait = t0 + sent / sample_rate - time.monotonic()
+                    else:  # ... or when it no longer takes the stream past ``limit``
+                        wait = t0 + (sent + n) / sample_rate - limit - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
                     self._ws.send(data)
-                    sent += len(data) // (4 if format == "f32le" else 2)
-                    if realtime:
-                        time.sleep(max(0.0, t0 + sent / sample_rate - time.monotonic()))
+                    sent += n
                 self.end()
             except BaseException as exc:  # surfaced to the reader below
                 failure.append(exc)
@@ -167,18 +177,27 @@ def connect(
     output: str = "binary",
     timeout: float = 10.0,
 ) -> Client:
-    """Open a session with ``avalips serve`` at ``url``; use as a context manager."""
+    """Open a session with ``avalips serve`` at ``url``; use as a context manager.
+
+    ``token`` (the server's ``--token``) goes in an ``Authorization: Bearer`` header of the
+    handshake, never in the URL; a wrong one fails the handshake (HTTP 401).
+    """
     if output not in ("json", "binary"):
         raise AvalipsError(f"output {output!r}: must be 'json' or 'binary'")
+    if token is not None and (not token or any(c in token for c in "\r\n")):
+        raise AvalipsError("token: must be a non-empty string on one line")
     sync_client = require("websockets.sync.client", "serve")
+    headers = {"Authorization": f"Bearer {token}"} if token else None
     try:
-        ws = sync_client.connect(url, open_timeout=timeout, max_size=None, close_timeout=2)
+        ws = sync_client.connect(
+            url, open_timeout=timeout, max_size=None, close_timeout=2, additional_headers=headers
+        )
         ws.__enter__()  # the Client is the context manager (websockets >= 17 warns otherwise)
     except (OSError, TimeoutError) as exc:
         raise AvalipsError(f"{url}: cannot connect ({exc})") from None
     except Exception as exc:  # websockets' handshake errors (wrong path, refused origin, ...)
         raise AvalipsError(f"{url}: handshake failed ({exc})") from None
-    return Client(ws, token=token, output=output)
+    return Client(ws, output=output)
 
 
 def _binary_frame(msg: bytes) -> Frame:

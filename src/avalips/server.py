@@ -53,7 +53,7 @@ from avalips.timebase import FPS, LOOKAHEAD_MS
 log = logging.getLogger("avalips.server")
 
 WS_PATH = "/ws"
-AUTH_PATH = "/auth"  # 204 when the request carries the token (or none is needed), else 401
+AUTH_PATH = "/auth"  # 200 when the request carries the token (or none is needed), else 401
 TOKEN_COOKIE = "avalips_token"  # the viewer's cookie (set in the page, never in a URL)
 FORMATS = {"f32le": np.dtype("<f4"), "s16le": np.dtype("<i2")}
 OUTPUTS = ("json", "binary")
@@ -779,7 +779,7 @@ class Server:
             return None  # go on with the WebSocket handshake
         if path == AUTH_PATH:
             if authed:
-                return Response(204, "No Content", Headers([("Cache-Control", "no-store")]))
+                return refuse(200, "ok", ("Cache-Control", "no-store"))
             return refuse(401, "token required", ("WWW-Authenticate", "Bearer"))
         if path == "/avatar.glb" and not authed:
             return refuse(401, "token required", ("WWW-Authenticate", "Bearer"))

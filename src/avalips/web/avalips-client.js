@@ -21,11 +21,13 @@ export class AvalipsClient {
     this.shapes = [];
     this.fps = 25;
     this.lookaheadMs = 130;
+    this.maxAheadS = Infinity; // how far ahead of real time the server lets a stream run
     this.sampleRate = 0;
     this.onframe = null; // (frame) => void
     this.onclose = null; // ({code, reason}) => void
     this._sent = []; // [cumulative samples, performance.now()] per send, for latency
     this._total = 0;
+    this._startedAt = 0;
     this._endSentAt = 0;
     this._waiters = [];
     ws.binaryType = "arraybuffer";
@@ -37,7 +39,9 @@ export class AvalipsClient {
     };
   }
 
-  /** Open a session and send the start header; resolves once the server is ready. */
+  /** Open a session and send the start header; resolves once the server is ready.
+   * options.token: the server's token, sent in the start message (a page of the server
+   * itself needs none: its cookie goes with the handshake). Never put it in the URL. */
   static async connect(url = defaultServerUrl(), options = {}) {
     const ws = new WebSocket(url);
     await new Promise((resolve, reject) => {
@@ -56,6 +60,7 @@ export class AvalipsClient {
     this.format = format;
     this._sent = [];
     this._total = 0;
+    this._startedAt = performance.now();
     this._endSentAt = 0;
     const header = { type: "start", sample_rate: sampleRate, format, output };
     if (this.token) header.token = this.token;
@@ -65,6 +70,7 @@ export class AvalipsClient {
     this.shapes = msg.shapes;
     this.fps = msg.fps;
     this.lookaheadMs = msg.lookahead_ms;
+    if (msg.max_ahead_s) this.maxAheadS = msg.max_ahead_s;
     return msg;
   }
 
@@ -81,6 +87,12 @@ export class AvalipsClient {
     this._endSentAt = performance.now();
     this.ws.send(JSON.stringify({ type: "end" }));
     return done;
+  }
+
+  /** Seconds of audio sent beyond real time since start() (the server closes a stream
+   * with 4006 past maxAheadS): pace a file with it. */
+  get aheadS() {
+    return this._total / this.sampleRate - (performance.now() - this._startedAt) / 1000;
   }
 
   /** Bytes queued in the socket, for pacing a fast sender. */

@@ -5,8 +5,20 @@ import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { AvalipsClient, defaultServerUrl } from "./avalips-client.js";
 
+// The server's token (avalips serve --token) lives in a cookie this page sets when asked
+// for it, never in a URL (history, proxy logs): the browser sends it with the WebSocket
+// handshake and the avatar request. An old ?token= link is moved into the cookie.
+const TOKEN_COOKIE = "avalips_token";
 const params = new URLSearchParams(location.search);
-const token = params.get("token") || undefined;
+if (params.has("token")) {
+  setToken(params.get("token"));
+  params.delete("token");
+  const query = params.toString();
+  history.replaceState(null, "", location.pathname + (query ? `?${query}` : "") + location.hash);
+}
+function setToken(value) {
+  document.cookie = `${TOKEN_COOKIE}=${encodeURIComponent(value)}; path=/; SameSite=Strict`;
+}
 const START_DELAY_S = 0.3; // file playback starts this long after streaming: frames arrive first
 const CHUNK_S = 0.1; // file audio goes to the server in chunks of this length
 
@@ -150,7 +162,7 @@ function updatePanel() {
 let client = null;
 async function session(sampleRate) {
   if (client) client.close();
-  client = await AvalipsClient.connect(defaultServerUrl(), { sampleRate, token });
+  client = await AvalipsClient.connect(defaultServerUrl(), { sampleRate });
   client.onclose = (ev) => {
     if (ev.code !== 1000 && ev.code !== 1005) status(`server closed the stream: ${ev.code} ${ev.reason}`);
   };
@@ -215,7 +227,10 @@ async function streamFast(c, pcm, rate) {
   // Faster than real time, but never more than ~1 s of audio waiting in the socket.
   const n = Math.round(rate * CHUNK_S);
   for (let i = 0; i < pcm.length; i += n) {
-    while (c.bufferedAmount > rate * 4) await new Promise((r) => setTimeout(r, 10));
+    // and never near the server's limit on how far ahead of real time a stream may run
+    while (c.bufferedAmount > rate * 4 || c.aheadS > c.maxAheadS - 5) {
+      await new Promise((r) => setTimeout(r, 10));
+    }
     c.send(pcm.subarray(i, i + n));
   }
   return c.end();
@@ -350,9 +365,23 @@ window.avalipsViewer = {
   playbackDuration: () => (playback ? playback.duration : 0),
 };
 
+// Until the server accepts this page's cookie (GET /auth: 200, not 401), ask for the token.
+async function authorise() {
+  while ((await fetch("./auth", { cache: "no-store" })).status === 401) {
+    const form = $("token-form");
+    form.hidden = false;
+    status("this server needs its token (avalips serve --token)");
+    await new Promise((resolve) => (form.onsubmit = (e) => (e.preventDefault(), resolve())));
+    setToken($("token").value);
+    $("token").value = "";
+    form.hidden = true;
+  }
+}
+
 async function init() {
-  const avatarUrl = "./avatar.glb" + (token ? `?token=${encodeURIComponent(token)}` : "");
+  const avatarUrl = "./avatar.glb";
   try {
+    await authorise();
     // Shapes first: the bars and bindings need the server's names.
     const c = await session(16000);
     c.close();
