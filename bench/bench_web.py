@@ -20,6 +20,12 @@ per figure:
 - cold start: import the module, fetch and parse the model, and push 48 kHz audio in
   quanta until the first frame comes out.
 
+Peers, where installed (``npm install`` into bench/.peers/web, as bench/run_all installs the
+other peers; skipped with a line saying why when npm cannot): ``@met4citizen/headaudio``
+through its own AudioWorklet on the same clip the same way (CPU time, its package size).
+``wlipsync`` is not run: its npm package ships no profile (uLipSync's MFCC templates are made
+in Unity), so it has nothing to match against.
+
 The machine is shared: the load average is printed with the figures, and the Python
 streamer's median compute per frame is measured right after for a same-load reference.
 """
@@ -80,6 +86,28 @@ def x_first(path: Path) -> np.ndarray:
     return x.mean(axis=1, dtype=np.float32)
 
 
+PEERS = ROOT / "bench" / ".peers" / "web"
+HEADAUDIO = "@met4citizen/headaudio@0.1.0"
+
+
+def _headaudio() -> Path | None:
+    """The headaudio package folder, installed with npm on first use; None if npm fails."""
+    pkg = PEERS / "node_modules" / "@met4citizen" / "headaudio"
+    if not pkg.is_dir():
+        PEERS.mkdir(parents=True, exist_ok=True)
+        run = subprocess.run(
+            ["npm", "install", "--silent", "--no-audit", "--no-fund", "--no-save", HEADAUDIO],
+            cwd=PEERS,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        if run.returncode:
+            print(f"headaudio: not installed ({run.stderr.strip()[-200:]})")
+            return None
+    return pkg
+
+
 def _python_reference(seconds: float = 11.0) -> float:
     """Median compute per frame of the Python Streamer (numpy engine) at 16 kHz in 20 ms
     chunks, now: the same machine load as the browser figures."""
@@ -117,6 +145,10 @@ def main() -> int:
         live = soxr.resample(x_first(SPEECH / f"{CLIPS[0]}.wav"), 16000, LIVE_RATE)
         live.astype("<f4").tofile(www / "clips" / f"{CLIPS[0]}@48k.f32")
         (www / "clips" / f"{CLIPS[0]}@48k.json").write_text(json.dumps({"sr": LIVE_RATE}))
+        headaudio = _headaudio()
+        if headaudio is not None:
+            (www / "peers").mkdir()
+            (www / "peers" / "headaudio").symlink_to(headaudio, target_is_directory=True)
         server, url = _serve(www)
         try:
             load = os.getloadavg()[0]
@@ -126,7 +158,11 @@ def main() -> int:
                 capture_output=True,
                 text=True,
                 timeout=900,
-                env={**os.environ, "CLIPS": json.dumps([*CLIPS, f"{CLIPS[0]}@48k"])},
+                env={
+                    **os.environ,
+                    "CLIPS": json.dumps([*CLIPS, f"{CLIPS[0]}@48k"]),
+                    "HEADAUDIO": "1" if headaudio else "",
+                },
             )
             result = json.loads((Path(tmp) / "result.json").read_text())
         finally:
@@ -159,6 +195,23 @@ def main() -> int:
         f"({w['seconds'] * 1000 / w['renderMs']:.1f}x wall), {w['frames']} frames; "
         f"{w['over']} of {w['quanta']} quanta over their budget, longest {w['maxMs']:.2f} ms"
     )
+    e = result["emptyWorklet"]
+    print(
+        f"floor: an empty AudioWorklet the same way: {e['seconds'] / max(e['cpuS'], 0.01):.1f}x "
+        f"real time in CPU time ({e['seconds'] * 1000 / e['renderMs']:.1f}x wall): the "
+        f"browser's own cost per render quantum"
+    )
+    h = result.get("headaudio")
+    if h:
+        size = sum(
+            p.stat().st_size for p in (headaudio / "dist").iterdir() if p.suffix in (".mjs", ".bin")
+        )
+        print(
+            f"peer @met4citizen/headaudio 0.1.0 (its AudioWorklet, {h['clip']} x4, "
+            f"{h['seconds']:.1f} s): {h['seconds'] / h['cpuS']:.1f}x real time in CPU time "
+            f"({h['seconds'] * 1000 / h['renderMs']:.1f}x wall), {h['visemes']} viseme events; "
+            f"dist size {size / 1e3:.1f} KB (minified worklet + node + model)"
+        )
     c = result["cold"]
     print(
         f"cold start: import + fetch + parse model {c['loadMs']:.0f} ms, first frame "

@@ -215,6 +215,51 @@ async function benchDriver(page) {
     const stats = (await node.getStats()).stats;
     return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, frames: n, ...stats };
   }, clips[clips.length - 1]);
+  // the floor of that measure: an AudioWorklet that does nothing, the same way
+  result.emptyWorklet = await timed(page, async (name) => {
+    const { sr, pcm } = window.clips[name];
+    const reps = 4;
+    const ctx = new OfflineAudioContext(1, pcm.length * reps, sr);
+    const code = "registerProcessor('noop', class extends AudioWorkletProcessor { process() { return true; } });";
+    await ctx.audioWorklet.addModule(URL.createObjectURL(new Blob([code], { type: "text/javascript" })));
+    const node = new AudioWorkletNode(ctx, "noop");
+    node.connect(ctx.destination);
+    const buf = ctx.createBuffer(1, pcm.length * reps, sr);
+    for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
+    const src = ctx.createBufferSource();
+    src.buffer = buf;
+    src.connect(node);
+    src.start();
+    const t = performance.now();
+    await ctx.startRendering();
+    return { seconds: (pcm.length * reps) / sr, renderMs: performance.now() - t };
+  }, clips[clips.length - 1]);
+  // a peer on the same clip the same way: @met4citizen/headaudio (its worklet, its model),
+  // served at /peers/headaudio/ when bench/bench_web.py installed it
+  if (process.env.HEADAUDIO)
+    result.headaudio = await timed(page, async (name) => {
+      const { HeadAudio } = await import("/peers/headaudio/modules/headaudio.mjs");
+      const { sr, pcm } = window.clips[name];
+      const reps = 4;
+      const ctx = new OfflineAudioContext(1, pcm.length * reps, sr);
+      await ctx.audioWorklet.addModule("/peers/headaudio/modules/headworklet.mjs");
+      const node = new HeadAudio(ctx, { processorOptions: { visemeEventsEnabled: true } });
+      await node.loadModel("/peers/headaudio/dist/model-en-mixed.bin");
+      let visemes = 0;
+      node.onviseme = () => visemes++;
+      await new Promise((r) => setTimeout(r, 300)); // the model message reaches the worklet
+      const buf = ctx.createBuffer(1, pcm.length * reps, sr);
+      for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
+      const src = ctx.createBufferSource();
+      src.buffer = buf;
+      src.connect(node);
+      src.start();
+      const t = performance.now();
+      await ctx.startRendering();
+      const renderMs = performance.now() - t;
+      await new Promise((r) => setTimeout(r, 300)); // its last events
+      return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, visemes };
+    }, clips[clips.length - 1]);
 }
 
 // js/examples/talkinghead.html with the avatar from $GLB, the microphone (the fake device,
