@@ -78,3 +78,11 @@ def test_the_python_block_runs_as_written(folder):
     streamed, offline = map(int, last.split())
     assert streamed == offline == 275
     assert json.loads((folder / "out" / "speech.json").read_text())["fps"] == 25
+
+
+def test_ci_runs_the_readmes_test_command():
+    """.ci/run's last line is the README's test command (the two must stay identical)."""
+    (suite,) = [c for _, c in _blocks() if "pytest" in c]
+    command = [line for line in suite.splitlines() if line and not line.startswith("#")]
+    ci = (ROOT / ".ci" / "run").read_text().strip().splitlines()
+    assert command == [ci[-1]]
