@@ -20,7 +20,10 @@ class AvalipsLipSync extends AudioWorkletProcessor {
     try {
       if (m.type === "flush") this.send(this.lips.flush(), "flush");
       else if (m.type === "reset") this.lips.reset();
-      else if (m.type === "stats") this.port.postMessage({ type: "stats", reply: "stats", stats: this.stats, budgetMs: this.budgetMs });
+      else if (m.type === "stats") this.port.postMessage({
+          type: "stats", reply: "stats", stats: this.stats, budgetMs: this.budgetMs,
+          backend: this.lips.backend, timer: globalThis.performance ? "performance.now" : "Date.now",
+        });
     } catch (e) {
       this.port.postMessage({ type: "error", message: e.message, reply: m.type });
     }
