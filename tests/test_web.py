@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -86,7 +87,7 @@ def static_server(tmp_path):
 def write_clips(www: Path, speech_dir: Path, names=CLIPS) -> None:
     """Each clip as soundfile reads it (mono float32 at its own rate): the browser gets
     exactly the samples avalips.animate reads."""
-    (www / "clips").mkdir(exist_ok=True)
+    (www / "clips").mkdir(parents=True, exist_ok=True)
     for name in names:
         x, sr = sf.read(speech_dir / f"{name}.wav", dtype="float32", always_2d=True)
         x.mean(axis=1, dtype=np.float32).astype("<f4").tofile(www / "clips" / f"{name}.f32")
@@ -218,3 +219,45 @@ def test_talkinghead_example_drives_visemes_from_the_microphone(
     assert (frames[:, 1:].max(0) - frames[:, 1:].min(0)).max() > 0.05, "the mouth did not move"
     # the render loop wrote them into the avatar's morphTargetInfluences
     assert result["applied"] is not None and len(result["applied"]) == len(result["bound"])
+
+
+def test_js_under_node_equals_animate_for_every_shipped_model(speech_dir, tmp_path):
+    """The same JS under Node (no browser), on float32 exports of the default, fast and
+    lowlat50 checkpoints: within 1e-5 of ``avalips.animate`` in 128-sample pushes, through
+    the WebAssembly and the plain-JS paths (lowlat50 starts with its delayed lead-in)."""
+    if shutil.which("node") is None:
+        msg = "needs node: apt-get install -y nodejs"
+        if os.environ.get("CI"):
+            pytest.fail(msg)
+        pytest.skip(msg)
+    import avalips
+
+    www = tmp_path / "clips_root"
+    write_clips(www, speech_dir, ("english", "arctic_a0009"))
+    models = {}
+    for name in ("default", "fast", "lowlat50"):
+        models[name] = tmp_path / f"{name}.bin"
+        run = _export("--model", name, "--dtype", "float32", "-o", str(models[name]))
+        assert run.returncode == 0, run.stderr
+    out = tmp_path / "node.json"
+    run = subprocess.run(
+        ["node", "node_check.mjs", str(out), str(www / "clips"), *map(str, models.values())],
+        cwd=BROWSER_DIR,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stderr
+    result = json.loads(out.read_text())
+    assert len(result) == 3 * 2 * 2
+    for name, path in models.items():
+        for clip in ("english", "arctic_a0009"):
+            want = avalips.animate(speech_dir / f"{clip}.wav", model=name)
+            for backend in ("wasm-simd", "js"):
+                got = result[f"{path}|{clip}|{backend}"]
+                assert got["shapes"] == want.shapes
+                assert got["lookaheadMs"] == want.lookahead_ms
+                rows = np.array(got["rows"], dtype=np.float64)
+                np.testing.assert_array_equal(rows[:, 0], np.arange(want.n_frames))
+                err = np.abs(rows[:, 1:] - want.weights).max()
+                assert err < 1e-5, (name, clip, backend, err)
