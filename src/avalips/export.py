@@ -10,8 +10,9 @@ arkit-csv      ``.arkit.csv``      Live Link Face recording layout: ``Timecode``
                                    ``BlendShapeCount`` (61), ARKit's 52 shapes, 9 head/eye
                                    rotations (0); visemes expanded through the ARKit recipe
 glb            ``.glb``            the avatar with a morph-weight animation (channel path
-                                   ``weights``, LINEAR sampler, 25 fps); the audio is written
-                                   beside it as ``<name>.glb.wav`` (or as named)
+                                   ``weights``, LINEAR sampler, 25 fps, ending at the audio's
+                                   end); the audio is written beside it as
+                                   ``<name>.glb.wav`` (or as named)
 rhubarb-tsv    ``.tsv``            Rhubarb Lip Sync's TSV: ``start<TAB>shape`` per mouth cue,
                                    then ``<duration><TAB>X`` at the recording's end
 rhubarb-json   ``.rhubarb.json``   Rhubarb's JSON: ``metadata`` and ``mouthCues``; duration
