@@ -538,6 +538,29 @@ def test_disconnect_mid_stream_frees_the_session(jfk):
         assert len(stream_sync(ws_url(srv), jfk[:16000], 16000)[1]) == 25
 
 
+def test_a_client_that_sent_a_lot_and_left_is_not_computed_on(jfk):
+    """Its queued audio is dropped when the connection goes: with a streamer this slow,
+    computing the 30 s it sent would take ~20 s; the session ends at once."""
+
+    class Slow(StandIn):
+        def push(self, chunk):
+            time.sleep(0.05)
+            return super().push(chunk)
+
+    with running(Slow) as srv:
+        sock, proto = _raw_ws(srv.port, rcvbuf=1 << 16)
+        proto.send_text(START.encode())
+        for _ in range(3):
+            proto.send_binary(np.tile(jfk, 4)[: 16000 * 10].astype("<f4").tobytes())
+        sock.sendall(b"".join(proto.data_to_send()))
+        assert _wait_for(lambda: srv.sessions == 1)
+        time.sleep(0.3)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+        sock.close()  # RST
+        assert _wait_for(lambda: srv.sessions == 0, 5)
+        assert _wait_for(lambda: not any(lane._feeds for lane in srv._lanes), 2)
+
+
 # ------------------------------------------------------------------------ load
 
 
@@ -674,6 +697,50 @@ def test_connection_cap_follows_the_file_descriptor_limit():
             Server(ServerConfig(port=0), StandIn)
     finally:
         resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
+
+@pytest.mark.slow
+def test_300_idle_sockets_under_ulimit_256_leave_the_log_quiet_and_the_page_served(tmp_path):
+    """Issue 16 (7): with ulimit -n 256, 300 idle sockets gave 9 269 'accept() out of
+    system resource' tracebacks in 10 s and GET / waited 7 s. The cap stays under the fd
+    limit: the log has one line for it, no traceback, and the page is served meanwhile
+    (bench_flood.py idle times it)."""
+    import resource
+    import subprocess
+    import sys
+
+    def limit():
+        resource.setrlimit(
+            resource.RLIMIT_NOFILE, (256, resource.getrlimit(resource.RLIMIT_NOFILE)[1])
+        )
+
+    log = tmp_path / "serve.log"
+    with open(log, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "avalips", "serve", "--port", "0", "--model", "tiny-random"],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            preexec_fn=limit,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+    try:
+        port = int(proc.stdout.readline().split("WebSocket ")[1].split(":")[2].split("/")[0])
+        with contextlib.ExitStack() as stack:
+            _idle_sockets(port, 300, stack=stack)
+            for _ in range(5):
+                request = b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+                assert status_of(raw_http(port, request)) == 200
+                time.sleep(0.5)
+            ws = stack.enter_context(ws_sync.connect(f"ws://127.0.0.1:{port}/ws"))
+            ws.send(START)
+            assert json.loads(ws.recv(timeout=10))["type"] == "ready"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
+    text = log.read_text()
+    assert "Traceback" not in text and "out of system resource" not in text, text[-2000:]
+    assert text.count("connection cap") == 1, text[-2000:]
 
 
 def test_a_session_too_far_ahead_of_real_time_is_closed_with_4006(jfk, quiet_log):

@@ -318,9 +318,12 @@ class _Lane:
         with self._wake:
             jobs, self._jobs = self._jobs, []
         for kind, key, arg, future in jobs:
-            if kind == "flush" and key in self._feeds:
-                self._feeds[key].flushing = future  # once its queued audio is in
+            feed = self._feeds.get(key)
+            if kind == "flush" and feed is not None:
+                feed.flushing = future  # once its queued audio is in
                 continue
+            if kind == "close" and feed is not None and feed.flushing is not None:
+                results.append((_settle, (feed.flushing, None, [])))
             try:
                 value = getattr(self, "_" + kind)(key, arg)
             except Exception as exc:
@@ -600,6 +603,9 @@ def _connection_class(owner: Server):
         def connection_lost(self, exc) -> None:
             owner._conns.lost(self)
             super().connection_lost(exc)
+            session = getattr(self, "avalips_session", None)
+            if session is not None:
+                session.gone()
 
     return _Connection
 
@@ -990,6 +996,8 @@ class _Session:
         self.received = 0  # samples of this utterance
         self.t_start = 0.0
         self.failed: BaseException | None = None
+        self.lost = False  # the TCP connection is gone
+        ws.avalips_session = self
 
     async def run(self, first: dict) -> None:
         self.sender = asyncio.create_task(self._send_loop())
@@ -1017,9 +1025,12 @@ class _Session:
     async def _recv(self):
         from websockets.exceptions import ConnectionClosedOK
 
+        if self.lost:
+            return None
         try:
             async with asyncio.timeout(self.cfg.idle_timeout):
-                return await self.ws.recv()
+                message = await self.ws.recv()
+            return None if self.lost else message  # not what was buffered before it left
         except TimeoutError:
             raise _SessionError(CLOSE_IDLE, f"idle for {self.cfg.idle_timeout:g} s") from None
         except ConnectionClosedOK:
@@ -1062,6 +1073,8 @@ class _Session:
                 f"audio {ahead:.1f} s ahead of real time (at most {self.cfg.max_ahead_s:g} s)",
             )
         await self._room()
+        if self.lost:
+            return  # the next recv() ends the session; its audio need not be computed
         self.received += len(samples)
         self.lane.feed(self.stream, samples)
 
@@ -1071,7 +1084,7 @@ class _Session:
         socket meanwhile is what makes a fast sender wait (TCP flow control)."""
         room = int(self.ROOM_S * self.rate)
         full_since = None
-        while True:
+        while not self.lost:
             if self.sender.done():
                 self.sender.result()  # re-raise why the sender stopped (connection lost)
             full = len(self.out) >= self.cfg.send_queue
@@ -1108,6 +1121,15 @@ class _Session:
         if not np.isfinite(x).all():
             raise _SessionError(CLOSE_UNSUPPORTED, "NaN or infinite samples (is it really f32le?)")
         return x
+
+    def gone(self) -> None:
+        """The connection is lost: stop computing this session's queued audio now (a
+        client that sent a lot and left would keep the lane busy for minutes)."""
+        self.lost = True
+        if self.stream is not None:
+            self.lane.close(self.stream)
+            self.stream = None
+        self._progress.set()
 
     def _deliver(self, frames, exc) -> None:
         """The lane's callback: this tick's frames (or why the stream failed)."""
