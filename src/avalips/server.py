@@ -192,8 +192,9 @@ class _Lane:
     3. with what is left of the budget, at most ``SPARE_S``, the streams that still have
        audio queued, least far ahead in what they were served first.
 
-    A stream gets at most ``SLICE_S`` in each step (a tick's engine calls are its longest
-    slice's frames). The budget is the audio the last ticks computed in ``TICK_TIME_S``, so
+    A stream gets at most ``SLICE_S`` in steps 2 and 3 (a tick's engine calls are its
+    longest slice's frames); a live one all it needs in step 1 (at most ``MAX_CREDIT_S`` +
+    ``TARGET_LEAD_S``), so that it keeps up when ticks take longer than a slice. The budget is the audio the last ticks computed in ``TICK_TIME_S``, so
     ticks stay short on a loaded machine and a flooder waits, however much it has queued;
     ticks follow each other while audio is queued. A stream that sent nothing for a while
     is owed at most ``MAX_CREDIT_S``. A stream that fails ends only its own session; a
@@ -402,10 +403,9 @@ class _Lane:
         ):
             if step == 2 and budget * feed.rate < 1:
                 break
-            lead = feed.served / feed.rate - (now - feed.t0)
-            need = min(self.SLICE_S, self.TARGET_LEAD_S - lead)
-            if step == 2:
-                need = min(need, budget)
+            need = self.TARGET_LEAD_S - (feed.served / feed.rate - (now - feed.t0))
+            if step == 2:  # a live stream gets all it needs: capped, it could never catch up
+                need = min(need, self.SLICE_S, budget)  # once ticks took longer than a slice
             if need * feed.rate >= 1:
                 budget -= serve(key, feed, need)
         for key, feed in self._feeds.items():
