@@ -23,8 +23,9 @@ per figure:
 Peers, where installed (``npm install`` into bench/.peers/web, as bench/run_all installs the
 other peers; skipped with a line saying why when npm cannot): ``@met4citizen/headaudio``
 through its own AudioWorklet on the same clip the same way (CPU time, its package size).
-``wlipsync`` is not run: its npm package ships no profile (uLipSync's MFCC templates are made
-in Unity), so it has nothing to match against.
+``wlipsync`` likewise, but its npm package ships no profile (uLipSync's MFCC templates are
+made in Unity): it runs on uLipSync's default profile settings with made-up templates, for
+its speed only.
 
 The machine is shared: the load average is printed with the figures, and the Python
 streamer's median compute per frame is measured right after for a same-load reference.
@@ -87,25 +88,27 @@ def x_first(path: Path) -> np.ndarray:
 
 
 PEERS = ROOT / "bench" / ".peers" / "web"
-HEADAUDIO = "@met4citizen/headaudio@0.1.0"
+WEB_PEERS = {"headaudio": "@met4citizen/headaudio@0.1.0", "wlipsync": "wlipsync@1.3.1"}
 
 
-def _headaudio() -> Path | None:
-    """The headaudio package folder, installed with npm on first use; None if npm fails."""
-    pkg = PEERS / "node_modules" / "@met4citizen" / "headaudio"
-    if not pkg.is_dir():
+def _peers() -> dict[str, Path | None]:
+    """The browser peers' package folders, installed with npm on first use (all in one
+    install: a later ``npm install --no-save`` prunes what an earlier one added); None for
+    one npm could not install."""
+    folders = {n: PEERS / "node_modules" / s.rsplit("@", 1)[0] for n, s in WEB_PEERS.items()}
+    if not all(p.is_dir() for p in folders.values()):
         PEERS.mkdir(parents=True, exist_ok=True)
         run = subprocess.run(
-            ["npm", "install", "--silent", "--no-audit", "--no-fund", "--no-save", HEADAUDIO],
+            ["npm", "install", "--silent", "--no-audit", "--no-fund", "--no-save"]
+            + list(WEB_PEERS.values()),
             cwd=PEERS,
             capture_output=True,
             text=True,
             timeout=300,
         )
         if run.returncode:
-            print(f"headaudio: not installed ({run.stderr.strip()[-200:]})")
-            return None
-    return pkg
+            print(f"browser peers: npm install failed ({run.stderr.strip()[-200:]})")
+    return {n: (p if p.is_dir() else None) for n, p in folders.items()}
 
 
 def _python_reference(seconds: float = 11.0) -> float:
@@ -145,10 +148,11 @@ def main() -> int:
         live = soxr.resample(x_first(SPEECH / f"{CLIPS[0]}.wav"), 16000, LIVE_RATE)
         live.astype("<f4").tofile(www / "clips" / f"{CLIPS[0]}@48k.f32")
         (www / "clips" / f"{CLIPS[0]}@48k.json").write_text(json.dumps({"sr": LIVE_RATE}))
-        headaudio = _headaudio()
-        if headaudio is not None:
-            (www / "peers").mkdir()
-            (www / "peers" / "headaudio").symlink_to(headaudio, target_is_directory=True)
+        peers = _peers()
+        (www / "peers").mkdir()
+        for name, pkg in peers.items():
+            if pkg is not None:
+                (www / "peers" / name).symlink_to(pkg, target_is_directory=True)
         server, url = _serve(www)
         try:
             load = os.getloadavg()[0]
@@ -161,7 +165,8 @@ def main() -> int:
                 env={
                     **os.environ,
                     "CLIPS": json.dumps([*CLIPS, f"{CLIPS[0]}@48k"]),
-                    "HEADAUDIO": "1" if headaudio else "",
+                    "HEADAUDIO": "1" if peers["headaudio"] else "",
+                    "WLIPSYNC": "1" if peers["wlipsync"] else "",
                 },
             )
             result = json.loads((Path(tmp) / "result.json").read_text())
@@ -204,13 +209,25 @@ def main() -> int:
     h = result.get("headaudio")
     if h:
         size = sum(
-            p.stat().st_size for p in (headaudio / "dist").iterdir() if p.suffix in (".mjs", ".bin")
+            p.stat().st_size
+            for p in (peers["headaudio"] / "dist").iterdir()
+            if p.suffix in (".mjs", ".bin")
         )
         print(
             f"peer @met4citizen/headaudio 0.1.0 (its AudioWorklet, {h['clip']} x4, "
             f"{h['seconds']:.1f} s): {h['seconds'] / h['cpuS']:.1f}x real time in CPU time "
             f"({h['seconds'] * 1000 / h['renderMs']:.1f}x wall), {h['visemes']} viseme events; "
             f"dist size {size / 1e3:.1f} KB (minified worklet + node + model)"
+        )
+    w = result.get("wlipsync")
+    if w:
+        size = (peers["wlipsync"] / "dist" / "wlipsync-single.js").stat().st_size
+        print(
+            f"peer wlipsync 1.3.1 (its AudioWorklet, {w['clip']} x4, {w['seconds']:.1f} s; "
+            f"uLipSync's default profile settings, made-up templates: speed only): "
+            f"{w['seconds'] / w['cpuS']:.1f}x real time in CPU time "
+            f"({w['seconds'] * 1000 / w['renderMs']:.1f}x wall), {w['messages']} results; "
+            f"wlipsync-single.js {size / 1e3:.1f} KB (worklet and WebAssembly inlined) + a profile"
         )
     c = result["cold"]
     print(

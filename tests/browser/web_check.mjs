@@ -260,6 +260,38 @@ async function benchDriver(page) {
       await new Promise((r) => setTimeout(r, 300)); // its last events
       return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, visemes };
     }, clips[clips.length - 1]);
+  // wlipsync: its package ships no profile (uLipSync's templates are made in Unity), so it
+  // runs on uLipSync's default profile settings with made-up templates: its speed only
+  if (process.env.WLIPSYNC)
+    result.wlipsync = await timed(page, async (name) => {
+      const { createWLipSyncNode } = await import("/peers/wlipsync/dist/wlipsync-single.js");
+      const { sr, pcm } = window.clips[name];
+      const reps = 4;
+      const ctx = new OfflineAudioContext(1, pcm.length * reps, sr);
+      let seed = 1;
+      const rnd = () => ((seed = (seed * 16807) % 2147483647) / 2147483647) * 40 - 20;
+      const profile = {
+        targetSampleRate: 16000, sampleCount: 1024, melFilterBankChannels: 30, compareMethod: 2,
+        mfccNum: 12, mfccDataCount: 1, useStandardization: false,
+        mfccs: ["A", "I", "U", "E", "O", "-"].map((n) => ({
+          name: n, mfccCalibrationDataList: [{ array: Array.from({ length: 12 }, rnd) }],
+        })),
+      };
+      const node = await createWLipSyncNode(ctx, profile);
+      let messages = 0;
+      node.port.addEventListener("message", () => messages++);
+      const buf = ctx.createBuffer(1, pcm.length * reps, sr);
+      for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
+      const src = ctx.createBufferSource();
+      src.buffer = buf;
+      src.connect(node);
+      src.start();
+      const t = performance.now();
+      await ctx.startRendering();
+      const renderMs = performance.now() - t;
+      await new Promise((r) => setTimeout(r, 300));
+      return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, messages };
+    }, clips[clips.length - 1]);
 }
 
 // js/examples/talkinghead.html with the avatar from $GLB, the microphone (the fake device,
