@@ -211,7 +211,7 @@ class _Lane:
     LIVE_LEAD_S = 0.5
     SLICE_S = 0.08
     SPARE_S = 0.4
-    TICK_TIME_S = 0.01
+    TICK_TIME_S = 0.005
     MAX_CREDIT_S = 0.5
 
     def __init__(
