@@ -2,7 +2,8 @@
 
 Three scenarios (issue 16), each against a fresh ``avalips serve`` in its own process:
 
-``flood``   --flooders clients (default 20) send 1 MiB messages of speech as fast as the
+``flood``   first the live client alone (the baseline: what this machine gives it now),
+            then --flooders clients (default 20) send 1 MiB messages of speech as fast as the
             server takes them (reconnecting when it closes them), while one live client
             streams 16 kHz speech in 20 ms chunks paced at real time. Prints the share of the
             live client's frames within --deadline-ms (150) of real time, its p50/p99/max
@@ -18,7 +19,7 @@ Three scenarios (issue 16), each against a fresh ``avalips serve`` in its own pr
 
     .venv/bin/python bench/bench_flood.py [flood|idle|readers|all] [--seconds 20]
 
-Bounded in time (about 20 s + 15 s + 20 s with the defaults); loopback only.
+Bounded in time (about 50 s + 15 s + 25 s with the defaults); loopback only.
 """
 
 from __future__ import annotations
@@ -129,6 +130,10 @@ async def flood_run(url: str, speech: np.ndarray, n: int, seconds: float) -> tup
 
 
 def scenario_flood(args, speech: np.ndarray) -> None:
+    if args.flooders and not args.no_baseline:  # the same client alone, on this machine now
+        flooders, args.flooders = args.flooders, 0
+        scenario_flood(args, speech)
+        args.flooders = flooders
     with tempfile.TemporaryFile("w+") as log:
         proc, url = start_server("--model", args.model, log=log)
         try:
@@ -146,13 +151,17 @@ def scenario_flood(args, speech: np.ndarray) -> None:
     p50, p99 = np.percentile(ms, [50, 99]) if len(ms) else (np.nan, np.nan)
     served_s = stats["frames"] / 25
     closes = ", ".join(f"{k}: {v}" for k, v in sorted(stats["closes"].items(), key=str)) or "none"
+    what = f"{args.flooders} flooders (1 MiB messages) + 1" if args.flooders else "baseline: one"
     print(
-        f"flood: {args.flooders} flooders (1 MiB messages) + 1 live client, {args.seconds:g} s:"
+        f"flood: {what} live client, {args.seconds:g} s:"
         f" live frames within {args.deadline_ms:g} ms {on_time:.2f} % ({len(ms)} timed of"
         f" {frames})",
         flush=True,
     )
     print(f"flood: live latency p50 {p50:.1f} ms  p99 {p99:.1f} ms  max {ms.max():.1f} ms")
+    if not args.flooders:
+        print(f"flood: baseline CPU server {cpu_server:.0f} %  load {os.getloadavg()[0]:.1f}")
+        return
     print(
         f"flood: flooders sent {stats['mib']} MiB, were served {served_s:.0f} s of audio"
         f" ({served_s / (wall * max(1, args.flooders)):.1f}x real time each); closes {closes}"
@@ -294,6 +303,7 @@ def main() -> int:
     ap.add_argument("--hold", type=float, default=10.0, help="seconds the sockets stay")
     ap.add_argument("--model", default="default")
     ap.add_argument("--verbose", action="store_true", help="print the end of the server log")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the live client alone")
     args = ap.parse_args()
     speech = load_speech()
     if args.scenario in ("flood", "all"):
