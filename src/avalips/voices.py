@@ -689,7 +689,7 @@ def mouth_camera(avatar, margin: float = 1.5):
 
 
 def contact_sheet_tiles(
-    words: dict, ckpt, vmap, avatar_path, so762_root, so762_store, grid_records, tile: int = 256
+    words: dict, ckpt, vmap, avatar_path, so762_root, so762_store, grid_records, tile: int = 192
 ) -> tuple[list[SheetTile], np.ndarray | None, list[str]]:
     """Each word cut from its utterance (± WORD_MARGIN_S) and animated alone, as a user saying
     one word; per phone of the word, the avatar at the frame nearest the phone's centre. One
