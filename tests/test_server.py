@@ -394,6 +394,62 @@ def test_hostile_http_paths_are_4xx_without_traceback(path, code, quiet_log):
         assert status_of(reply) == code, reply[:200]
 
 
+UPGRADE = (
+    "Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n"
+    "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+)
+HOSTILE_HANDSHAKES = {
+    "no key": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+    "Connection: Upgrade\r\nSec-WebSocket-Version: 13\r\n\r\n",
+    "bad key": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    + UPGRADE.replace("dGhlIHNhbXBsZSBub25jZQ==", "%%%")
+    + "\r\n",
+    "version 12": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    + UPGRADE.replace("Version: 13", "Version: 12")
+    + "\r\n",
+    "two keys": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    + UPGRADE
+    + "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n",
+    "bad extensions": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    + UPGRADE
+    + "Sec-WebSocket-Extensions: ;;;=,\r\n\r\n",
+    "bad protocols": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    + UPGRADE
+    + "Sec-WebSocket-Protocol: ,, ,\r\n\r\n",
+    "upgrade to what": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    + UPGRADE.replace("Upgrade: websocket", "Upgrade: h2c")
+    + "\r\n",
+    "POST": "POST /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n" + UPGRADE + "\r\n",
+    "HTTP/1.0": "GET / HTTP/1.0\r\n\r\n",
+    "no Host": "GET / HTTP/1.1\r\nConnection: close\r\n\r\n",
+    "latin-1 Host": "GET / HTTP/1.1\r\nHost: \xff\xfe:1\r\nConnection: close\r\n\r\n",
+    "no colon": "GET / HTTP/1.1\r\nHost 127.0.0.1\r\n\r\n",
+    "bad Origin": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nOrigin: http://[::1\r\n"
+    + UPGRADE
+    + "\r\n",
+    "Bearer nothing": "GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer\r\n"
+    + UPGRADE
+    + "\r\n",
+    "odd cookie": "GET /auth HTTP/1.1\r\nHost: 127.0.0.1\r\nCookie: avalips_token=%ZZ%;;=\r\n"
+    "Connection: close\r\n\r\n",
+    "garbage": "\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03 TLS hello\r\n\r\n",
+}
+
+
+@pytest.mark.parametrize("token", [None, "T"])
+def test_hostile_handshakes_get_no_500_and_no_traceback(token, quiet_log):
+    """Malformed handshakes and requests: a 4xx, a dropped connection, or (where the bad
+    part is one the server ignores, or the rule allows it) the usual answer; never a 500."""
+    with running(token=token, start_timeout=0.5) as srv:
+        for name, request in HOSTILE_HANDSHAKES.items():
+            reply = raw_http(srv.port, request.encode("latin-1"))
+            assert not reply or status_of(reply) < 500, (name, reply[:200])
+            if token is None and "Host" in name:
+                assert status_of(reply) == 403, name
+        _, frames, _ = stream_sync(ws_url(srv), np.zeros(16000, np.float32), 16000, token=token)
+        assert len(frames) == 25
+
+
 # ------------------------------------------------------------------------ bad input
 
 
