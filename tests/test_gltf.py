@@ -336,11 +336,18 @@ def test_a_deep_node_chain_loads_without_recursion(tmp_path):
         read_gltf(_glb(tmp_path / "cycle.glb", doc, blob))
 
 
+# The child's own peak: /proc's VmHWM (this program's memory since exec). getrusage's
+# ru_maxrss would not do: Linux carries the pre-exec peak over, and subprocess execs from a
+# vfork of pytest, whose own peak (1.3 GB late in the suite) it then reports.
 _PEAK = """
-import resource, sys
+import re, resource, sys
 from avalips.cli import main
 code = main(sys.argv[1:])
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024, code)
+try:
+    kb = int(re.search(r"VmHWM:\\s+(\\d+)", open("/proc/self/status").read()).group(1))
+except OSError:
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(kb // 1024, code)
 """
 
 

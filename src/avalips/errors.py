@@ -97,7 +97,7 @@ def check_output(path, *, inputs=()) -> Path:
     try:
         fd, probe = tempfile.mkstemp(prefix=TEMP_PREFIX + "probe-", dir=parent)
     except OSError as exc:
-        raise AvalipsError(f"{path}: cannot write ({exc.strerror}) in folder {parent}") from None
+        raise AvalipsError(f"{path}: cannot write ({exc.strerror})") from None
     os.close(fd)
     os.unlink(probe)
     return target
