@@ -115,7 +115,11 @@ def _add_prepare(p: argparse.ArgumentParser) -> None:
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
-    p.add_argument("prepared", help="prepared store folder")
+    p.add_argument(
+        "prepared",
+        nargs="+",
+        help="prepared store folder(s): several corpora train together (--source-weights)",
+    )
     p.add_argument("-o", "--output", required=True, help="run folder")
     p.add_argument("--avatar", default="default", help=AVATAR_HELP)
     p.add_argument("--viseme-set", default="oculus15", help="viseme map (default: oculus15)")
