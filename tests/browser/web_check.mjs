@@ -24,7 +24,10 @@ if (rest[0]) args.push(`--use-file-for-fake-audio-capture=${rest[0]}`);
 const result = { errors: [] };
 const browser = await chromium.launch({ executablePath: CHROMIUM, args });
 try {
-  const context = await browser.newContext({ viewport: { width: 960, height: 600 } });
+  // the 3-D pages render in software (SwiftShader): a small viewport keeps frames coming on a
+  // busy machine
+  const small = task === "viewer" || task === "example";
+  const context = await browser.newContext({ viewport: small ? { width: 480, height: 300 } : { width: 960, height: 600 } });
   await context.grantPermissions(["microphone"]);
   const page = await context.newPage();
   page.on("pageerror", (e) => result.errors.push(e.message));

@@ -6,7 +6,7 @@ import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { bindMorphTargets, createLipSync, createLipSyncNode, loadModelBytes } from "avalips-web";
 
-const START_DELAY_S = 0.3; // file playback starts this long after the first frames
+const START_DELAY_S = 0.1; // file playback starts this long after its frames are computed
 const CHUNK_S = 0.2; // file audio is analysed in pieces of this length
 const SLICE_MS = 100; // analysis runs this long between paints
 
@@ -117,9 +117,11 @@ function context() {
 }
 
 let playback = null; // {t0, duration, timeline: [Float32Array], source}
+let playGen = 0; // a newer file or a stop cancels an analysis in progress
 
 async function playFile(file) {
   stopAll();
+  const gen = playGen;
   const ctx = context();
   status(`decoding ${file.name}…`);
   const buffer = await ctx.decodeAudioData(await file.arrayBuffer());
@@ -130,8 +132,21 @@ async function playFile(file) {
     for (const f of frames) timeline[f.index] = f.weights;
     state.framesReceived += frames.length;
   };
+  // every frame first (in slices between paints, so the page stays responsive), then the
+  // playback: the face can never wait for the analysis, however busy the machine
   const n = Math.round(buffer.sampleRate * CHUNK_S);
-  take(lips.push(pcm.subarray(0, n), buffer.sampleRate)); // the first frames before playing
+  let slice = performance.now();
+  for (let i = 0; i < pcm.length; i += n) {
+    take(lips.push(pcm.subarray(i, i + n), buffer.sampleRate));
+    if (performance.now() - slice > SLICE_MS) {
+      status(`analysing ${file.name}: ${Math.round((100 * i) / pcm.length)} %`);
+      await new Promise((r) => setTimeout(r, 0));
+      if (gen !== playGen) return;
+      slice = performance.now();
+    }
+  }
+  take(lips.flush());
+  if (gen !== playGen) return;
   const source = ctx.createBufferSource();
   source.buffer = buffer;
   source.connect(ctx.destination);
@@ -141,18 +156,6 @@ async function playFile(file) {
   state.mode = "file";
   state.history = [];
   status(`playing ${file.name} (${buffer.duration.toFixed(1)} s), computed in this page`);
-  // the rest in slices of SLICE_MS of work between paints: far ahead of playback, the page
-  // still responsive
-  let slice = performance.now();
-  for (let i = n; i < pcm.length; i += n) {
-    if (!playback || playback.source !== source) return;
-    take(lips.push(pcm.subarray(i, i + n), buffer.sampleRate));
-    if (performance.now() - slice > SLICE_MS) {
-      await new Promise((r) => setTimeout(r, 0));
-      slice = performance.now();
-    }
-  }
-  take(lips.flush());
 }
 
 function mono(buffer) {
@@ -190,6 +193,7 @@ async function startMic() {
 }
 
 function stopAll() {
+  playGen++;
   if (mic) {
     mic.stream.getTracks().forEach((t) => t.stop());
     mic.src.disconnect();
