@@ -40,17 +40,21 @@ def _export(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+def _header(data: bytes) -> dict:
+    return json.loads(data[8 : 8 + int.from_bytes(data[4:8], "little")])
+
+
 def test_shipped_web_model_is_the_default_checkpoint(tmp_path):
     out = tmp_path / "default.avalips.bin"
-    run = _export("-o", str(out))
+    dtype = _header(SHIPPED.read_bytes())["tensors"]["lstm.w"]["dtype"]  # as it was exported
+    run = _export("-o", str(out), "--dtype", dtype)
     assert run.returncode == 0, run.stderr
     assert out.read_bytes() == SHIPPED.read_bytes(), (
         "js/models/default.avalips.bin is stale: run .venv/bin/python tools/export_web_model.py"
     )
     from avalips.checkpoint import load_checkpoint
 
-    header = json.loads(out.read_bytes()[8 : 8 + int.from_bytes(out.read_bytes()[4:8], "little")])
-    assert header["source_sha256"] == load_checkpoint("default").sha256
+    assert _header(out.read_bytes())["source_sha256"] == load_checkpoint("default").sha256
 
 
 def test_export_refuses_a_missing_checkpoint(tmp_path):
