@@ -95,7 +95,8 @@ class ServerConfig:
     max_sessions: int = 200
     max_message_bytes: int = 1 << 20  # 1 MiB: ~16 s of 16 kHz float32
     idle_timeout: float = 30.0  # seconds without a message before the session is closed
-    start_timeout: float = 5.0  # seconds from connecting to a valid start message
+    start_timeout: float = 10.0  # seconds for the HTTP request, then for the start message
+    # (not less: a browser page busy rendering in software took 5 s to see its socket open)
     send_timeout: float = 5.0  # seconds a full send queue may stay full (client not reading)
     send_queue: int = 512  # frames queued per session before its audio is no longer read
     max_ahead_s: float = 60.0  # how far a session's audio may run ahead of real time
@@ -194,8 +195,9 @@ class _Lane:
 
     A stream gets at most ``SLICE_S`` in steps 2 and 3 (a tick's engine calls are its
     longest slice's frames); a live one all it needs in step 1 (at most ``MAX_CREDIT_S`` +
-    ``TARGET_LEAD_S``), so that it keeps up when ticks take longer than a slice. The budget is the audio the last ticks computed in ``TICK_TIME_S``, so
-    ticks stay short on a loaded machine and a flooder waits, however much it has queued;
+    ``TARGET_LEAD_S``), so that it keeps up when ticks take longer than a slice. The budget
+    is the audio the last ticks computed in ``TICK_TIME_S``, so ticks stay short on a loaded
+    machine and a flooder waits, however much it has queued;
     ticks follow each other while audio is queued. A stream that sent nothing for a while
     is owed at most ``MAX_CREDIT_S``. A stream that fails ends only its own session; a
     failed batched step fails the sessions of that tick. ``factory`` set: one streamer per
@@ -583,11 +585,9 @@ def _connection_class(owner: Server):
 
     class _Connection(ServerConnection):
         avalips_authed = False  # the handshake carried the token (header or cookie)
-        avalips_t0 = 0.0  # when the TCP connection was accepted (time.monotonic)
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
-            self.avalips_t0 = time.monotonic()
             peer = transport.get_extra_info("peername")
             addr = str(peer[0]) if isinstance(peer, tuple) and peer else "?"
             if not owner._conns.admit(self, addr):
@@ -911,9 +911,10 @@ class Server:
         from websockets.exceptions import ConnectionClosedOK
 
         limit = self.config.start_timeout
-        left = limit - (time.monotonic() - getattr(ws, "avalips_t0", time.monotonic()))
         try:
-            async with asyncio.timeout(max(0.0, left)):
+            # from the handshake on, not from accept(): a browser may open its TCP connection
+            # well before it uses it (the request itself has start_timeout too, open_timeout)
+            async with asyncio.timeout(limit):
                 message = await ws.recv()
         except TimeoutError:
             raise _SessionError(CLOSE_IDLE, f"no start message within {limit:g} s") from None
