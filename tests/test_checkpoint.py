@@ -185,7 +185,7 @@ def test_unreadable_files(tmp_path):
         load_checkpoint(tmp_path / "nothing")
     assert str(tmp_path / "nothing") in str(info.value)
     with pytest.raises(
-        AvalipsError, match=r"model defualt: .*names: default, fast, lowlat50, tiny-random"
+        AvalipsError, match=r"model defualt: .*names: default, fast, lowlat50, multivoice, tiny-random"
     ):
         load_checkpoint("defualt")
     folder = _corrupt(tmp_path)
@@ -251,3 +251,21 @@ def test_lowlat50_is_the_fast_network_with_two_frames_of_delay():
     assert dataclasses.replace(low.config, delay_frames=0) == fast.config
     saved = json.loads((checkpoint.LOWLAT50_MODEL_DIR / "config.json").read_text())
     assert saved["model"]["delay_frames"] == 2
+
+
+def test_multivoice_card_names_every_data_source_its_licence_and_counts():
+    """The card must list what the checkpoint says it was trained on (issue 19)."""
+    from avalips.checkpoint import MULTIVOICE_MODEL_DIR
+
+    ck = load_checkpoint("multivoice")
+    corpora = ck.training["corpora"]
+    card = (MULTIVOICE_MODEL_DIR / "MODEL_CARD.md").read_text()
+    assert set(corpora) == {"grid", "speechocean762"}
+    assert corpora["speechocean762"]["video"] is False and corpora["grid"]["video"] is True
+    assert "GRID" in card and "speechocean762" in card and card.count("CC BY 4.0") >= 2
+    n_utt, n_spk = corpora["speechocean762"]["train"]
+    assert f"{n_utt:,}".replace(",", " ") in card and f"{n_spk} of the corpus" in card
+    assert f"{corpora['grid']['train'][0]} utterances" in card
+    # the corpus's own test speakers are held out: none of their utterances is in validation
+    held = corpora["speechocean762"]["test"][1]
+    assert held == 125 and f"the {held} *test* speakers never trained on" in card

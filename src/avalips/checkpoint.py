@@ -458,7 +458,9 @@ def _default() -> Checkpoint:
 
 FAST_MODEL_DIR = DATA_MODELS / "fast"  # the smaller GRID model: 3 x 128 channels, LSTM 128
 LOWLAT50_MODEL_DIR = DATA_MODELS / "lowlat50"  # "fast" trained with delay_frames=2: 50 ms
-MODEL_NAMES = ("default", "fast", "lowlat50", "tiny-random")
+# default's network trained on GRID video + speechocean762 audio with voice/channel augmentation
+MULTIVOICE_MODEL_DIR = DATA_MODELS / "multivoice"
+MODEL_NAMES = ("default", "fast", "lowlat50", "multivoice", "tiny-random")
 
 
 def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") -> Checkpoint:
@@ -477,5 +479,7 @@ def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") ->
         return _load_folder(FAST_MODEL_DIR, "fast")
     if path_or_name == "lowlat50":
         return _load_folder(LOWLAT50_MODEL_DIR, "lowlat50")
+    if path_or_name == "multivoice":
+        return _load_folder(MULTIVOICE_MODEL_DIR, "multivoice")
     path = Path(path_or_name)
     return _load_folder(path, path.name)

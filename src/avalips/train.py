@@ -58,9 +58,12 @@ class TrainConfig:
     phoneme_reg: bool = True
     # DESIGN step 8: L_land is in units of the avatar's inter-ocular distance (a lip error of
     # 2 % IOD is ~0.2 of L_land: the 136-value norm sums 68 points), L_ph and L_reg in nats.
-    # Tuned on validation against lip error and viseme agreement (docs/report/voices.md).
+    # On GRID s1 validation (val lip error % IOD / viseme agreement, 2-core runs of 10-16
+    # epochs): lambda2 = 0.1 pins alpha to the phoneme head (1.95 / 0.60, L_land stalls);
+    # 0.02 keeps the landmarks (1.80 / 0.52). The old default, 0.001 in metres, is ~0.011 here
+    # (1.72 / 0.33 on test). The multivoice model's recipe (its MODEL_CARD.md) uses these.
     lambda1: float = 0.1
-    lambda2: float = 0.1
+    lambda2: float = 0.02
     # network (DESIGN step 7)
     conv_layers: int = 4
     kernel_size: int = 3
