@@ -185,7 +185,8 @@ def test_unreadable_files(tmp_path):
         load_checkpoint(tmp_path / "nothing")
     assert str(tmp_path / "nothing") in str(info.value)
     with pytest.raises(
-        AvalipsError, match=r"model defualt: .*names: default, fast, lowlat50, multivoice, tiny-random"
+        AvalipsError,
+        match=r"model defualt: .*names: default, fast, lowlat50, multivoice, tiny-random",
     ):
         load_checkpoint("defualt")
     folder = _corrupt(tmp_path)
