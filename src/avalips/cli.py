@@ -16,7 +16,9 @@ from avalips.errors import AvalipsError
 
 # checkpoint.MODEL_NAMES, spelt out so that --help imports nothing heavy (tests/test_cli.py
 # checks the two agree)
-MODEL_HELP = "checkpoint folder or name: default, fast, lowlat50, tiny-random (default: default)"
+MODEL_HELP = (
+    "checkpoint folder or name: default, fast, lowlat50, multivoice, tiny-random (default: default)"
+)
 AVATAR_HELP = "avatar .glb/.gltf/OBJ folder, or a packaged name (default: default, ICT-FaceKit)"
 
 
