@@ -67,3 +67,23 @@ def make_store(n_utt=12, T=30, seed=0, avatar=None, speakers=("s1",)):
             )
         )
     return SimpleNamespace(records=records, path="synthetic", info={})
+
+
+def train_config(**kw):
+    """A tiny, fast TrainConfig for the synthetic store (overrides in ``kw``)."""
+    from avalips.train import TrainConfig
+
+    base = dict(
+        channels=16,
+        lstm_hidden=16,
+        conv_layers=2,
+        epochs=6,
+        batch_size=4,
+        threads=1,
+        val_fraction=0.2,
+        test_fraction=0.2,
+        early_stop=100,
+        lr=1e-2,
+    )
+    base.update(kw)
+    return TrainConfig(**base)

@@ -5,29 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from _synthetic import FakeAvatar, FakeMap, make_store
+from _synthetic import FakeAvatar, FakeMap, make_store, train_config
 from avalips.errors import AvalipsError
 
 torch = pytest.importorskip("torch")
 
 from avalips import train as T  # noqa: E402
 
-
-def _cfg(**kw):
-    base = dict(
-        channels=16,
-        lstm_hidden=16,
-        conv_layers=2,
-        epochs=6,
-        batch_size=4,
-        threads=1,
-        val_fraction=0.2,
-        test_fraction=0.2,
-        early_stop=100,
-        lr=1e-2,
-    )
-    base.update(kw)
-    return T.TrainConfig(**base)
+_cfg = train_config
 
 
 def _run(tmp_path, name="run", resume=False, store=None, **kw):
@@ -147,7 +132,7 @@ _DDP_SCRIPT = """
 import sys
 sys.modules.setdefault("triton", None)
 sys.path.insert(0, {tests!r})
-from _synthetic import FakeAvatar, FakeMap, make_store
+from _synthetic import FakeAvatar, FakeMap, make_store, train_config
 from avalips import train as T
 cfg = T.TrainConfig(channels=8, lstm_hidden=8, conv_layers=2, epochs=3, batch_size=4,
                     threads=1, val_fraction=0.2, test_fraction=0.1, early_stop=100)

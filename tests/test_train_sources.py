@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from _synthetic import FakeAvatar, FakeMap, make_store
+from _synthetic import FakeAvatar, FakeMap, make_store, train_config
 from avalips.errors import AvalipsError
 
 torch = pytest.importorskip("torch")
@@ -32,21 +32,7 @@ def _audio_store(n_spk=6, per_spk=3, T_=30, seed=1):
     return SimpleNamespace(records=base.records, path="audio", info={})
 
 
-def _cfg(**kw):
-    base = dict(
-        channels=16,
-        lstm_hidden=16,
-        conv_layers=2,
-        epochs=3,
-        batch_size=4,
-        threads=1,
-        val_fraction=0.2,
-        test_fraction=0.2,
-        early_stop=100,
-        lr=1e-2,
-    )
-    base.update(kw)
-    return T.TrainConfig(**base)
+_cfg = train_config
 
 
 def _utts(cfg=None):
