@@ -280,7 +280,7 @@ def test_http_serves_the_viewer_its_scripts_and_the_avatar(tmp_path):
         base = f"http://127.0.0.1:{srv.port}"
         status, ctype, body = get(base + "/")
         assert status == 200 and ctype.startswith("text/html") and b"importmap" in body
-        for path in ("/viewer.js", "/avalips-client.js", "/capture-worklet.js"):
+        for path in ("/viewer.js", "/stage.js", "/avalips-client.js", "/capture-worklet.js"):
             status, ctype, _ = get(base + path)
             assert (status, ctype.split(";")[0]) == (200, "text/javascript"), path
         status, _, body = get(base + "/vendor/three/three.module.js")

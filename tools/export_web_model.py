@@ -140,6 +140,7 @@ def write_site(out: Path, model_bytes: bytes) -> None:
     shutil.copytree(web / "vendor", out / "vendor")
     shutil.copy(web / "standalone.html", out / "index.html")
     shutil.copy(web / "standalone.js", out / "standalone.js")
+    shutil.copy(web / "stage.js", out / "stage.js")
     pkg = out / "avalips-web"
     pkg.mkdir()
     for name in ("index.js", "worklet.js", "package.json", "LICENSE"):

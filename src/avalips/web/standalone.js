@@ -1,9 +1,8 @@
 // The no-server viewer: the avalips model runs in this page (avalips-web), from the
 // microphone through an AudioWorklet or from an audio file computed here and played in
 // sync. Served from any static folder (tools/export_web_model.py --site OUT writes one).
-import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
-import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { createStage, lookAt } from "./stage.js";
 import { bindMorphTargets, createLipSync, createLipSyncNode, loadModelBytes } from "avalips-web";
 
 const START_DELAY_S = 0.1; // file playback starts this long after its frames are computed
@@ -15,27 +14,7 @@ const status = (text) => ($("status").textContent = text);
 
 // ------------------------------------------------------------------ scene
 
-const stage = $("stage");
-const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-renderer.setPixelRatio(window.devicePixelRatio);
-stage.appendChild(renderer.domElement);
-const scene = new THREE.Scene();
-scene.background = new THREE.Color(0x1d2126);
-scene.add(new THREE.HemisphereLight(0xffffff, 0x404040, 1.6));
-const key = new THREE.DirectionalLight(0xffffff, 2.2);
-key.position.set(0.6, 1, 2);
-scene.add(key);
-const camera = new THREE.PerspectiveCamera(30, 1, 0.01, 1000);
-const controls = new OrbitControls(camera, renderer.domElement);
-
-function resize() {
-  const w = stage.clientWidth, h = stage.clientHeight;
-  renderer.setSize(w, h, false);
-  camera.aspect = w / Math.max(1, h);
-  camera.updateProjectionMatrix();
-}
-new ResizeObserver(resize).observe(stage);
-resize();
+const { renderer, scene, camera, controls } = createStage($("stage"));
 
 const state = {
   shapes: [], // the model's shape names, in frame order
@@ -55,25 +34,11 @@ async function loadAvatar(source, name) {
   scene.add(avatar);
   const morphed = [];
   avatar.traverse((o) => o.isMesh && o.morphTargetDictionary && morphed.push(o));
-  lookAt(morphed.length ? morphed : [avatar]);
+  lookAt(camera, controls, morphed.length ? morphed : [avatar]);
   binding = bindMorphTargets(avatar, state.shapes);
   state.bound = binding.bound;
   drawBars();
   status(`${name}: ${morphed.length} meshes with morph targets`);
-}
-
-function lookAt(objects) {
-  const box = new THREE.Box3();
-  for (const o of objects) box.expandByObject(o);
-  const size = box.getSize(new THREE.Vector3()), center = box.getCenter(new THREE.Vector3());
-  const extent = Math.max(size.x, size.y) || 1;
-  const dist = (extent / 2 / Math.tan(THREE.MathUtils.degToRad(camera.fov / 2))) * 1.25;
-  camera.position.set(center.x, center.y, center.z + size.z / 2 + dist);
-  camera.near = dist / 100;
-  camera.far = dist * 100;
-  camera.updateProjectionMatrix();
-  controls.target.copy(center);
-  controls.update();
 }
 
 function applyWeights(w) {

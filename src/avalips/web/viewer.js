@@ -1,8 +1,7 @@
 // The avalips viewer: an avatar glTF whose viseme morph targets follow the server's frames,
 // from the microphone (live) or from an audio file (played in sync with the weights).
-import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
-import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { createStage, lookAt } from "./stage.js";
 import { AvalipsClient, defaultServerUrl } from "./avalips-client.js";
 
 // The server's token (avalips serve --token) lives in a cookie this page sets when asked
@@ -27,27 +26,7 @@ const status = (text) => ($("status").textContent = text);
 
 // ------------------------------------------------------------------ scene
 
-const stage = $("stage");
-const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-renderer.setPixelRatio(window.devicePixelRatio);
-stage.appendChild(renderer.domElement);
-const scene = new THREE.Scene();
-scene.background = new THREE.Color(0x1d2126);
-scene.add(new THREE.HemisphereLight(0xffffff, 0x404040, 1.6));
-const key = new THREE.DirectionalLight(0xffffff, 2.2);
-key.position.set(0.6, 1, 2);
-scene.add(key);
-const camera = new THREE.PerspectiveCamera(30, 1, 0.01, 1000);
-const controls = new OrbitControls(camera, renderer.domElement);
-
-function resize() {
-  const w = stage.clientWidth, h = stage.clientHeight;
-  renderer.setSize(w, h, false);
-  camera.aspect = w / Math.max(1, h);
-  camera.updateProjectionMatrix();
-}
-new ResizeObserver(resize).observe(stage);
-resize();
+const { renderer, scene, camera, controls } = createStage($("stage"));
 
 // ------------------------------------------------------------------ avatar
 
@@ -74,26 +53,10 @@ async function loadAvatar(source, name) {
   gltf.scene.traverse((o) => {
     if (o.isMesh && o.morphTargetDictionary) morphed.push(o);
   });
-  frame(morphed.length ? morphed : [gltf.scene]);
+  lookAt(camera, controls, morphed.length ? morphed : [gltf.scene]);
   state.morphMeshes = morphed;
   bindShapes();
   status(`${name}: ${morphed.length} meshes with morph targets`);
-}
-
-function frame(objects) {
-  // Look at the face: the box of the meshes that carry morph targets, from the front (+z).
-  const box = new THREE.Box3();
-  for (const o of objects) box.expandByObject(o);
-  const size = box.getSize(new THREE.Vector3());
-  const center = box.getCenter(new THREE.Vector3());
-  const extent = Math.max(size.x, size.y) || 1;
-  const dist = (extent / 2 / Math.tan(THREE.MathUtils.degToRad(camera.fov / 2))) * 1.25;
-  camera.position.set(center.x, center.y, center.z + size.z / 2 + dist);
-  camera.near = dist / 100;
-  camera.far = dist * 100;
-  camera.updateProjectionMatrix();
-  controls.target.copy(center);
-  controls.update();
 }
 
 function bindShapes() {
