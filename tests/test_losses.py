@@ -13,6 +13,7 @@ from avalips.losses import (  # noqa: E402
     land_loss,
     phone_loss,
     reg_loss,
+    reg_shape_loss,
     total_loss,
 )
 
@@ -128,6 +129,34 @@ def test_reg_loss():
     assert reg_loss(alpha, logp, mask).item() == pytest.approx((0.35 + 0.4) / 2, abs=1e-12)
 
 
+def test_reg_shape_loss_by_hand():
+    # One frame, p = (.2, .6, .2), α = (.5, .4, .1): silence term .2 · (1 − .5) = .1; speech
+    # term .8 · [ᾱ = (.8, .2)] · [1 − p̄ = (.25, .75)] = .8 · (.2 + .15) = .28.
+    alpha = torch.tensor([[[0.5, 0.4, 0.1]]], dtype=torch.float64)
+    logp = torch.tensor([[[0.2, 0.6, 0.2]]], dtype=torch.float64).log()
+    mask = torch.tensor([[True]])
+    assert reg_shape_loss(alpha, logp, mask).item() == pytest.approx(0.38, abs=1e-12)
+
+
+def test_reg_shape_loss_leaves_the_opening_free():
+    # In speech (p_0 = 0) the loss depends on the mix of visemes, not on how much of α is
+    # silence; DESIGN's form instead rewards opening fully.
+    logp = torch.tensor([[[1e-12, 0.9, 0.1]]], dtype=torch.float64).log()
+    mask = torch.tensor([[True]])
+    wide = torch.tensor([[[0.0, 0.9, 0.1]]], dtype=torch.float64)
+    small = torch.tensor([[[0.8, 0.18, 0.02]]], dtype=torch.float64)
+    assert reg_shape_loss(wide, logp, mask).item() == pytest.approx(
+        reg_shape_loss(small, logp, mask).item(), abs=1e-9
+    )
+    assert reg_loss(small, logp, mask).item() > reg_loss(wide, logp, mask).item() + 0.5
+    # In silence it closes the mouth: α_0 = 1 costs nothing, α_0 = .5 costs .5.
+    sil = torch.tensor([[[1.0, 1e-12, 1e-12]]], dtype=torch.float64).log()
+    half = torch.tensor([[[0.5, 0.25, 0.25]]], dtype=torch.float64)
+    closed = torch.tensor([[[1.0, 0.0, 0.0]]], dtype=torch.float64)
+    assert reg_shape_loss(half, sil, mask).item() == pytest.approx(0.5, abs=1e-9)
+    assert reg_shape_loss(closed, sil, mask).item() == pytest.approx(0.0, abs=1e-9)
+
+
 def test_total_loss_weights_the_parts():
     alpha, target, valid = _batch()
     P = _projection()
@@ -142,6 +171,11 @@ def test_total_loss_weights_the_parts():
     assert total.item() == pytest.approx(land.item() + 0.5 * ph.item() + 2 * reg.item())
     assert set(parts) == {"land", "phone", "reg", "total"}
     assert parts["land"].item() == pytest.approx(3.0625)
+    shaped, _ = total_loss(
+        alpha, logp, target, valid, classes, mask, P, lambda1=0.5, lambda2=2, reg_form="shape"
+    )
+    want = land.item() + 0.5 * ph.item() + 2 * reg_shape_loss(alpha, logp, mask).item()
+    assert shaped.item() == pytest.approx(want)
     # Without the phoneme head the loss is L_land alone.
     total, parts = total_loss(alpha, None, target, valid, classes, mask, P)
     assert total.item() == pytest.approx(3.0625)

@@ -77,6 +77,29 @@ def reg_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) -> tor
     return _utterance_mean(per_frame, mask)
 
 
+REG_FORMS = ("full", "shape")
+
+
+def reg_shape_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``L_reg`` that says which visemes, not how far the mouth opens.
+
+    ``Σ_t [p_0 (1 − α_0) + (1 − p_0) Σ_{k≥1} ᾱ_k (1 − p̄_k)] / T`` with ``ᾱ_k = α_k / Σ_{j≥1} α_j``
+    and ``p̄_k = p_k / (1 − p_0)``: in silence it closes the mouth, in speech it places the
+    mouth's non-silent mass on the visemes the phoneme head expects while leaving the amount
+    ``1 − α_0`` (the opening) to ``L_land``. DESIGN's ``Σ_k α_k (1 − p_k)`` instead drives
+    ``α`` towards a one-hot viseme at full weight wherever a phone is spoken; on frames without
+    landmarks (the audio-only corpora) nothing holds it back, and the avatar's full-weight
+    visemes are caricatures, far wider than real speech opens.
+    """
+    p = logp.exp()
+    eps = torch.finfo(alpha.dtype).eps
+    a_rest = alpha[..., 1:] / (alpha[..., 1:].sum(dim=-1, keepdim=True) + eps)
+    p_rest = p[..., 1:] / (p[..., 1:].sum(dim=-1, keepdim=True) + eps)
+    speech = (a_rest * (1.0 - p_rest)).sum(dim=-1)
+    per_frame = p[..., 0] * (1.0 - alpha[..., 0]) + (1.0 - p[..., 0]) * speech
+    return _utterance_mean(per_frame, mask)
+
+
 def total_loss(
     alpha: torch.Tensor,
     logp: torch.Tensor | None,
@@ -89,8 +112,12 @@ def total_loss(
     lambda1: float = 1.0,
     lambda2: float = 1.0,
     iod: float = 1.0,
+    reg_form: str = "full",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
+
+    ``reg_form`` picks ``L_reg``: ``"full"`` (DESIGN's, :func:`reg_loss`) or ``"shape"``
+    (:func:`reg_shape_loss`).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -101,7 +128,7 @@ def total_loss(
     total = land
     if logp is not None:
         ph = phone_loss(logp, classes, mask)
-        reg = reg_loss(alpha, logp, mask)
+        reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg
         parts["phone"], parts["reg"] = ph.detach(), reg.detach()
     parts["total"] = total.detach()

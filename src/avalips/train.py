@@ -64,6 +64,9 @@ class TrainConfig:
     # (1.72 / 0.33 on test). The multivoice model's recipe (its MODEL_CARD.md) uses these.
     lambda1: float = 0.1
     lambda2: float = 0.02
+    # L_reg's form (losses.REG_FORMS): "full" is DESIGN's; "shape" leaves the mouth's opening
+    # to L_land and regularises only which visemes carry it (losses.reg_shape_loss)
+    reg_form: str = "full"
     # network (DESIGN step 7)
     conv_layers: int = 4
     kernel_size: int = 3
@@ -164,6 +167,8 @@ def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> Tr
 def _check_config(cfg: TrainConfig) -> None:
     parse_stream_norm(cfg.stream_norm)  # refuses a malformed one with its own message
     parse_source_weights(cfg.source_weights)
+    if cfg.reg_form not in ("full", "shape"):
+        raise AvalipsError("--reg-form must be full or shape")
     if cfg.audio_targets not in ("none", "class_mean"):
         raise AvalipsError("--audio-targets must be none or class_mean")
     if cfg.normalisation not in NORMALISATIONS:
@@ -775,7 +780,8 @@ def train(
                 x = stream_norm_torch(model_cfg.stream_norm, x)
             alpha, logp = model(x)
             loss, parts = total_loss(
-                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1], iod=iod
+                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1], iod=iod,
+                reg_form=cfg.reg_form,
             )
             if not torch.isfinite(loss):
                 raise NonFiniteLoss(
