@@ -34,8 +34,8 @@ SECONDS = 60.0
 
 
 def _speech_features(seconds: float) -> np.ndarray:
-    from avalips.audio import features, load_audio
-    from avalips.timebase import SAMPLE_RATE
+    from avalips.core.audio import features, load_audio
+    from avalips.core.timebase import SAMPLE_RATE
 
     x = load_audio(SPEECH)
     n = int(seconds * SAMPLE_RATE)
@@ -85,9 +85,9 @@ def main() -> None:
 
     import torch
 
-    from avalips.checkpoint import ModelConfig, save_checkpoint, tiny_random
-    from avalips.engine import Engine
-    from avalips.model import AvalipsNet
+    from avalips.network.checkpoint import ModelConfig, save_checkpoint, tiny_random
+    from avalips.network.engine import Engine
+    from avalips.network.model import AvalipsNet
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -135,7 +135,7 @@ def main() -> None:
     if not args.no_onnx:
         import onnxruntime as ort
 
-        from avalips.onnx_export import export_onnx, state_names
+        from avalips.network.onnx_export import export_onnx, state_names
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -185,7 +185,7 @@ def main() -> None:
     # --- the product's two paths end to end: animate() a 60 s file with either engine
     import soundfile as sf
 
-    from avalips.inference import animate
+    from avalips.runtime.inference import animate
 
     x, rate = sf.read(SPEECH, dtype="float32", frames=int(SECONDS * 16000))
     clip = tmp / "clip.flac"

@@ -25,8 +25,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import soundfile  # noqa: E402
 
-from avalips import audio  # noqa: E402
-from avalips.timebase import SAMPLE_RATE  # noqa: E402
+from avalips.core import audio  # noqa: E402
+from avalips.core.timebase import SAMPLE_RATE  # noqa: E402
 
 SHARED = Path(os.environ.get("AVALIPS_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 CLIP = SHARED / "data" / "speech" / "speech_long.flac"
@@ -99,7 +99,7 @@ def _resampler_feature_difference() -> None:
         b = audio.features(audio.load_audio(path, low_delay=True))
         pairs[path] = (a, b)
     try:  # the training set's spread, as the network sees the features
-        from avalips.checkpoint import load_checkpoint
+        from avalips.network.checkpoint import load_checkpoint
 
         std, unit = load_checkpoint("default").feature_std, "the default model's training std"
     except Exception:  # noqa: BLE001 - no trained model installed: the clips' own spread

@@ -26,7 +26,7 @@ LONG = SHARED / "data" / "speech" / "speech_long.flac"
 def _design_model(tmp: Path):
     import numpy as np
 
-    from avalips.checkpoint import (
+    from avalips.network.checkpoint import (
         DEFAULT_MODEL_DIR,
         ModelConfig,
         expected_tensors,
@@ -65,7 +65,7 @@ def _design_model(tmp: Path):
 
 def _worker_cpu() -> float:
     """CPU seconds used so far by avalips's feature worker process (0 where none runs)."""
-    from avalips import parallel
+    from avalips.runtime import parallel
 
     worker = parallel._WORKER
     if worker is None or not worker._proc.is_alive():
@@ -90,11 +90,11 @@ def main() -> None:
     import numpy as np
     import soundfile as sf
 
-    from avalips.inference import BatchedStreamer, Streamer, animate
+    from avalips.runtime.inference import BatchedStreamer, Streamer, animate
 
     tmp = Path(tempfile.mkdtemp(prefix="avalips-bench-"))
     if args.model:
-        from avalips.checkpoint import load_checkpoint
+        from avalips.network.checkpoint import load_checkpoint
 
         ckpt, label = load_checkpoint(args.model), args.model
     else:

@@ -20,11 +20,11 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from avalips.align import get_aligner  # noqa: E402
-from avalips.audio import features, load_audio  # noqa: E402
-from avalips.corpus import load_corpus  # noqa: E402
-from avalips.landmarks import track_video  # noqa: E402
-from avalips.prepare import prepare_corpus  # noqa: E402
+from avalips.core.audio import features, load_audio  # noqa: E402
+from avalips.training.align import get_aligner  # noqa: E402
+from avalips.training.corpus import load_corpus  # noqa: E402
+from avalips.training.landmarks import track_video  # noqa: E402
+from avalips.training.prepare import prepare_corpus  # noqa: E402
 
 GRID = Path(__file__).resolve().parents[2] / "shared" / "data" / "grid"
 FULL_GRID_FRAMES = 2_500_000  # 34 speakers × ~1 000 utterances × 75 frames

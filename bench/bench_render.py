@@ -19,8 +19,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from avalips.avatar import load_avatar  # noqa: E402
-from avalips.render import Renderer, write_video  # noqa: E402
-from avalips.timebase import FPS  # noqa: E402
+from avalips.core.timebase import FPS  # noqa: E402
+from avalips.runtime.render import Renderer, write_video  # noqa: E402
 
 
 def speech_like(names: list[str], n: int, seed: int = 0) -> np.ndarray:

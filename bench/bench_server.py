@@ -46,7 +46,7 @@ def cpu_seconds(pid: int | None = None) -> float:
 
 
 def load_speech() -> np.ndarray:
-    from avalips.audio import load_audio
+    from avalips.core.audio import load_audio
 
     return load_audio(SHARED / "data" / "speech" / "speech_long.flac", sample_rate=RATE)
 

@@ -16,8 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from avalips.checkpoint import DEFAULT_MODEL_DIR
-from avalips.train import TrainConfig, parse_overrides, read_log, train
+from avalips.network.checkpoint import DEFAULT_MODEL_DIR
+from avalips.training.train import TrainConfig, parse_overrides, read_log, train
 
 GRID_UTTERANCES = 790
 

@@ -114,7 +114,7 @@ def _peers() -> dict[str, Path | None]:
 def _python_reference(seconds: float = 11.0) -> float:
     """Median compute per frame of the Python Streamer (numpy engine) at 16 kHz in 20 ms
     chunks, now: the same machine load as the browser figures."""
-    from avalips.inference import Streamer
+    from avalips.runtime.inference import Streamer
 
     x, sr = sf.read(SPEECH / "jfk.wav", dtype="float32")
     s = Streamer(sample_rate=sr)

@@ -135,9 +135,9 @@ class Utt:
 
 def load_utterances(prepared, ckpt, P0):
     """Every ok record of the store → ``{id: Utt}``, the model's split and the norms used."""
-    from avalips.dataset import open_store
-    from avalips.targets import make_targets
-    from avalips.train import split_ids
+    from avalips.training.dataset import open_store
+    from avalips.training.targets import make_targets
+    from avalips.training.train import split_ids
 
     store = open_store(prepared)
     records = list(store.records)
@@ -186,7 +186,7 @@ def _write_wav(x: np.ndarray, rate: int, dst: Path) -> None:
 
 def grid_wav(u: Utt, rate: int = 44100) -> str:
     """The utterance's audio as 16-bit PCM wav at GRID's native rate (cached)."""
-    from avalips.audio import load_audio
+    from avalips.core.audio import load_audio
 
     dst = CACHE / "wav" / f"{u.id}.wav"
     if not dst.exists():
@@ -212,7 +212,7 @@ def speech_wavs() -> dict[str, tuple[str, float, str]]:
             x, rate = sf.read(str(src), dtype="float32", always_2d=True)
             x = x.mean(axis=1)
             if rate < MIN_RATE:  # Rhubarb refuses to upsample: every system gets 16 kHz
-                from avalips.audio import resample
+                from avalips.core.audio import resample
 
                 x, rate = resample(x, rate, MIN_RATE), MIN_RATE
             _write_wav(x, rate, dst)
@@ -250,7 +250,7 @@ def _timed(fn, *a, **kw):
 
 
 def run_avalips(utts, ids, speech, model, avatar, P, vmap) -> System:
-    from avalips.inference import Streamer, animate
+    from avalips.runtime.inference import Streamer, animate
 
     first = utts[ids[0]].wav
     animate(first, model=model, avatar=avatar)  # load the model, warm the caches
@@ -292,8 +292,8 @@ def run_avalips(utts, ids, speech, model, avatar, P, vmap) -> System:
 def _align_cpu(utts, ids, speech) -> tuple[dict, dict]:
     """CPU seconds of forced alignment (pocketsphinx) per GRID clip and per speech clip
     with a transcript: the cost a text-driven tool adds before its curves."""
-    from avalips.align import get_aligner
-    from avalips.audio import load_audio
+    from avalips.core.audio import load_audio
+    from avalips.training.align import get_aligner
 
     aligner = get_aligner("pocketsphinx")
     grid, clips = {}, {}
@@ -311,8 +311,8 @@ def _align_cpu(utts, ids, speech) -> tuple[dict, dict]:
 
 
 def _speech_phones(speech) -> dict:
-    from avalips.align import get_aligner
-    from avalips.audio import load_audio
+    from avalips.core.audio import load_audio
+    from avalips.training.align import get_aligner
 
     aligner = get_aligner("pocketsphinx")
     out = {}
@@ -325,7 +325,7 @@ def _speech_phones(speech) -> dict:
 
 def best_sigma(utts, ids, P, vmap) -> float:
     """The procedural baseline's coarticulation width (frames) that fits ``ids`` best."""
-    from avalips.evaluate import g_np, lip_error_frames, procedural_alpha
+    from avalips.training.evaluate import g_np, lip_error_frames, procedural_alpha
 
     best, best_s = np.inf, 0.0
     for s in SIGMAS:
@@ -341,8 +341,8 @@ def best_sigma(utts, ids, P, vmap) -> float:
 
 
 def run_procedural(utts, ids, fit_ids, P, vmap, align_cpu, speech_align) -> System:
-    from avalips.evaluate import procedural_alpha
-    from avalips.phonemes import phone_id
+    from avalips.core.phonemes import phone_id
+    from avalips.training.evaluate import procedural_alpha
 
     sigma = best_sigma(utts, fit_ids, P, vmap)
     outputs, cpu, audio = {}, {}, {}
@@ -352,7 +352,7 @@ def run_procedural(utts, ids, fit_ids, P, vmap, align_cpu, speech_align) -> Syst
         cpu[i], audio[i] = c + align_cpu.get(i, 0.0), utts[i].duration
     r = int(np.ceil(3 * sigma))
     s = System(
-        f"procedural text-driven (avalips.evaluate, σ = {sigma * 40:.0f} ms)",
+        f"procedural text-driven (avalips.training.evaluate, σ = {sigma * 40:.0f} ms)",
         "",
         "g",
         outputs,
@@ -482,7 +482,7 @@ def run_rhubarb(utts, ids, speech, recognizer: str, fit_from: System | None = No
 
 def lip_error_over(preds: dict, utts: dict, ids) -> tuple[float, float]:
     """Mean over all valid frames of ``ids``: (lip error, the seed's form), % IOD."""
-    from avalips.evaluate import lip_error_frames, seed_lip_error_frames
+    from avalips.training.evaluate import lip_error_frames, seed_lip_error_frames
 
     e, s = [], []
     for i in ids:
@@ -495,7 +495,7 @@ def lip_error_over(preds: dict, utts: dict, ids) -> tuple[float, float]:
 def score_system(s: System, utts, fit_ids, test_ids, vmap_oc) -> dict:
     """Lip error through the system's own mapping and through a fitted affine map; class
     accuracy; speed."""
-    from avalips.evaluate import g_np
+    from avalips.training.evaluate import g_np
 
     src = s.fit_from or s
     W = fit_affine(
@@ -552,8 +552,8 @@ def score_system(s: System, utts, fit_ids, test_ids, vmap_oc) -> dict:
 
 def references(utts, fit_ids, test_ids, P) -> list[dict]:
     """Still face, loudness alone (frame RMS → affine) and the viseme floor, same test set."""
-    from avalips.audio import frame_rms, load_audio
-    from avalips.evaluate import g_np, viseme_floor
+    from avalips.core.audio import frame_rms, load_audio
+    from avalips.training.evaluate import g_np, viseme_floor
 
     still = {i: np.broadcast_to(P[0], utts[i].truth.shape) for i in test_ids}
     rms = {}
@@ -623,7 +623,7 @@ def markdown(result: dict) -> str:
         "(still − floor). RTF = CPU seconds ÷ audio seconds on one thread (lower is faster; "
         "1/RTF is the speed-up over real time). Speech clips: "
         f"{clips}; † only those with a transcript (jfk, arctic_a0009). Text-driven systems' "
-        "RTF includes forced alignment of the transcript (pocketsphinx, avalips.align). "
+        "RTF includes forced alignment of the transcript (pocketsphinx, avalips.training.align). "
         "* class mapped by majority on the fit utterances (the system outputs another class "
         "set).",
     ]
@@ -674,9 +674,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from avalips.avatar import load_avatar
-    from avalips.evaluate import resolve_model
-    from avalips.phonemes import load_viseme_map
-    from avalips.train import projection_for
+    from avalips.core.phonemes import load_viseme_map
+    from avalips.training.evaluate import resolve_model
+    from avalips.training.train import projection_for
 
     ckpt, _ = resolve_model(args.model)
     vmap = ckpt.viseme_map

@@ -14,7 +14,7 @@ N_PHONES = 40
 
 def FakeMap():
     """A 3-class VisemeMap: silence, phone ids 1..19 → class A, 20.. → class B."""
-    from avalips.phonemes import PHONES, VisemeMap
+    from avalips.core.phonemes import PHONES, VisemeMap
 
     p2c = {p: (0 if i == 0 else 1 if i < 20 else 2) for i, p in enumerate(PHONES)}
     return VisemeMap("fake3", ("sil", "A", "B"), p2c, source="test")
@@ -71,7 +71,7 @@ def make_store(n_utt=12, T=30, seed=0, avatar=None, speakers=("s1",)):
 
 def train_config(**kw):
     """A tiny, fast TrainConfig for the synthetic store (overrides in ``kw``)."""
-    from avalips.train import TrainConfig
+    from avalips.training.train import TrainConfig
 
     base = dict(
         channels=16,

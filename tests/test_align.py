@@ -7,7 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from avalips.align import (
+from avalips.core.audio import load_audio
+from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import PHONE_FOLDS, PHONES, load_viseme_map, normalize_phone
+from avalips.training.align import (
     Interval,
     TranscriptMismatch,
     UnknownWord,
@@ -20,10 +23,7 @@ from avalips.align import (
     read_pocketsphinx_json,
     read_textgrid,
 )
-from avalips.audio import load_audio
-from avalips.corpus import Word, load_corpus
-from avalips.errors import AvalipsError
-from avalips.phonemes import PHONE_FOLDS, PHONES, load_viseme_map, normalize_phone
+from avalips.training.corpus import Word, load_corpus
 
 pytest.importorskip("pocketsphinx")
 

@@ -10,12 +10,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 pytest.importorskip("moderngl")
 pytest.importorskip("dlib")
 
-from avalips.annotate import (  # noqa: E402
+from avalips.runtime.render import Camera, Renderer  # noqa: E402
+from avalips.training.annotate import (  # noqa: E402
     LOWER_LIP,
     RIGID_LANDMARKS,
     UPPER_LIP,
@@ -25,7 +26,6 @@ from avalips.annotate import (  # noqa: E402
     visible_vertices,
     write_landmarks,
 )
-from avalips.render import Camera, Renderer  # noqa: E402
 
 JAW = list(range(17))
 

@@ -10,10 +10,17 @@ import numpy as np
 import pytest
 import soundfile
 
-from avalips import audio
-from avalips.audio import FEATURE_DIM, FeatureStream, features, frame_rms, iter_audio, load_audio
-from avalips.errors import AvalipsError
-from avalips.timebase import HOP, LOOKAHEAD, SAMPLE_RATE, WINDOW, frame_window, n_frames
+from avalips.core import audio
+from avalips.core.audio import (
+    FEATURE_DIM,
+    FeatureStream,
+    features,
+    frame_rms,
+    iter_audio,
+    load_audio,
+)
+from avalips.core.errors import AvalipsError
+from avalips.core.timebase import HOP, LOOKAHEAD, SAMPLE_RATE, WINDOW, frame_window, n_frames
 
 psf = pytest.importorskip("python_speech_features")
 
@@ -396,7 +403,7 @@ def test_compressed_stereo_44k_files_load_as_the_mean_tone(tmp_path, fmt):
 def test_features_of_many_jobs_batched_equal_each_job_alone(speech_dir):
     """frames_features_many (a BatchedStreamer's tick): jobs of 0 to 38 frames from
     two clips, FFT blocks spanning jobs, the same features and RMS as one job at a time."""
-    from avalips.audio import frames_features, frames_features_many
+    from avalips.core.audio import frames_features, frames_features_many
 
     jobs = []
     for name, sizes in (("jfk.wav", [1000, 40_000, 3000]), ("english.wav", [5000, 200, 1000])):

@@ -8,9 +8,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from avalips import augment as A
-from avalips.errors import AvalipsError
-from avalips.timebase import SAMPLE_RATE
+from avalips.core.errors import AvalipsError
+from avalips.core.timebase import SAMPLE_RATE
+from avalips.training import augment as A
 
 
 def _white(seconds=2.0, seed=0):
@@ -146,7 +146,7 @@ def test_mulaw_has_256_levels_and_g711_quantisation_snr():
 @pytest.mark.parametrize("name,kbps", [("opus", 24), ("mp3", 48)])
 def test_codec_round_trip_is_aligned_and_close(name, kbps, speech_dir):
     pytest.importorskip("av")
-    from avalips.audio import load_audio
+    from avalips.core.audio import load_audio
 
     x = load_audio(str(speech_dir / "jfk.wav"))[: 4 * SAMPLE_RATE]
     y = A.codec(x, name, kbps)
@@ -200,7 +200,7 @@ def _cfg(**kw):
 def utts(tmp_path_factory, speech_dir):
     import soundfile as sf
 
-    from avalips.audio import features, load_audio
+    from avalips.core.audio import features, load_audio
 
     x = load_audio(str(speech_dir / "arctic_a0009.wav"))
     d = tmp_path_factory.mktemp("aug")
@@ -278,7 +278,7 @@ def test_apply_chain_equals_the_steps_by_hand():
 
 
 def test_augmenter_chains_cached_and_the_same_in_parallel(utts, tmp_path):
-    from avalips.audio import features, load_audio
+    from avalips.core.audio import features, load_audio
 
     aug = A.Augmenter(_cfg(), tmp_path / "cache")
     aug.prepare(utts)

@@ -26,8 +26,8 @@ from avalips.avatar import (
     project,
     visemes_to_arkit,
 )
-from avalips.errors import AvalipsError
-from avalips.phonemes import load_viseme_map
+from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import load_viseme_map
 
 ROOT = Path(__file__).resolve().parents[1]
 OCULUS = load_viseme_map("oculus15")

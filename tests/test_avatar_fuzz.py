@@ -28,7 +28,7 @@ from hypothesis import strategies as st  # noqa: E402
 
 from avalips.avatar import load_avatar, safety  # noqa: E402
 from avalips.avatar.load import default_avatar_path  # noqa: E402
-from avalips.errors import AvalipsError  # noqa: E402
+from avalips.core.errors import AvalipsError  # noqa: E402
 
 BUDGET = 96 * 2**20  # bytes: above the default avatar's accounting (43 MiB), far below RAM
 HANG_S = 30  # one load of these files takes well under a second

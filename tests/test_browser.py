@@ -90,7 +90,7 @@ def test_viewer_animates_the_avatar_in_sync(serve, speech_dir, assets_dir, tmp_p
     assert run.returncode == 0, run.stderr
     assert result["errors"] == [], result["errors"]
 
-    from avalips.inference import Streamer
+    from avalips.runtime.inference import Streamer
 
     ref = Streamer(sample_rate=sr, model=MODEL, avatar="default")
     want = np.stack([f.weights for f in ref.push(audio) + ref.flush()])
@@ -161,7 +161,7 @@ def test_viewer_asks_for_the_token_and_keeps_it_out_of_urls(serve, tmp_path):
     assert "needs its token" in result["asked"]
     assert "token" not in result["addressAfterOldLink"]
     assert result["ready"]["formHidden"] and result["ready"]["status"].startswith("ready")
-    from avalips.inference import Streamer
+    from avalips.runtime.inference import Streamer
 
     shapes = Streamer(sample_rate=16000, model=MODEL, avatar="default").shapes
     assert result["ready"]["shapes"] == shapes and result["ready"]["bound"] == shapes

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from avalips import checkpoint
-from avalips.checkpoint import (
+from avalips.core.errors import AvalipsError
+from avalips.network import checkpoint
+from avalips.network.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     Checkpoint,
@@ -23,7 +24,6 @@ from avalips.checkpoint import (
     save_checkpoint,
     tiny_random,
 )
-from avalips.errors import AvalipsError
 
 CFG = ModelConfig(conv_layers=2, kernel_size=3, channels=8, lstm_hidden=6, n_classes=15)
 
@@ -209,7 +209,7 @@ def test_tiny_random_is_the_same_everywhere():
     assert set(ck.tensors) == set(expected_tensors(ck.config))
     code = (
         "import sys; sys.modules['torch'] = None\n"
-        "from avalips.checkpoint import load_checkpoint\n"
+        "from avalips.network.checkpoint import load_checkpoint\n"
         "print(load_checkpoint('tiny-random').sha256)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -256,7 +256,7 @@ def test_lowlat50_is_the_fast_network_with_two_frames_of_delay():
 
 def test_multivoice_card_names_every_data_source_its_licence_and_counts():
     """The card must list what the checkpoint says it was trained on (issue 19)."""
-    from avalips.checkpoint import MULTIVOICE_MODEL_DIR
+    from avalips.network.checkpoint import MULTIVOICE_MODEL_DIR
 
     ck = load_checkpoint("multivoice")
     corpora = ck.training["corpora"]

@@ -87,7 +87,7 @@ def test_progress_in_a_log_with_an_unknown_total():
     update, then one per interval of wall time, one at the end."""
     import io
 
-    from avalips.inference import _Progress
+    from avalips.runtime.inference import _Progress
 
     clock, log = _Clock(), io.StringIO()
     bar = _Progress(None, log, interval=10.0, clock=clock)
@@ -126,7 +126,7 @@ class _Terminal:
 def test_progress_bar_on_a_terminal_with_and_without_total(total):
     """The tqdm bar on a terminal, total unknown or known (the unknown total raised
     ``TypeError`` in ``{total:.1f}``)."""
-    from avalips.inference import _Progress
+    from avalips.runtime.inference import _Progress
 
     term = _Terminal()
     bar = _Progress(total, term)
@@ -151,8 +151,8 @@ def _arguments(parser, path=()):
 
 
 def test_every_argument_has_help_and_model_options_name_every_model():
-    from avalips.checkpoint import MODEL_NAMES
     from avalips.cli import build_parser
+    from avalips.network.checkpoint import MODEL_NAMES
 
     args = list(_arguments(build_parser()))
     assert len(args) > 40

@@ -1,4 +1,4 @@
-"""avalips.client against an in-process server (the stand-in streamer of test_server)."""
+"""avalips.runtime.client against an in-process server (the stand-in streamer of test_server)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-import avalips.client
-from avalips.errors import AvalipsError
+import avalips.runtime.client
+from avalips.core.errors import AvalipsError
 from test_server import START, StandIn, reference, running, ws_url
 
 
@@ -20,7 +20,7 @@ def jfk(speech_dir):
 @pytest.mark.parametrize("output", ["binary", "json"])
 def test_stream_yields_the_streamers_frames(jfk, output):
     want = reference(jfk, 16000)
-    with running() as srv, avalips.client.connect(ws_url(srv), output=output) as c:
+    with running() as srv, avalips.runtime.client.connect(ws_url(srv), output=output) as c:
         got = list(c.stream((jfk[i : i + 512] for i in range(0, len(jfk), 512)), 16000))
         assert c.shapes == StandIn(16000).shapes and (c.fps, c.lookahead_ms) == (25, 130)
         # a second utterance on the same connection, int16 this time
@@ -41,7 +41,10 @@ def test_stream_yields_the_streamers_frames(jfk, output):
 def test_long_stream_does_not_stall_on_a_small_server_queue(jfk):
     """Sending runs beside reading: 20 s of audio through an 8-frame send queue."""
     long = np.tile(jfk, 10)
-    with running(send_queue=8, send_timeout=2.0) as srv, avalips.client.connect(ws_url(srv)) as c:
+    with (
+        running(send_queue=8, send_timeout=2.0) as srv,
+        avalips.runtime.client.connect(ws_url(srv)) as c,
+    ):
         n = sum(1 for _ in c.stream([long[i : i + 1600] for i in range(0, len(long), 1600)], 16000))
     assert n == 500
 
@@ -49,7 +52,7 @@ def test_long_stream_does_not_stall_on_a_small_server_queue(jfk):
 def test_realtime_pacing_takes_the_audio_duration(jfk):
     import time
 
-    with running() as srv, avalips.client.connect(ws_url(srv)) as c:
+    with running() as srv, avalips.runtime.client.connect(ws_url(srv)) as c:
         t0 = time.monotonic()
         frames = list(
             c.stream([jfk[i : i + 320] for i in range(0, 8000, 320)], 16000, realtime=True)
@@ -60,16 +63,16 @@ def test_realtime_pacing_takes_the_audio_duration(jfk):
 
 def test_errors_are_one_line(jfk):
     with pytest.raises(AvalipsError, match="cannot connect"):
-        avalips.client.connect("ws://127.0.0.1:9/ws", timeout=2)
+        avalips.runtime.client.connect("ws://127.0.0.1:9/ws", timeout=2)
     with running(token="t") as srv:
-        with avalips.client.connect(ws_url(srv)) as c:
+        with avalips.runtime.client.connect(ws_url(srv)) as c:
             with pytest.raises(AvalipsError, match="1008 missing or wrong token"):
                 list(c.stream([jfk[:1600]], 16000))
         with pytest.raises(AvalipsError, match="handshake failed.*401"):
-            avalips.client.connect(ws_url(srv), token="wrong")
+            avalips.runtime.client.connect(ws_url(srv), token="wrong")
         with pytest.raises(AvalipsError, match="token: must be"):
-            avalips.client.connect(ws_url(srv), token="t\r\nX-Evil: 1")
-    with running() as srv, avalips.client.connect(ws_url(srv)) as c:
+            avalips.runtime.client.connect(ws_url(srv), token="t\r\nX-Evil: 1")
+    with running() as srv, avalips.runtime.client.connect(ws_url(srv)) as c:
         with pytest.raises(AvalipsError, match="4002"):
             list(c.stream([jfk[:1600]], 1000))
     assert START  # the header the tests share
@@ -78,7 +81,7 @@ def test_errors_are_one_line(jfk):
 def test_token_goes_in_a_header_not_the_url_or_the_start_message(jfk, monkeypatch):
     """The server sees the token in the handshake's Authorization header, and in no
     control message."""
-    from avalips import server as srvmod
+    from avalips.runtime import server as srvmod
 
     headers, controls = [], []
 
@@ -93,7 +96,7 @@ def test_token_goes_in_a_header_not_the_url_or_the_start_message(jfk, monkeypatc
     monkeypatch.setattr(srvmod, "_bearer", bearer)
     monkeypatch.setattr(srvmod, "_parse_control", parse)
     with running(token="t0k") as srv:
-        with avalips.client.connect(ws_url(srv), token="t0k") as c:
+        with avalips.runtime.client.connect(ws_url(srv), token="t0k") as c:
             assert len(list(c.stream([jfk[:16000]], 16000))) == 25
     assert headers == ["Bearer t0k"]
     assert len(controls) == 2 and not any("t0k" in m for m in controls)  # start, end
@@ -104,7 +107,7 @@ def test_a_fast_stream_is_paced_within_the_servers_max_ahead(jfk):
     inside ``max_ahead_s`` (the server would close it with 4006): 4 s of audio against a
     server that allows 6 s, i.e. at most 1 s ahead."""
     long = np.tile(jfk, 2)
-    with running(max_ahead_s=6.0) as srv, avalips.client.connect(ws_url(srv)) as c:
+    with running(max_ahead_s=6.0) as srv, avalips.runtime.client.connect(ws_url(srv)) as c:
         frames = list(c.stream([long[i : i + 1600] for i in range(0, len(long), 1600)], 16000))
         assert c.max_ahead_s == 6.0
         assert srv.closes[4006] == 0

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from avalips.corpus import is_grid, is_speechocean762, load_corpus, read_grid_align, read_lexicon
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
+from avalips.training.corpus import (
+    is_grid,
+    is_speechocean762,
+    load_corpus,
+    read_grid_align,
+    read_lexicon,
+)
 
 
 def test_shared_grid(grid_dir):

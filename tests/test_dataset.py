@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from avalips.dataset import open_store
-from avalips.errors import AvalipsError
-from avalips.prepare import MANIFEST, _atomic_savez, record_path, store_config
+from avalips.core.errors import AvalipsError
+from avalips.training.dataset import open_store
+from avalips.training.prepare import MANIFEST, _atomic_savez, record_path, store_config
 
 
 def _store(root, speakers):

@@ -9,8 +9,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from avalips import derive as D
-from avalips.phonemes import PHONES, load_viseme_map
+from avalips.core.phonemes import PHONES, load_viseme_map
+from avalips.training import derive as D
 
 GROUPS = {  # phones that share one mouth shape, and the ARKit mix that makes it
     ("B", "M", "P"): {"mouthPressLeft": 0.6, "mouthPressRight": 0.6},
@@ -95,7 +95,7 @@ def test_derive_merges_identical_shapes_and_recovers_their_mixes(tmp_path):
 
 
 def test_refuses_too_many_classes():
-    from avalips.errors import AvalipsError
+    from avalips.core.errors import AvalipsError
 
     rng = np.random.default_rng(2)
     P0 = rng.normal(0, 0.03, (68, 2))
@@ -106,7 +106,7 @@ def test_refuses_too_many_classes():
 
 def test_derive_refuses_bad_output_and_foreign_store_naming_them(tmp_path):
     from avalips.avatar import load_avatar
-    from avalips.errors import AvalipsError
+    from avalips.core.errors import AvalipsError
 
     with pytest.raises(AvalipsError, match=r"missing/map\.json: output folder .* does not exist"):
         D.derive(tmp_path / "no-store", tmp_path / "missing" / "map.json")  # before the store

@@ -10,14 +10,14 @@ import textwrap
 import numpy as np
 import pytest
 
-from avalips.audio import FeatureStream, features, load_audio
-from avalips.checkpoint import ModelConfig, load_checkpoint, save_checkpoint, tiny_random
-from avalips.engine import Engine
-from avalips.errors import AvalipsError
-from avalips.phonemes import load_viseme_map
+from avalips.core.audio import FeatureStream, features, load_audio
+from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import load_viseme_map
+from avalips.network.checkpoint import ModelConfig, load_checkpoint, save_checkpoint, tiny_random
+from avalips.network.engine import Engine
 
 torch = pytest.importorskip("torch")
-from avalips.model import AvalipsNet  # noqa: E402
+from avalips.network.model import AvalipsNet  # noqa: E402
 
 # numpy engine vs torch: the same float32 network summed in other orders (batch norm folded
 # into the weights, other BLAS blocking, sigmoid as 0.5 * tanh(z / 2) + 0.5), so not equal.
@@ -104,7 +104,7 @@ def test_long_offline_run_convolves_ahead_with_the_same_numbers(design, speech_d
     OpenBLAS's Haswell kernels, which is why the one-thread path blocks too)."""
     import threading
 
-    from avalips import engine as engine_mod
+    from avalips.network import engine as engine_mod
 
     if (os.cpu_count() or 1) < 2:
         pytest.skip("one core: the engine keeps to one thread")
@@ -238,7 +238,7 @@ def test_loads_without_torch(design, speech, tmp_path):
         import sys
         sys.modules["torch"] = None  # any "import torch" now raises ImportError
         import numpy as np
-        from avalips.engine import Engine
+        from avalips.network.engine import Engine
         raw = np.load({str(tmp_path / "raw.npy")!r})
         want = np.load({str(tmp_path / "want.npy")!r})
         engine = Engine({str(ckpt.path)!r})
@@ -257,7 +257,7 @@ def test_loads_without_torch(design, speech, tmp_path):
     # and where torch is installed, the engine still does not import it
     code = (
         "import sys, numpy as np\n"
-        "from avalips.engine import Engine\n"
+        "from avalips.network.engine import Engine\n"
         f"Engine({str(ckpt.path)!r}).run(np.zeros((5, 65), np.float32))\n"
         "print('torch' in sys.modules)"
     )

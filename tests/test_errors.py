@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from avalips.errors import MissingExtraError, require
+from avalips.core.errors import MissingExtraError, require
 
 
 def test_require_names_the_extra_of_a_missing_package():
@@ -30,7 +30,7 @@ def test_an_installed_package_is_returned():
 def test_write_atomic_leaves_only_the_output_and_says_which(tmp_path):
     import os
 
-    from avalips.errors import AvalipsError, output_mode, temp_beside, write_atomic
+    from avalips.core.errors import AvalipsError, output_mode, temp_beside, write_atomic
 
     out = tmp_path / "a.json"
     write_atomic(out, b"{}")
@@ -47,7 +47,7 @@ def test_only_temporaries_of_gone_processes_are_removed(tmp_path):
     import os
     import subprocess
 
-    from avalips.errors import remove_stale_temps
+    from avalips.core.errors import remove_stale_temps
 
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from _synthetic import FakeAvatar, FakeMap, make_store
-from avalips import evaluate as E
+from avalips.training import evaluate as E
 
 
 def _face():
@@ -82,7 +82,7 @@ def test_procedural_alpha_is_one_hot_then_smoothed():
 
 def test_evaluate_on_a_synthetic_store(tmp_path):
     torch = pytest.importorskip("torch")  # noqa: F841
-    from avalips import train as T
+    from avalips.training import train as T
 
     store = make_store(n_utt=20)
     cfg = T.TrainConfig(
@@ -135,7 +135,7 @@ def test_cli_report_that_is_a_file_fails_before_evaluating(tmp_path, capsys):
 
 
 def test_report_states_the_regularisation_result_plainly():
-    from avalips.evaluate import MethodResult, _regularisation_lines
+    from avalips.training.evaluate import MethodResult, _regularisation_lines
 
     nan = np.nan
     frames_with = {"u1": np.array([1.0, 3.0]), "u2": np.array([2.0, nan])}  # 2.0 overall

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from avalips import AvalipsError, export
+from avalips import AvalipsError
 from avalips.avatar import ARKIT_NAMES, read_gltf, visemes_to_arkit
-from avalips.inference import Animation, animate
+from avalips.runtime import export
+from avalips.runtime.inference import Animation, animate
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from avalips.avatar import Mesh, load_avatar, read_gltf, write_glb
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 POS = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
 IDX = np.array([0, 1, 2, 2, 3, 0], np.uint16)

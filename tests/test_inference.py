@@ -9,11 +9,11 @@ import pytest
 import soundfile as sf
 
 from avalips import AvalipsError
-from avalips import audio as audio_mod
 from avalips.cli import main
-from avalips.engine import Engine
-from avalips.inference import Streamer, animate
-from avalips.timebase import n_frames
+from avalips.core import audio as audio_mod
+from avalips.core.timebase import n_frames
+from avalips.network.engine import Engine
+from avalips.runtime.inference import Streamer, animate
 
 
 def _stream(x, rate, chunks, **kw):

@@ -6,8 +6,8 @@ import av
 import numpy as np
 import pytest
 
-from avalips.errors import AvalipsError
-from avalips.landmarks import expected_frame_count, iter_gray_frames, track_video
+from avalips.core.errors import AvalipsError
+from avalips.training.landmarks import expected_frame_count, iter_gray_frames, track_video
 
 pytest.importorskip("dlib")
 

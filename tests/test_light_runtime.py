@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from avalips.errors import DISTRIBUTION, MissingExtraError, install_hint, require
+from avalips.core.errors import DISTRIBUTION, MissingExtraError, install_hint, require
 
 _EXTRAS = ("torch", "dlib", "pocketsphinx", "moderngl", "websockets", "onnx", "onnxruntime")
 _BLOCKED = (*_EXTRAS, "av")  # the light runtime: `pip install avalips-lipsync`, no extra
@@ -59,8 +59,8 @@ def test_every_format_without_the_extras(tmp_path, speech_dir, name, extra):
     if name == "a.json":
         anim = json.loads(out.read_text())
         assert anim["format"] == "avalips.animation" and anim["model"]["name"] == "default"
-        from avalips.audio import load_audio
-        from avalips.timebase import n_frames
+        from avalips.core.audio import load_audio
+        from avalips.core.timebase import n_frames
 
         samples = load_audio(speech_dir / "arctic_a0009.wav")
         assert len(anim["weights"]) == n_frames(len(samples))  # the time base: ceil(N / 1000)

@@ -7,7 +7,7 @@ import math
 import pytest
 
 torch = pytest.importorskip("torch")
-from avalips.losses import (  # noqa: E402
+from avalips.training.losses import (  # noqa: E402
     ProjectionLayer,
     g,
     land_loss,

@@ -6,11 +6,11 @@ import dataclasses
 
 import pytest
 
-from avalips.checkpoint import ModelConfig
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
+from avalips.network.checkpoint import ModelConfig
 
 torch = pytest.importorskip("torch")
-from avalips.model import AvalipsNet  # noqa: E402
+from avalips.network.model import AvalipsNet  # noqa: E402
 
 
 def _random_net(cfg: ModelConfig, seed: int = 0) -> AvalipsNet:

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from avalips import cli
-from avalips.checkpoint import ModelConfig, save_checkpoint, tiny_random
+from avalips.network.checkpoint import ModelConfig, save_checkpoint, tiny_random
 
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
-from avalips.model import AvalipsNet  # noqa: E402
-from avalips.onnx_export import export_onnx, state_names  # noqa: E402
+from avalips.network.model import AvalipsNet  # noqa: E402
+from avalips.network.onnx_export import export_onnx, state_names  # noqa: E402
 
 
 def _session(path):
@@ -105,7 +105,7 @@ def test_cli_export_onnx(tmp_path, capsys):
 
 
 def test_cli_export_onnx_bad_outputs_are_one_line(tmp_path, capsys, monkeypatch):
-    from avalips import onnx_export
+    from avalips.network import onnx_export
 
     (tmp_path / "dir.onnx").mkdir()
     assert cli.main(["export-onnx", "tiny-random", "-o", str(tmp_path / "dir.onnx")]) == 1
@@ -127,9 +127,9 @@ def test_delayed_model_runs_with_its_lead_in(tmp_path, speech_dir):
     """lowlat50 (delay 2 frames, 50 ms lookahead): the metadata says so, and d lead-in steps
     fed the feature mean, then one step per feature frame, give the numpy engine's offline
     output frame for frame."""
-    from avalips.audio import features, load_audio
-    from avalips.checkpoint import load_checkpoint
-    from avalips.engine import Engine
+    from avalips.core.audio import features, load_audio
+    from avalips.network.checkpoint import load_checkpoint
+    from avalips.network.engine import Engine
 
     ckpt = load_checkpoint("lowlat50")
     d = ckpt.config.delay_frames

@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from avalips import errors, inference
 from avalips.cli import main
-from avalips.errors import AvalipsError
+from avalips.core import errors
+from avalips.core.errors import AvalipsError
+from avalips.runtime import inference
 
 FAST = ["--model", "tiny-random", "--no-progress"]
 
@@ -155,7 +156,8 @@ def test_a_killed_runs_temporary_files_are_removed_by_the_next(tmp_path, capsys)
 _SLOW_EXPORT = """
 import sys, time
 from pathlib import Path
-from avalips import audio, inference
+from avalips.core import audio
+from avalips.runtime import inference
 from avalips.cli import main
 
 real, real_animate = audio.iter_audio, inference.animate

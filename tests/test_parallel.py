@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from avalips import AvalipsError, parallel
-from avalips.audio import FeatureStream, frames_features, load_audio
-from avalips.inference import animate
+from avalips import AvalipsError
+from avalips.core.audio import FeatureStream, frames_features, load_audio
+from avalips.runtime import parallel
+from avalips.runtime.inference import animate
 
 pytestmark = pytest.mark.skipif(
     not sys.platform.startswith("linux"), reason="the feature worker forks (Linux only)"
@@ -131,10 +132,10 @@ def test_a_file_that_fails_midway_leaves_the_worker_in_step(tmp_path, speech_dir
 _FORKS = """
 import multiprocessing, os, sys
 import numpy as np
-from avalips import parallel
-from avalips.engine import Engine
-from avalips.inference import animate
-from avalips.audio import features, load_audio
+from avalips.runtime import parallel
+from avalips.network.engine import Engine
+from avalips.runtime.inference import animate
+from avalips.core.audio import features, load_audio
 
 clip = sys.argv[1]
 def run():
@@ -188,7 +189,7 @@ def test_the_worker_ends_when_its_parent_is_killed(speech_dir):
     """SIGKILL leaves no atexit to stop the child: it must see the pipe close and exit."""
     script = (
         "import sys\n"
-        "from avalips import parallel\n"
+        "from avalips.runtime import parallel\n"
         "w = parallel.FeatureWorker()\n"
         "print(w._proc.pid, flush=True)\n"
         "sys.stdin.read()\n"

@@ -9,9 +9,9 @@ import types
 import numpy as np
 import pytest
 
-from avalips import phonemes
-from avalips.errors import AvalipsError
-from avalips.phonemes import (
+from avalips.core import phonemes
+from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import (
     PHONES,
     VisemeMap,
     load_viseme_map,

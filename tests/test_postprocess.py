@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from avalips import AvalipsError
-from avalips.inference import animate
-from avalips.postprocess import PostProcess, clamp_simplex
-from avalips.timebase import SAMPLE_RATE
+from avalips.core.timebase import SAMPLE_RATE
+from avalips.runtime.inference import animate
+from avalips.runtime.postprocess import PostProcess, clamp_simplex
 
 
 def _db(levels):

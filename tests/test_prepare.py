@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from avalips.cli import main
-from avalips.dataset import load_record, open_store
-from avalips.phonemes import PHONES
-from avalips.prepare import (
+from avalips.core.phonemes import PHONES
+from avalips.training.dataset import load_record, open_store
+from avalips.training.prepare import (
     MANIFEST,
     alignment_quality,
     prepare_corpus,
@@ -131,7 +131,7 @@ def test_records_frames_and_metadata(prepared):
     assert (b.meta["frames_audio"], b.meta["frames_video"], b.n_frames) == (75, 74, 74)
     assert b.meta["truncated"] and b.features.shape == (74, 65)
     # features are DESIGN step 1 of the clip's audio
-    from avalips.audio import features, load_audio
+    from avalips.core.audio import features, load_audio
 
     np.testing.assert_array_equal(a.features, features(load_audio(a.meta["source"]["audio"])))
 
@@ -139,7 +139,7 @@ def test_records_frames_and_metadata(prepared):
 def test_landmarks_fall_on_the_face(prepared, grid_dir):
     import dlib
 
-    from avalips.landmarks import iter_gray_frames
+    from avalips.training.landmarks import iter_gray_frames
 
     out, _ = prepared
     detector = dlib.get_frontal_face_detector()
@@ -341,8 +341,8 @@ def test_alignment_quality_known_answer():
 
 
 def test_audio_only_records_keep_the_video_layout(so_prepared, so762):
-    from avalips.audio import features, load_audio
-    from avalips.timebase import n_frames
+    from avalips.core.audio import features, load_audio
+    from avalips.core.timebase import n_frames
 
     out, _ = so_prepared
     rec = load_record(record_path(out, "0001", "000010011"))
@@ -406,7 +406,7 @@ def test_generic_audio_folder_through_the_cli(speech_dir, tmp_path, capsys):
     assert rec.meta["corpus"] == "voices" and not rec.valid.any()
     assert rows["arctic_a0009"]["per"] is None  # a folder has no canonical phones
     # the phones are the reference labelling's 38 (arctic_a0009_phone.lab), as test_align checks
-    from avalips.align import read_lab
+    from avalips.training.align import read_lab
 
     ref = [p.label for p in read_lab(speech_dir / "arctic_a0009_phone.lab").phones]
     assert [p[0] for p in rec.meta["alignment"]["phones"] if p[0] != "sil"] == [

@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import pytest
 
-from avalips.procrustes import RIGID_LANDMARKS, align, apply_similarity, fit_similarity
+from avalips.core.procrustes import RIGID_LANDMARKS, align, apply_similarity, fit_similarity
 
 
 def _rot(theta):

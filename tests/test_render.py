@@ -10,11 +10,11 @@ import av
 import numpy as np
 import pytest
 
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 pytest.importorskip("moderngl")
 
-from avalips.render import (  # noqa: E402
+from avalips.runtime.render import (  # noqa: E402
     BACKGROUND,
     Camera,
     Renderer,
@@ -296,8 +296,8 @@ def test_cli_render_unwritable_video_is_one_error(tmp_path, capsys, monkeypatch)
 @pytest.mark.slow
 def test_cli_render_audio_runs_the_model(tmp_path, speech_dir):
     """`avalips render AUDIO`: one video frame per audio frame (DESIGN step 1), audio muxed."""
-    from avalips.audio import load_audio
-    from avalips.timebase import n_frames
+    from avalips.core.audio import load_audio
+    from avalips.core.timebase import n_frames
 
     wav = speech_dir / "arctic_a0009.wav"
     expected = n_frames(len(load_audio(wav)))
@@ -329,7 +329,7 @@ def test_texture_colours_per_vertex_and_mean():
 
     from PIL import Image
 
-    from avalips.render import _mesh_colors
+    from avalips.runtime.render import _mesh_colors
 
     # A 2x2 texture, top row red | green, bottom row blue | white (sRGB 255 = linear 1).
     texels = np.array([[[255, 0, 0], [0, 255, 0]], [[0, 0, 255], [255, 255, 255]]], np.uint8)
@@ -353,7 +353,7 @@ def test_talkinghead_textures_and_head_mesh(assets_dir):
     """The TalkingHead avatar's materials are texture-only: its eyes get an iris (dark
     vertices among light ones), not plain white; the unannotated landmark mesh is the head."""
     from avalips.avatar import load_avatar
-    from avalips.render import _mesh_colors, landmark_mesh_index
+    from avalips.runtime.render import _mesh_colors, landmark_mesh_index
 
     avatar = load_avatar(assets_dir / "talkinghead" / "brunette-t.glb")
     assert avatar.meshes[landmark_mesh_index(avatar)].name == "Wolf3D_Head"

@@ -1,4 +1,4 @@
-"""avalips.server: the protocol, the limits and close codes, bad clients and load.
+"""avalips.runtime.server: the protocol, the limits and close codes, bad clients and load.
 
 Most tests run the server in-process with a stand-in streamer (``StandIn``) so that what
 is checked is the server: frames must equal what the streamer itself returns for the same
@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from avalips.errors import AvalipsError
-from avalips.server import Server, ServerConfig
+from avalips.core.errors import AvalipsError
+from avalips.runtime.server import Server, ServerConfig
 
 ws_sync = pytest.importorskip("websockets.sync.client")
 ws_async = pytest.importorskip("websockets.asyncio.client")
@@ -825,7 +825,7 @@ def test_a_session_too_far_ahead_of_real_time_is_closed_with_4006(jfk, quiet_log
 
 class _PlanFeed:
     def __init__(self, lane, key, queued_s, served_s, rate=16000):
-        from avalips.server import _Feed
+        from avalips.runtime.server import _Feed
 
         feed = _Feed(rate, None, None, now=100.0)
         feed.chunks.append(np.zeros(int(queued_s * rate), np.float32))
@@ -838,7 +838,7 @@ def test_each_tick_serves_live_streams_first_and_floods_within_a_budget():
     """Issue 16 (6): every session got 0.2 s of audio per tick however small a live client's
     chunks were, so 20 flooders took 20 x 0.2 s per tick and a live client waited 10 s.
     Now, 10 s into the streams (slices S = 0.08 s, budget 0.4 s while no cost is known):"""
-    from avalips.server import _Lane
+    from avalips.runtime.server import _Lane
 
     S = _Lane.SLICE_S
     assert (S, _Lane.SPARE_S, _Lane.TARGET_LEAD_S) == (0.08, 0.4, 0.1)  # the sums below
@@ -894,7 +894,7 @@ def test_each_tick_serves_live_streams_first_and_floods_within_a_budget():
 def test_real_streamer_through_server_equals_streamer(jfk, chunk, workers):
     """The packaged model and default avatar behind the server (batched across sessions, a
     big message fed in slices, or compute threads): same frames as a Streamer of its own."""
-    from avalips.inference import Streamer
+    from avalips.runtime.inference import Streamer
 
     direct = Streamer(sample_rate=16000, model="tiny-random", avatar="default")
     want = [f for c in chunks(jfk, 4000) for f in direct.push(c)] + direct.flush()
@@ -1014,7 +1014,7 @@ def test_concurrent_sessions_share_batched_ticks_and_each_equals_its_own_streame
     same ticks): each gets exactly its own Streamer's frames, none leaks into another."""
     import soxr
 
-    from avalips.inference import Streamer
+    from avalips.runtime.inference import Streamer
 
     x22 = soxr.resample(jfk, 16000, 22050).astype(np.float32)
     jobs = [(jfk[i * 4000 : i * 4000 + 24000], 16000) for i in range(3)]

@@ -7,8 +7,8 @@ import pytest
 import soundfile as sf
 
 from avalips import AvalipsError
-from avalips.inference import BatchedStreamer, Streamer
-from avalips.timebase import HOP, LOOKAHEAD, SAMPLE_RATE
+from avalips.core.timebase import HOP, LOOKAHEAD, SAMPLE_RATE
+from avalips.runtime.inference import BatchedStreamer, Streamer
 
 KW = {"model": "tiny-random", "avatar": None}
 
@@ -26,7 +26,7 @@ def _push_all(s, x, chunks):
 
 def test_frames_come_out_within_one_hop_of_their_lookahead(speech_dir):
     x = sf.read(speech_dir / "english.wav", dtype="float32")[0]
-    from avalips.audio import resample
+    from avalips.core.audio import resample
 
     x = resample(x, 8000, SAMPLE_RATE)  # at 25 kHz: no resampler on the path
     rng = np.random.default_rng(3)
@@ -46,7 +46,7 @@ def test_resampled_frames_come_out_within_one_hop_of_their_lookahead(speech_dir,
     """At 16 and 48 kHz the resampler's own lookahead (its delay, ~2 ms) is all the streamer
     adds: frame t comes out once its 130 ms of lookahead and that delay have arrived, and no
     later than 130 ms + one 40 ms hop after its time; ``latency`` reports that delay."""
-    from avalips.audio import StreamResampler, resample
+    from avalips.core.audio import StreamResampler, resample
 
     x, sr = sf.read(speech_dir / "arctic_a0009.wav", dtype="float32")
     x = resample(x, sr, rate)  # soxr: just a 48 kHz input signal
@@ -156,7 +156,7 @@ def test_delayed_model_frames_come_out_within_one_hop_of_its_shorter_lookahead(s
     """The 50 ms model: frame t comes out once the audio reaches t * 40 + 50 ms (lead-in
     frames 0 and 1 included), at most a hop later; latency reports 50 ms."""
     x = sf.read(speech_dir / "english.wav", dtype="float32")[0]
-    from avalips.audio import resample
+    from avalips.core.audio import resample
 
     x = resample(x, 8000, SAMPLE_RATE)
     rng = np.random.default_rng(4)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avalips import streamnorm as S
-from avalips.errors import AvalipsError
+from avalips.core import streamnorm as S
+from avalips.core.errors import AvalipsError
 
 F = 65
 
@@ -166,7 +166,7 @@ def test_parse_and_validation():
 
 @pytest.fixture(scope="module")
 def speech(speech_dir):
-    from avalips.audio import features, load_audio
+    from avalips.core.audio import features, load_audio
 
     x = load_audio(speech_dir / "arctic_a0009.wav")
     return x, features(x)
@@ -180,7 +180,7 @@ def _save(path, sn, feats, delay=1, seed=0):
     ``feats``' own normalisation, ``delay`` frames of delay and the stage ``sn``."""
     import dataclasses
 
-    from avalips.checkpoint import save_checkpoint, tiny_random
+    from avalips.network.checkpoint import save_checkpoint, tiny_random
 
     base = tiny_random()
     rng = np.random.default_rng(seed)
@@ -214,7 +214,7 @@ def models(tmp_path_factory, speech):
 def test_checkpoint_records_the_stage_and_old_checkpoints_load_unchanged(models, tmp_path):
     import json
 
-    from avalips.checkpoint import load_checkpoint, tiny_random
+    from avalips.network.checkpoint import load_checkpoint, tiny_random
 
     sn_ckpt, plain = models
     cfg_json = json.loads((sn_ckpt.path / "config.json").read_text())
@@ -239,8 +239,8 @@ def test_engine_feeds_the_network_the_stream_normalised_features(models, speech)
     """Known answer: the engine with the stage equals the torch network fed
     streamnorm.apply's output (the network's float32 tolerance, test_engine.TOL)."""
     torch = pytest.importorskip("torch")
-    from avalips.engine import Engine
-    from avalips.model import AvalipsNet
+    from avalips.network.engine import Engine
+    from avalips.network.model import AvalipsNet
 
     sn_ckpt, plain = models
     raw = speech[1]
@@ -261,7 +261,7 @@ def test_engine_feeds_the_network_the_stream_normalised_features(models, speech)
 
 
 def test_engine_streaming_equals_offline(models, speech):
-    from avalips.engine import Engine
+    from avalips.network.engine import Engine
 
     sn_ckpt, _ = models
     raw = speech[1]
@@ -286,7 +286,7 @@ def test_engine_streaming_equals_offline(models, speech):
 
 
 def test_streamers_batched_and_torch_engine_equal_animate(models, speech):
-    from avalips.inference import BatchedStreamer, Streamer, animate
+    from avalips.runtime.inference import BatchedStreamer, Streamer, animate
 
     sn_ckpt, _ = models
     x = speech[0]
@@ -331,7 +331,7 @@ def test_a_microphone_gain_is_forgotten_after_the_warm_up(models, speech):
     are ratios: not either). With the stage (tau 1 s, prior 0.4 s) the offset's trace is
     c·p_t, p_t = 0.4 · 0.96^(t − 14) = 1.6e-3 at frame 150 (6 s): the weights no longer
     show it; without the stage they do."""
-    from avalips.engine import Engine
+    from avalips.network.engine import Engine
 
     sn_ckpt, plain = models
     raw = np.concatenate([speech[1]] * 3)  # ~10 s
@@ -352,8 +352,8 @@ def test_onnx_step_applies_the_stage(models, speech, tmp_path):
 
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
-    from avalips.engine import Engine
-    from avalips.onnx_export import export_onnx
+    from avalips.network.engine import Engine
+    from avalips.network.onnx_export import export_onnx
 
     sn_ckpt, _ = models
     raw = speech[1][:150]
@@ -381,7 +381,7 @@ def test_onnx_step_applies_the_stage(models, speech, tmp_path):
 
 
 def test_model_config_takes_the_stage_as_a_string_or_a_dict():
-    from avalips.checkpoint import ModelConfig
+    from avalips.network.checkpoint import ModelConfig
 
     want = S.StreamNorm(tau_s=2.0)
     assert ModelConfig(stream_norm="ema:tau_s=2").stream_norm == want

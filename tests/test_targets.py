@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from avalips.targets import MIN_REST_FRAMES, make_targets, rest_mask
+from avalips.training.targets import MIN_REST_FRAMES, make_targets, rest_mask
 
 
 def _to_pixels(shape_up: np.ndarray, scale: float, angle: float, shift) -> np.ndarray:

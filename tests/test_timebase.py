@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from avalips import timebase as tb
+from avalips.core import timebase as tb
 
 
 def test_the_design_numbers():

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from _synthetic import FakeAvatar, FakeMap, make_store, train_config
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 torch = pytest.importorskip("torch")
 
-from avalips import train as T  # noqa: E402
+from avalips.training import train as T  # noqa: E402
 
 _cfg = train_config
 
@@ -60,7 +60,7 @@ def test_tiny_run_learns_and_resumes(tmp_path):
     assert [r["epoch"] for r in log] == list(range(12))
     assert log[-1]["train_land"] < 0.7 * log[0]["train_land"]
     assert (best / "model.safetensors").exists()
-    from avalips.checkpoint import load_checkpoint
+    from avalips.network.checkpoint import load_checkpoint
 
     ck = load_checkpoint(best)
     assert ck.training["utterances"] == {"train": 8, "val": 2, "test": 2}
@@ -133,7 +133,7 @@ import sys
 sys.modules.setdefault("triton", None)
 sys.path.insert(0, {tests!r})
 from _synthetic import FakeAvatar, FakeMap, make_store, train_config
-from avalips import train as T
+from avalips.training import train as T
 cfg = T.TrainConfig(channels=8, lstm_hidden=8, conv_layers=2, epochs=3, batch_size=4,
                     threads=1, val_fraction=0.2, test_fraction=0.1, early_stop=100)
 T.train("synthetic", {run!r}, config=cfg, avatar=FakeAvatar(), viseme_set=FakeMap(),
@@ -166,7 +166,7 @@ def test_two_process_ddp_on_cpu_with_uneven_batches(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     log = T.read_log(run / "log.csv")
     assert [r["epoch"] for r in log] == [0, 1, 2]
-    from avalips.checkpoint import load_checkpoint
+    from avalips.network.checkpoint import load_checkpoint
 
     assert load_checkpoint(run / "best").training["utterances"]["train"] == 9
 

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from _synthetic import FakeAvatar, FakeMap, make_store, train_config
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 torch = pytest.importorskip("torch")
 
-from avalips import losses as L  # noqa: E402
-from avalips import train as T  # noqa: E402
+from avalips.training import losses as L  # noqa: E402
+from avalips.training import train as T  # noqa: E402
 
 
 def _audio_store(n_spk=6, per_spk=3, T_=30, seed=1):
@@ -140,7 +140,7 @@ def test_agreement_counts_speech_frames_whose_largest_weight_is_the_class():
 
 
 def test_stream_norm_reaches_the_checkpoint_and_the_training_input(tmp_path):
-    from avalips.checkpoint import load_checkpoint
+    from avalips.network.checkpoint import load_checkpoint
 
     best = T.train(
         "synthetic",

@@ -1,4 +1,4 @@
-"""eval --voices (avalips.voices): the measures on synthetic inputs with known answers and
+"""eval --voices (avalips.training.voices): the measures on synthetic inputs with known answers and
 on small real inputs (a data/wild clip, a few voices files)."""
 
 from __future__ import annotations
@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avalips import voices as V
-from avalips.errors import AvalipsError
-from avalips.phonemes import load_viseme_map
-from avalips.timebase import HOP, SAMPLE_RATE
+from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import load_viseme_map
+from avalips.core.timebase import HOP, SAMPLE_RATE
+from avalips.training import voices as V
 
 
 @pytest.fixture(scope="module")
@@ -235,7 +235,7 @@ def test_targets_met_and_not_met():
 
 def test_perturbation_table_runs_through_augment():
     """Every row of the table is a perturbation augment knows, keeping the clip's length."""
-    from avalips import augment
+    from avalips.training import augment
 
     x = (0.1 * np.sin(np.arange(SAMPLE_RATE // 2) * 0.05)).astype(np.float32)
     for label, (kind, amount) in V.PERTURBATIONS.items():
@@ -249,9 +249,9 @@ def test_perturbation_table_runs_through_augment():
 
 def test_animator_equals_animate_on_a_real_clip(speech_dir):
     """The weights the report scores are animate's with its defaults (numpy engine, gate)."""
-    from avalips.audio import features, frame_rms, load_audio
-    from avalips.checkpoint import load_checkpoint
-    from avalips.inference import animate
+    from avalips.core.audio import features, frame_rms, load_audio
+    from avalips.network.checkpoint import load_checkpoint
+    from avalips.runtime.inference import animate
 
     x = load_audio(speech_dir / "jfk.wav")[: 3 * SAMPLE_RATE]
     raw, post = V._Animator(load_checkpoint("default"))(features(x), frame_rms(x))
@@ -267,10 +267,10 @@ def test_wild_clip_landmarks_cached_and_scored(shared, tmp_path):
     cache returns the same arrays, the quiet frames are a fifth of the frames, and a loudness
     map that always predicts the neutral face scores exactly as the still face."""
     pytest.importorskip("dlib", reason="landmarks need the [prepare] extra")
-    from avalips.audio import load_audio
     from avalips.avatar import load_avatar
-    from avalips.checkpoint import load_checkpoint
-    from avalips.evaluate import LoudnessBaseline
+    from avalips.core.audio import load_audio
+    from avalips.network.checkpoint import load_checkpoint
+    from avalips.training.evaluate import LoudnessBaseline
 
     clip = shared / "data" / "wild" / "hdtf_radio10.mp4"
     pts, valid = V.wild_landmarks(clip, tmp_path)
@@ -305,7 +305,7 @@ def test_voices_readers_match_the_files(shared):
 def test_librispeech_activity_on_a_few_files(shared, tmp_path):
     """Two speakers' files: one row each with its sex from SPEAKERS.TXT and every utterance
     counted; activities are weights' means in [0, 1], the gated ones no larger."""
-    from avalips.checkpoint import load_checkpoint
+    from avalips.network.checkpoint import load_checkpoint
 
     src = shared / "data" / "voices" / "librispeech"
     speakers = sorted(p.name for p in (src / "audio").iterdir())[:2]
@@ -344,9 +344,9 @@ def test_contact_sheet_cuts_the_word_and_shows_each_phone(speech_dir, assets_dir
     pytest.importorskip("moderngl", reason="the sheet needs the [render] extra")
     from types import SimpleNamespace
 
-    from avalips.audio import load_audio
-    from avalips.checkpoint import load_checkpoint
-    from avalips.inference import animate
+    from avalips.core.audio import load_audio
+    from avalips.network.checkpoint import load_checkpoint
+    from avalips.runtime.inference import animate
 
     wav = speech_dir / "jfk.wav"
     rec = SimpleNamespace(

@@ -52,7 +52,7 @@ def test_shipped_web_model_is_the_default_checkpoint(tmp_path):
     assert out.read_bytes() == SHIPPED.read_bytes(), (
         "js/models/default.avalips.bin is stale: run .venv/bin/python tools/export_web_model.py"
     )
-    from avalips.checkpoint import load_checkpoint
+    from avalips.network.checkpoint import load_checkpoint
 
     assert _header(out.read_bytes())["source_sha256"] == load_checkpoint("default").sha256
 
@@ -163,7 +163,7 @@ def test_no_server_viewer_from_a_static_folder(static_server, speech_dir, assets
     env = {"AUDIO": str(wav), "GLB": str(glb)}
     result = run_check(url, "viewer", tmp_path, env)
 
-    from avalips.inference import Streamer
+    from avalips.runtime.inference import Streamer
 
     ref = Streamer(sample_rate=sr)
     want = np.stack([f.weights for f in ref.push(audio) + ref.flush()])
@@ -216,7 +216,7 @@ def test_talkinghead_example_drives_visemes_from_the_microphone(
     (www / "avatar" / glb.name).symlink_to(glb)
     env = {"GLB_NAME": glb.name, "SECONDS": "4"}
     result = run_check(url, "example", tmp_path, env, str(speech_dir / "jfk.wav"))
-    from avalips.inference import Streamer
+    from avalips.runtime.inference import Streamer
 
     assert result["bound"] == Streamer().shapes  # viseme_sil ... viseme_U on the avatar
     assert result["frames"] >= 50, result["frames"]  # 25 a second from the worklet

@@ -28,9 +28,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from avalips import audio, timebase  # noqa: E402
-from avalips.checkpoint import BN_EPS, load_checkpoint  # noqa: E402
-from avalips.errors import AvalipsError  # noqa: E402
+from avalips.core import audio, timebase  # noqa: E402
+from avalips.core.errors import AvalipsError  # noqa: E402
+from avalips.network.checkpoint import BN_EPS, load_checkpoint  # noqa: E402
 
 MAGIC = b"AVLW"
 FORMAT = "avalips.web-model"

@@ -85,7 +85,7 @@ def run_done(name) -> bool:
 
 
 def train_runs(prepared, only=None, threads=2):
-    from avalips.train import parse_overrides, train
+    from avalips.training.train import parse_overrides, train
 
     for name, (opts, avatar) in RUNS_TO_TRAIN.items():
         if only and name not in only:
@@ -107,7 +107,7 @@ def train_runs(prepared, only=None, threads=2):
 
 
 def best_val(name) -> float:
-    from avalips.train import read_log
+    from avalips.training.train import read_log
 
     rows = read_log(RUNS / name / "log.csv")
     return min(rows, key=lambda r: r["val_land"])["val_lip_error_pct"]  # the kept checkpoint's
@@ -164,8 +164,8 @@ def report(prepared):
 def _silence_weight(ckpt_path, prepared, avatar="default"):
     """Test-split lip error and the mean viseme weight Σ_{j≥1} α_j on rest frames (silence
     at least 80 ms from speech) for a run."""
-    from avalips import evaluate as E
-    from avalips.targets import rest_mask
+    from avalips.training import evaluate as E
+    from avalips.training.targets import rest_mask
 
     res = E.evaluate(
         ckpt_path,
@@ -186,7 +186,7 @@ def _silence_weight(ckpt_path, prepared, avatar="default"):
 
 
 def extras(prepared):
-    from avalips import evaluate as E
+    from avalips.training import evaluate as E
 
     lines = [
         "# Further measurements",

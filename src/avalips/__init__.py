@@ -14,7 +14,7 @@ import os
 # Set before numpy loads; a user's own setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 __version__ = "0.1.0"
 __all__ = ["AvalipsError", "animate", "Streamer", "Animation", "__version__"]
@@ -23,7 +23,7 @@ __all__ = ["AvalipsError", "animate", "Streamer", "Animation", "__version__"]
 def __getattr__(name: str):
     # The inference stack is imported on first use so `import avalips` stays light.
     if name in ("animate", "Streamer", "Animation", "BatchedStreamer"):
-        from avalips import inference
+        from avalips.runtime import inference
 
         return getattr(inference, name)
     raise AttributeError(f"module 'avalips' has no attribute {name!r}")

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 N_LANDMARKS = 68
 # ICT-FaceKit's nine rigid landmarks (0-based iBUG numbers), the default of DESIGN step 6.

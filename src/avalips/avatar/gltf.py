@@ -26,7 +26,7 @@ import numpy as np
 
 from avalips.avatar import safety
 from avalips.avatar.core import Mesh
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 _COMPONENTS = {
     5120: np.dtype("<i1"),

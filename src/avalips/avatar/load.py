@@ -23,7 +23,7 @@ from avalips.avatar.core import N_LANDMARKS, RIGID_LANDMARKS, Avatar, head_mesh_
 from avalips.avatar.gltf import read_gltf
 from avalips.avatar.obj import read_obj_folder
 from avalips.avatar.recipe import DEFAULT_RECIPE, Recipe, arkit_coverage, load_recipe, mix_targets
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 DEFAULT_AVATAR = "default"
 MAX_LANDMARK_JSON = 1 << 20  # bytes: 68 indices and a mesh name need a few hundred

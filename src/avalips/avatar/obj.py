@@ -15,7 +15,7 @@ import numpy as np
 
 from avalips.avatar import safety
 from avalips.avatar.core import Mesh, vertex_normals
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 NEUTRAL = "neutral.obj"
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 # ARKit's 52 blendshapes in the order Live Link Face writes its CSV columns.
 ARKIT_NAMES = (

@@ -11,7 +11,7 @@ An avatar file is input from anyone (downloaded, shared, crafted). The loaders t
   buffer lengths, image dimensions) against the file and against :data:`MEMORY_BUDGET`
   before allocating for it: one avatar may make the loader hold at most that many bytes of
   file contents, parsed JSON and decoded arrays at once;
-- fail with one :class:`~avalips.errors.AvalipsError` line naming the file and the fault.
+- fail with one :class:`~avalips.core.errors.AvalipsError` line naming the file and the fault.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from urllib.parse import unquote
 
 import numpy as np
 
-from avalips.errors import AvalipsError
+from avalips.core.errors import AvalipsError
 
 MEMORY_BUDGET = 512 * 1024 * 1024  # bytes one avatar may take while it loads
 MAX_JSON_DEPTH = 64  # glTF nests about 6 deep; extras a little more

@@ -1,0 +1,135 @@
+"""The losses of DESIGN step 8 (torch), each a per-utterance mean averaged over the batch.
+
+Shapes: ``alpha [B, T, C]`` (softmax), ``logp [B, T, C]`` (phoneme head log-softmax),
+``target [B, T, 68, 2]`` aligned landmarks in avatar units (NaN where invalid is fine),
+``valid [B, T]`` bool (a real frame with landmarks), ``classes [B, T]`` int viseme classes,
+``mask [B, T]`` bool (a real, non-padding frame), ``P [C, 68, 2]`` the fixed projections
+``Pr(B_j)`` of the avatar's viseme shapes (``avatar.projection``).
+"""
+
+from __future__ import annotations
+
+from avalips.core.errors import require
+
+torch = require("torch", "train")
+nn = torch.nn
+
+
+def g(alpha: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """``g(α) = P_0 + Σ_{j≥1} α_j (P_j − P_0)``: alpha [..., C], P [C, 68, 2] → [..., 68, 2]."""
+    P = torch.as_tensor(P, dtype=alpha.dtype, device=alpha.device)
+    return P[0] + torch.einsum("...j,jpd->...pd", alpha[..., 1:], P[1:] - P[0])
+
+
+class ProjectionLayer(nn.Module):
+    """The fixed linear layer ``g`` (DESIGN step 5) with P [C, 68, 2] as a buffer, not trained."""
+
+    def __init__(self, P) -> None:
+        super().__init__()
+        self.register_buffer("P", torch.as_tensor(P, dtype=torch.float32).clone())
+
+    def forward(self, alpha: torch.Tensor) -> torch.Tensor:
+        return g(alpha, self.P)
+
+
+def _utterance_mean(per_frame: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """Mean over kept frames per utterance, then over utterances that keep any frame.
+
+    per_frame [B, T], keep [B, T] bool → scalar (0, still in the graph, when none is kept).
+    """
+    keep_f = keep.to(per_frame.dtype)
+    counts = keep_f.sum(dim=1)
+    sums = torch.where(keep, per_frame, torch.zeros_like(per_frame)).sum(dim=1)
+    has = counts > 0
+    if not bool(has.any()):
+        return per_frame.sum() * 0.0
+    return (sums[has] / counts[has]).mean()
+
+
+def land_loss(
+    alpha: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, P, iod: float = 1.0
+) -> torch.Tensor:
+    """``L_land = (1/|V|) Σ_{t∈V} ‖g(α^t) − l^t‖₂ / IOD`` over the 136 flattened values.
+
+    ``iod`` is the avatar's inter-ocular distance ``‖Pr(B_0)_36 − Pr(B_0)_45‖`` (DESIGN step 8:
+    the loss in IOD units means the same on every avatar); 1 leaves avatar units. ``valid`` must
+    be False on padding; an utterance with no valid frame contributes nothing.
+    """
+    pred = g(alpha, P)
+    # Invalid targets may be NaN: replace them before the difference so that no NaN reaches
+    # the gradient (those frames are masked out of the mean anyway).
+    tgt = torch.where(valid[..., None, None], target.to(pred.dtype), pred.detach())
+    # vector_norm's gradient at 0 is 0 (a plain sqrt's would be infinite).
+    dist = torch.linalg.vector_norm((pred - tgt).flatten(start_dim=-2), dim=-1)
+    return _utterance_mean(dist, valid) / iod
+
+
+def phone_loss(logp: torch.Tensor, classes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``L_ph = −(1/T) Σ_t log p^t_{y_t}`` over each utterance's real frames."""
+    y = torch.where(mask, classes, torch.zeros_like(classes)).long()
+    nll = -logp.gather(-1, y[..., None])[..., 0]
+    return _utterance_mean(nll, mask)
+
+
+def reg_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``L_reg = (1/T) Σ_t Σ_k α^t_k (1 − p^t_k)`` over each utterance's real frames."""
+    per_frame = (alpha * (1.0 - logp.exp())).sum(dim=-1)
+    return _utterance_mean(per_frame, mask)
+
+
+REG_FORMS = ("full", "shape")
+
+
+def reg_shape_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``L_reg`` that says which visemes, not how far the mouth opens.
+
+    ``Σ_t [p_0 (1 − α_0) + (1 − p_0) Σ_{k≥1} ᾱ_k (1 − p̄_k)] / T`` with ``ᾱ_k = α_k / Σ_{j≥1} α_j``
+    and ``p̄_k = p_k / (1 − p_0)``: in silence it closes the mouth, in speech it places the
+    mouth's non-silent mass on the visemes the phoneme head expects while leaving the amount
+    ``1 − α_0`` (the opening) to ``L_land``. DESIGN's ``Σ_k α_k (1 − p_k)`` instead drives
+    ``α`` towards a one-hot viseme at full weight wherever a phone is spoken; on frames without
+    landmarks (the audio-only corpora) nothing holds it back, and the avatar's full-weight
+    visemes are caricatures, far wider than real speech opens.
+    """
+    p = logp.exp()
+    eps = torch.finfo(alpha.dtype).eps
+    a_rest = alpha[..., 1:] / (alpha[..., 1:].sum(dim=-1, keepdim=True) + eps)
+    p_rest = p[..., 1:] / (p[..., 1:].sum(dim=-1, keepdim=True) + eps)
+    speech = (a_rest * (1.0 - p_rest)).sum(dim=-1)
+    per_frame = p[..., 0] * (1.0 - alpha[..., 0]) + (1.0 - p[..., 0]) * speech
+    return _utterance_mean(per_frame, mask)
+
+
+def total_loss(
+    alpha: torch.Tensor,
+    logp: torch.Tensor | None,
+    target: torch.Tensor,
+    valid: torch.Tensor,
+    classes: torch.Tensor,
+    mask: torch.Tensor,
+    P,
+    *,
+    lambda1: float = 1.0,
+    lambda2: float = 1.0,
+    iod: float = 1.0,
+    reg_form: str = "full",
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
+
+    ``reg_form`` picks ``L_reg``: ``"full"`` (DESIGN's, :func:`reg_loss`) or ``"shape"``
+    (:func:`reg_shape_loss`).
+
+    Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
+    with a phoneme head) and ``total``.
+    """
+    valid = valid & mask
+    land = land_loss(alpha, target, valid, P, iod)
+    parts = {"land": land.detach()}
+    total = land
+    if logp is not None:
+        ph = phone_loss(logp, classes, mask)
+        reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
+        total = land + lambda1 * ph + lambda2 * reg
+        parts["phone"], parts["reg"] = ph.detach(), reg.detach()
+    parts["total"] = total.detach()
+    return total, parts

@@ -1,0 +1,1117 @@
+"""Training (DESIGN steps 6-8): prepared records + an avatar → a checkpoint.
+
+``train(prepared, run_dir, ...)`` builds the targets of step 6, splits the utterances
+(speaker-disjoint with several speakers, utterance-disjoint and seeded with one), trains the
+network of step 7 with the losses of step 8 and keeps in ``run_dir``:
+
+- ``config.json``: the resolved training configuration (and the split),
+- ``log.csv``: one row per epoch (losses, validation lip error, learning rate, seconds),
+- ``last.pt``: model, optimiser, scheduler and counters after the last finished epoch,
+  for ``--resume``,
+- ``best/``: the best checkpoint on validation, a checkpoint folder ``load_checkpoint`` reads.
+
+Multi-process data parallel runs under ``torchrun`` (``LOCAL_RANK``/``WORLD_SIZE`` set):
+NCCL on GPUs, gloo on CPUs; rank 0 writes the run folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from avalips.core.errors import AvalipsError, require
+from avalips.core.streamnorm import apply_torch as stream_norm_torch
+from avalips.core.streamnorm import parse as parse_stream_norm
+from avalips.core.timebase import FPS, HOP_MS, LOOKAHEAD_MS
+from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets
+
+MOUTH = slice(48, 68)  # 0-based mouth landmarks of the 68-point markup
+EYE_OUTER = (36, 45)  # outer eye corners, for the inter-ocular distance
+
+
+@dataclass
+class TrainConfig:
+    """Every training number; each can be overridden with ``--key=value``."""
+
+    # optimiser (DESIGN step 8)
+    lr: float = 1e-3
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    weight_decay: float = 1e-7
+    lr_factor: float = 0.5
+    lr_patience: int = 5
+    epochs: int = 400
+    early_stop: int = 20  # epochs without validation improvement before stopping
+    batch_size: int = 16  # whole utterances per batch
+    grad_clip: float = 0.0  # 0: off
+    # losses
+    phoneme_reg: bool = True
+    # DESIGN step 8: L_land is in units of the avatar's inter-ocular distance (a lip error of
+    # 2 % IOD is ~0.2 of L_land: the 136-value norm sums 68 points), L_ph and L_reg in nats.
+    # On GRID s1 validation (val lip error % IOD / viseme agreement, 2-core runs of 10-16
+    # epochs): lambda2 = 0.1 pins alpha to the phoneme head (1.95 / 0.60, L_land stalls);
+    # 0.02 keeps the landmarks (1.80 / 0.52). The old default, 0.001 in metres, is ~0.011 here
+    # (1.72 / 0.33 on test). The multivoice model's recipe (its MODEL_CARD.md) uses these.
+    lambda1: float = 0.1
+    lambda2: float = 0.02
+    # L_reg's form (losses.REG_FORMS): "full" is DESIGN's; "shape" leaves the mouth's opening
+    # to L_land and regularises only which visemes carry it (losses.reg_shape_loss)
+    reg_form: str = "full"
+    # network (DESIGN step 7)
+    conv_layers: int = 4
+    kernel_size: int = 3
+    channels: int = 256
+    lstm_hidden: int = 256
+    delay_frames: int = 0  # predict frame t from feature frames <= t - d: lookahead 130 - 40 d ms
+    # targets (DESIGN step 6)
+    normalisation: str = "rest"
+    align: str = "rigid"
+    # data
+    seed: int = 0
+    val_fraction: float = 0.1  # of utterances, when there is one speaker
+    test_fraction: float = 0.1
+    limit: int = 0  # use only the first N utterances (0: all)
+    # several stores: "grid=1,speechocean762=0.5" weighs each source's share of an epoch's
+    # draws (a source not named weighs 1); speakers are drawn uniformly within a source
+    source_weights: str = ""
+    balance_speakers: bool = True
+    epoch_utterances: int = 0  # draws per epoch (0: the number of training utterances)
+    val_speakers: float = 0.1  # share of a corpus's own train speakers kept for validation
+    threads: int = 2
+    # augmentation (augment.py): each switchable
+    aug_speed: bool = False
+    aug_noise: bool = False
+    aug_silence: bool = False
+    aug_pitch: bool = False
+    aug_formant: bool = False
+    aug_copies: int = 2  # precomputed augmented copies per utterance and kind
+    aug_prob: float = 0.5  # chance that an utterance is replaced by an augmented copy
+    # random chains of voice/room/channel steps (augment.CHAIN_KINDS), comma-separated, e.g.
+    # "pitch,formant,reverb,noise,gain,eq,band,codec"; empty: none
+    augment_kinds: str = ""
+    augment_copies: int = 4  # chain copies per utterance of a corpus with video
+    augment_cache: str = ""  # folder shared by runs (default: the run's augment_cache)
+    augment_workers: int = 2  # processes computing the copies
+    # DESIGN step 1's causal per-stream normalisation (streamnorm.parse), e.g. "ema:tau_s=3"
+    stream_norm: str = ""
+    # landmark targets for audio-only frames: "none" (DESIGN step 8: L_ph and L_reg only) or
+    # "class_mean" (each frame's viseme class's mean target over the training video frames)
+    audio_targets: str = "none"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def model_config(self, n_classes: int):
+        from avalips.network.model import ModelConfig
+
+        return ModelConfig(
+            conv_layers=self.conv_layers,
+            kernel_size=self.kernel_size,
+            channels=self.channels,
+            lstm_hidden=self.lstm_hidden,
+            n_classes=n_classes,
+            phoneme_head=self.phoneme_reg,
+            delay_frames=self.delay_frames,
+            stream_norm=parse_stream_norm(self.stream_norm),
+        )
+
+
+_KINDS = {int: "an integer", float: "a number", bool: "true or false"}
+
+
+def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> TrainConfig:
+    """``["--lr=3e-4", "--aug-speed", "--channels=128"]`` → a TrainConfig.
+
+    A bare ``--flag`` sets a boolean to True; ``--no-flag`` to False.
+    """
+    cfg = dataclasses.replace(base) if base else TrainConfig()
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for item in overrides:
+        if not item.startswith("--"):
+            raise AvalipsError(f"override '{item}' is not of the form --key=value")
+        key, sep, value = item[2:].partition("=")
+        key = key.replace("-", "_")
+        if not sep and key.startswith("no_") and key[3:] in fields:
+            key, value, sep = key[3:], "false", "="
+        if key not in fields:
+            raise AvalipsError(f"unknown training option '--{key}' (known: {', '.join(fields)})")
+        kind = type(getattr(TrainConfig(), key))
+        if not sep:
+            if kind is not bool:
+                raise AvalipsError(f"option '--{key}' needs a value (--{key}=...)")
+            value = "true"
+        try:
+            if kind is bool:
+                if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                    raise ValueError(value)
+                parsed = value.lower() in ("1", "true", "yes")
+            else:
+                parsed = kind(value)
+        except ValueError:
+            raise AvalipsError(f"option '--{key}': '{value}' is not {_KINDS[kind]}") from None
+        setattr(cfg, key, parsed)
+    _check_config(cfg)
+    return cfg
+
+
+def _check_config(cfg: TrainConfig) -> None:
+    parse_stream_norm(cfg.stream_norm)  # refuses a malformed one with its own message
+    parse_source_weights(cfg.source_weights)
+    if cfg.reg_form not in ("full", "shape"):
+        raise AvalipsError("--reg-form must be full or shape")
+    if cfg.audio_targets not in ("none", "class_mean"):
+        raise AvalipsError("--audio-targets must be none or class_mean")
+    if cfg.normalisation not in NORMALISATIONS:
+        raise AvalipsError(f"--normalisation must be one of {', '.join(NORMALISATIONS)}")
+    if cfg.align not in ALIGN_SUBSETS:
+        raise AvalipsError(f"--align must be one of {', '.join(ALIGN_SUBSETS)}")
+    for name in ("lr", "batch_size", "epochs", "channels", "lstm_hidden", "conv_layers"):
+        if getattr(cfg, name) <= 0:
+            raise AvalipsError(f"--{name}={getattr(cfg, name)}: must be positive")
+    if not 0 <= HOP_MS * cfg.delay_frames <= LOOKAHEAD_MS:
+        raise AvalipsError(
+            f"--delay-frames must lie in [0, {LOOKAHEAD_MS // HOP_MS}] "
+            f"(each frame takes {HOP_MS} ms off the {LOOKAHEAD_MS} ms lookahead)"
+        )
+    if not (0 <= cfg.val_fraction < 1 and 0 <= cfg.test_fraction < 1):
+        raise AvalipsError("--val-fraction and --test-fraction must lie in [0, 1)")
+
+
+# options a resumed run may change: they do not alter what was learnt so far
+RESUMABLE = frozenset({"epochs", "early_stop", "threads", "augment_workers", "augment_cache"})
+
+
+# ---------------------------------------------------------------- splits
+
+
+def split_ids(
+    utterances: list[tuple[str, str]],
+    seed: int,
+    val_fraction: float = 0.1,
+    test_fraction: float = 0.1,
+) -> dict[str, list[str]]:
+    """``[(id, speaker)]`` → ``{"train", "val", "test": [ids]}``, seeded.
+
+    With three or more speakers the split is speaker-disjoint in GRID's proportions
+    (24/6/4 of 34 speakers); otherwise utterance-disjoint with the given fractions.
+    """
+    rng = np.random.default_rng(seed)
+    speakers = sorted({s for _, s in utterances})
+    out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    if len(speakers) >= 3:
+        order = [speakers[i] for i in rng.permutation(len(speakers))]
+        n_test = max(1, round(len(speakers) * 4 / 34))
+        n_val = max(1, round(len(speakers) * 6 / 34))
+        part = {s: "test" for s in order[:n_test]}
+        part.update({s: "val" for s in order[n_test : n_test + n_val]})
+        for uid, s in sorted(utterances):
+            out[part.get(s, "train")].append(uid)
+        return out
+    ids = sorted(uid for uid, _ in utterances)
+    order = [ids[i] for i in rng.permutation(len(ids))]
+    n_test = int(round(len(ids) * test_fraction))
+    n_val = int(round(len(ids) * val_fraction))
+    out["test"] = sorted(order[:n_test])
+    out["val"] = sorted(order[n_test : n_test + n_val])
+    out["train"] = sorted(order[n_test + n_val :])
+    return out
+
+
+# ---------------------------------------------------------------- data
+
+
+@dataclass
+class Utterance:
+    """One training item: raw features, targets and masks, all per frame."""
+
+    id: str
+    speaker: str
+    features: np.ndarray  # [T, 65] raw (not normalised)
+    targets: np.ndarray  # [T, 68, 2] avatar units, NaN where invalid
+    valid: np.ndarray  # [T] bool: landmarks usable
+    classes: np.ndarray  # [T] int64 viseme class of the aligned phone
+    source: str | None = None
+    extra: dict = field(default_factory=dict)
+    corpus: str = "grid"  # the store's corpus: sampling weights and per-source validation
+    video: bool = True  # False: an audio-only record (its frames feed L_ph and L_reg only)
+
+
+def record_corpus(record) -> str:
+    """The corpus a record comes from: meta ``corpus``, else ``grid`` (the first stores)."""
+    name = record_meta(record).get("corpus")
+    return name if isinstance(name, str) and name else "grid"
+
+
+def is_audio_only(record) -> bool:
+    """True for a record made without video (meta ``video`` false, or no landmark frame)."""
+    meta = record_meta(record)
+    if meta.get("video") is False:
+        return True
+    return not bool(np.asarray(record.valid, bool).any())
+
+
+def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Utterance], dict]:
+    """Records of a store → Utterances with DESIGN step 6 targets, and the speaker norms.
+
+    Audio-only records get no targets (NaN, every frame invalid) and no speaker norm.
+    """
+    records = list(store.records)
+    if cfg.limit:
+        records = records[: cfg.limit]
+    if not records:
+        raise AvalipsError(f"{store.path}: the store holds no usable records")
+    video = [r for r in records if not is_audio_only(r)]
+    targets, norms = {}, {}
+    if video:
+        try:
+            targets, norms = make_targets(
+                video, neutral, normalisation=cfg.normalisation, subset=cfg.align
+            )
+        except AvalipsError as exc:  # e.g. a speaker without one valid landmark frame
+            raise AvalipsError(f"{store.path}: {exc}") from None
+    out = []
+    for r in records:
+        n = len(r.phones)
+        t = targets.get(r.id)
+        if t is None:
+            t = np.full((n, 68, 2), np.nan, np.float32)
+        valid = np.asarray(r.valid, bool) & np.isfinite(t).all(axis=(1, 2))
+        meta = record_meta(r)
+        out.append(
+            Utterance(
+                id=r.id,
+                speaker=r.speaker,
+                features=np.asarray(r.features, np.float32),
+                targets=np.nan_to_num(t),
+                valid=valid,
+                classes=vmap.phone_ids_to_classes(np.asarray(r.phones)).astype(np.int64),
+                source=_record_source(r),
+                extra={k: meta[k] for k in ("corpus_split", "gender", "age") if k in meta},
+                corpus=record_corpus(r),
+                video=r.id in targets,
+            )
+        )
+    return out, norms
+
+
+def split_sources(utts: list[Utterance], cfg: TrainConfig) -> dict[str, list[str]]:
+    """The train / val / test ids of utterances from one or more corpora.
+
+    Each corpus is split on its own, so adding a corpus leaves the others' splits as they
+    were: a corpus that ships its own split (records' ``corpus_split``: train / test, by
+    speaker) keeps it, its test speakers never trained on and ``val_speakers`` of its train
+    speakers (seeded) held for validation; any other corpus gets :func:`split_ids`.
+    """
+    out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    for corpus in sorted({u.corpus for u in utts}):
+        mine = [u for u in utts if u.corpus == corpus]
+        if all("corpus_split" in u.extra for u in mine):
+            speakers = sorted({u.speaker for u in mine if u.extra["corpus_split"] != "test"})
+            rng = np.random.default_rng(cfg.seed)
+            n_val = int(round(len(speakers) * cfg.val_speakers)) if len(speakers) > 1 else 0
+            held = {speakers[i] for i in rng.permutation(len(speakers))[:n_val]}
+            for u in sorted(mine, key=lambda u: u.id):
+                if u.extra["corpus_split"] == "test":
+                    out["test"].append(u.id)
+                else:
+                    out["val" if u.speaker in held else "train"].append(u.id)
+        else:
+            part = split_ids(
+                [(u.id, u.speaker) for u in mine], cfg.seed, cfg.val_fraction, cfg.test_fraction
+            )
+            for k in out:
+                out[k] += part[k]
+    return out
+
+
+def class_mean_targets(utts: list[Utterance], n_classes: int, neutral: np.ndarray) -> np.ndarray:
+    """``[C, 68, 2]``: per viseme class, the mean target over the valid video frames of
+    ``utts`` (the neutral shape for a class no frame shows)."""
+    sums = np.zeros((n_classes, 68, 2))
+    counts = np.zeros(n_classes)
+    for u in utts:
+        if u.video:
+            keep = u.valid
+            np.add.at(sums, u.classes[keep], u.targets[keep])
+            counts += np.bincount(u.classes[keep], minlength=n_classes)
+    out = np.repeat(np.asarray(neutral, np.float64)[None], n_classes, axis=0)
+    seen = counts > 0
+    out[seen] = sums[seen] / counts[seen, None, None]
+    return out.astype(np.float32)
+
+
+def with_class_targets(u: Utterance, templates: np.ndarray) -> Utterance:
+    """An audio-only utterance with its classes' mean targets on every frame (video ones
+    unchanged)."""
+    if u.video:
+        return u
+    return dataclasses.replace(u, targets=templates[u.classes], valid=np.ones(len(u.classes), bool))
+
+
+def parse_source_weights(text: str) -> dict[str, float]:
+    """``"grid=1,speechocean762=0.5"`` → ``{"grid": 1.0, "speechocean762": 0.5}``."""
+    weights: dict[str, float] = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        name, sep, value = item.partition("=")
+        try:
+            w = float(value) if sep else float("nan")
+        except ValueError:
+            w = float("nan")
+        if not name or not math.isfinite(w) or w < 0:
+            raise AvalipsError(f"--source-weights: '{item}' is not NAME=WEIGHT with a weight >= 0")
+        weights[name.strip()] = w
+    return weights
+
+
+def draw_weights(utts: list[Utterance], cfg: TrainConfig) -> np.ndarray:
+    """Each training utterance's chance of a draw: the source's weight, shared by its
+    speakers equally (``balance_speakers``) or by its utterances, then by the speaker's
+    utterances. Sums to 1."""
+    weights = parse_source_weights(cfg.source_weights)
+    by_corpus: dict[str, list[int]] = {}
+    for i, u in enumerate(utts):
+        by_corpus.setdefault(u.corpus, []).append(i)
+    unknown = set(weights) - set(by_corpus)
+    if unknown:
+        raise AvalipsError(
+            f"--source-weights names {', '.join(sorted(unknown))}: the stores hold "
+            f"{', '.join(sorted(by_corpus))}"
+        )
+    p = np.zeros(len(utts))
+    for corpus, idx in by_corpus.items():
+        share = weights.get(corpus, 1.0)
+        if cfg.balance_speakers:
+            count: dict[str, int] = {}
+            for i in idx:
+                count[utts[i].speaker] = count.get(utts[i].speaker, 0) + 1
+            for i in idx:
+                p[i] = share / len(count) / count[utts[i].speaker]
+        else:
+            p[idx] = share / len(idx)
+    if p.sum() <= 0:
+        raise AvalipsError("--source-weights: every source weighs 0")
+    return p / p.sum()
+
+
+def record_meta(record) -> dict:
+    """A record's ``meta`` as a dict (the store keeps it as a JSON string)."""
+    meta = getattr(record, "meta", None)
+    if isinstance(meta, (str, bytes)):
+        try:
+            meta = json.loads(meta)
+        except ValueError:
+            return {}
+    if hasattr(meta, "item") and not isinstance(meta, dict):  # a 0-d numpy array
+        return record_meta(type("R", (), {"meta": meta.item()}))
+    return meta if isinstance(meta, dict) else {}
+
+
+def rest_mask_of(u: Utterance) -> np.ndarray:
+    """The rest frames (step 6) of an utterance, from its viseme classes (0 = silence)."""
+    from avalips.training.targets import rest_mask
+
+    return rest_mask(np.where(u.classes == 0, 0, 1), u.valid)
+
+
+def _record_source(record, kind: str = "audio") -> str | None:
+    """The path of a record's source audio (or ``kind="video"``), where the store names it."""
+    src = record_meta(record).get("source")
+    if isinstance(src, dict):
+        return src.get(kind) or src.get("video")
+    return src if isinstance(src, str) else None
+
+
+def check_store(store, prepared, avatar=None) -> None:
+    """Refuse a store whose records were made with another configuration than this code's, or
+    (where the store names one) for another avatar than ``avatar``."""
+    from avalips.core import timebase
+    from avalips.core.audio import FEATURE_DIM
+
+    info = getattr(store, "config", None) or getattr(store, "info", None)
+    if not isinstance(info, dict):
+        path = Path(prepared) / "store.json"
+        info = json.loads(path.read_text()) if path.exists() else {}
+    tb = info.get("timebase") or {}
+    for key in ("sample_rate", "fps", "hop", "window", "lookahead_ms"):
+        if key in tb and int(tb[key]) != int(getattr(timebase, key.upper())):
+            raise AvalipsError(
+                f"{prepared}: records were made with {key} {tb[key]}, this avalips uses "
+                f"{getattr(timebase, key.upper())}: prepare them again"
+            )
+    dim = (info.get("features") or {}).get("dim")
+    if dim is not None and int(dim) != FEATURE_DIM:
+        raise AvalipsError(
+            f"{prepared}: records carry {dim} features per frame, this avalips uses "
+            f"{FEATURE_DIM}: another feature configuration, prepare them again"
+        )
+    phones = info.get("phones")
+    if phones is not None:
+        from avalips.core.phonemes import PHONES
+
+        if tuple(phones) != tuple(PHONES):
+            raise AvalipsError(f"{prepared}: records use another phone set than this avalips")
+    made_for = info.get("avatar")
+    if made_for and avatar is not None and made_for.get("sha256") != avatar.sha256:
+        raise AvalipsError(
+            f"{prepared}: records were made for avatar '{made_for.get('name')}', "
+            f"not '{avatar.name}': prepare them again or train with that avatar"
+        )
+
+
+def _check_utterances(utts: list[Utterance], split: dict, prepared) -> None:
+    from avalips.core.audio import FEATURE_DIM
+
+    for u in utts:
+        if u.features.ndim != 2 or u.features.shape[1] != FEATURE_DIM:
+            raise AvalipsError(
+                f"{prepared}: record {u.id} has features of shape {u.features.shape}, "
+                f"expected [T, {FEATURE_DIM}]: another feature configuration"
+            )
+        if len(u.targets) != len(u.features):
+            raise AvalipsError(
+                f"{prepared}: record {u.id} has {len(u.targets)} landmark frames for "
+                f"{len(u.features)} feature frames"
+            )
+        if not np.isfinite(u.features).all():
+            raise AvalipsError(f"{prepared}: record {u.id} has non-finite features")
+    by_id = {u.id: u for u in utts}
+    for name in ("train", "val"):
+        if not split[name]:
+            raise AvalipsError(f"{prepared}: the {name} split is empty ({len(utts)} utterances)")
+        if sum(int(by_id[i].valid.sum()) for i in split[name]) == 0:
+            raise AvalipsError(f"{prepared}: no valid landmarks in the {name} split (all NaN)")
+
+
+def _corpus_counts(utts: list[Utterance], split: dict) -> dict:
+    """``{corpus: {"train"|"val"|"test": [utterances, speakers], "video": bool}}``."""
+    part = {i: k for k, ids in split.items() for i in ids}
+    out: dict[str, dict] = {}
+    for u in utts:
+        c = out.setdefault(u.corpus, {"video": False})
+        c["video"] = c["video"] or u.video
+        k = part.get(u.id)
+        if k:
+            c.setdefault(k, [0, set()])
+            c[k][0] += 1
+            c[k][1].add(u.speaker)
+    return {
+        name: {k: ([v[0], len(v[1])] if isinstance(v, list) else v) for k, v in c.items()}
+        for name, c in out.items()
+    }
+
+
+def _check_unique(utts: list[Utterance], paths) -> None:
+    seen: set[str] = set()
+    for u in utts:
+        if u.id in seen:
+            raise AvalipsError(
+                f"{', '.join(map(str, paths))}: utterance id {u.id} is in more than one store"
+            )
+        seen.add(u.id)
+
+
+def feature_stats(utts: list[Utterance]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and standard deviation over every frame of ``utts``."""
+    x = np.concatenate([u.features for u in utts]).astype(np.float64)
+    mean, std = x.mean(axis=0), x.std(axis=0)
+    return mean.astype(np.float32), np.maximum(std, 1e-6).astype(np.float32)
+
+
+def pad_batch(items: list[Utterance], mean: np.ndarray, std: np.ndarray):
+    """Whole utterances → padded torch tensors ``x [B,T,65]``, ``target [B,T,68,2]``,
+    ``valid [B,T]``, ``classes [B,T]``, ``mask [B,T]`` (real frames)."""
+    import torch
+
+    T = max(len(u.features) for u in items)
+    B = len(items)
+    x = np.zeros((B, T, mean.shape[0]), np.float32)
+    tgt = np.zeros((B, T, 68, 2), np.float32)
+    valid = np.zeros((B, T), bool)
+    mask = np.zeros((B, T), bool)
+    cls = np.zeros((B, T), np.int64)
+    for b, u in enumerate(items):
+        n = len(u.features)
+        x[b, :n] = (u.features - mean) / std
+        tgt[b, :n] = u.targets
+        valid[b, :n] = u.valid
+        mask[b, :n] = True
+        cls[b, :n] = u.classes
+    return tuple(torch.from_numpy(a) for a in (x, tgt, valid, cls, mask))
+
+
+# ---------------------------------------------------------------- metrics
+
+
+def blend_project(alpha, P):
+    """``g(α)`` of DESIGN step 5: ``alpha [..., C]``, ``P [C, 68, 2]`` → ``[..., 68, 2]``."""
+    import torch
+
+    return P[0] + torch.einsum("...c,cpk->...pk", alpha[..., 1:], P[1:] - P[0])
+
+
+def lip_error_parts(pred, target, valid):
+    """Sum over valid frames of the per-frame lip error (fraction of IOD) and their count.
+
+    torch tensors ``pred, target [B,T,68,2]``, ``valid [B,T]``.
+    """
+    d = (pred[..., MOUTH, :] - target[..., MOUTH, :]).norm(dim=-1).mean(dim=-1)
+    iod = (target[..., EYE_OUTER[0], :] - target[..., EYE_OUTER[1], :]).norm(dim=-1)
+    e = d / iod.clamp_min(1e-9)
+    v = valid.float()
+    return float((e * v).sum()), float(v.sum())
+
+
+# ---------------------------------------------------------------- the loop
+
+
+class NonFiniteLoss(AvalipsError):
+    """The loss became NaN or infinite."""
+
+
+def _dist():
+    """(rank, world, local_rank) under torchrun, else (0, 1, 0)."""
+    if "LOCAL_RANK" in os.environ and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ["LOCAL_RANK"])
+    return 0, 1, 0
+
+
+def train(
+    prepared,
+    run_dir,
+    *,
+    config: TrainConfig | None = None,
+    avatar="default",
+    viseme_set="oculus15",
+    resume: bool = False,
+    progress: bool = True,
+    store=None,
+    bar: bool | None = None,
+) -> Path:
+    """Train a model; returns the path of the best checkpoint folder (``run_dir/best``)."""
+    torch = require("torch", "train")
+    from avalips.network.model import AvalipsNet
+    from avalips.training.losses import total_loss
+
+    run_dir = Path(run_dir)
+    cfg = config or TrainConfig()
+    _check_config(cfg)
+    rank, world, local_rank = _dist()
+    torch.set_num_threads(max(1, cfg.threads))
+
+    # --- everything that can refuse happens before the first step
+    vmap = _viseme_map(viseme_set)
+    av = _avatar(avatar)
+    shapes = map_shapes(viseme_set)
+    P = np.asarray(projection_for(av, vmap, shapes), np.float64)
+    paths = list(prepared) if isinstance(prepared, (list, tuple)) else [prepared]
+    stores = store if isinstance(store, (list, tuple)) else [store] if store else []
+    stores = stores or [_open_store(p) for p in paths]
+    utts, norms = [], {}
+    for st, path in zip(stores, paths, strict=False):
+        check_store(st, path, av)
+        more, more_norms = load_utterances(st, vmap, P[0], cfg)
+        utts += more
+        norms.update(more_norms)
+    _check_unique(utts, paths)
+    split = split_sources(utts, cfg)
+    prepared = paths[0] if len(paths) == 1 else [str(p) for p in paths]
+    _check_utterances(utts, split, prepared)
+    by_id = {u.id: u for u in utts}
+    train_u = [by_id[i] for i in split["train"]]
+    val_u = [by_id[i] for i in split["val"]]
+    mean, std = feature_stats(train_u)
+    if cfg.audio_targets == "class_mean":
+        templates = class_mean_targets(train_u, vmap.n_classes, P[0])
+        train_u = [with_class_targets(u, templates) for u in train_u]
+
+    resolved = {
+        "format": "avalips.run",
+        "prepared": str(prepared),
+        "avatar": {"name": av.name, "sha256": av.sha256},
+        "viseme_map": vmap.to_dict(),
+        "train": cfg.to_dict(),
+        "split": split,
+        "speaker_norms": {s: n.to_dict() for s, n in norms.items()},
+    }
+    if resume:
+        old = _read_json(run_dir / "config.json")
+        for key in ("avatar", "split", "viseme_map"):
+            if old.get(key) != json.loads(json.dumps(resolved[key])):
+                raise AvalipsError(
+                    f"{run_dir}: cannot resume: the run was started with another "
+                    f"{key.replace('_', ' ')}"
+                )
+        diff = [
+            k
+            for k in resolved["train"]
+            if k not in RESUMABLE
+            and old.get("train", {}).get(k, getattr(TrainConfig(), k)) != resolved["train"][k]
+        ]
+        if diff:
+            raise AvalipsError(f"{run_dir}: cannot resume with other options ({', '.join(diff)})")
+        if not (run_dir / "last.pt").exists():
+            raise AvalipsError(f"{run_dir}: nothing to resume (no last.pt)")
+    elif (run_dir / "last.pt").exists():
+        raise AvalipsError(f"{run_dir}: already holds a run; use --resume or another folder")
+
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    torch.manual_seed(cfg.seed)
+    model_cfg = cfg.model_config(vmap.n_classes)
+    net = AvalipsNet(model_cfg).to(device)
+    model = net
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(
+            net, device_ids=[local_rank] if device.type == "cuda" else None
+        )
+    opt = torch.optim.Adam(
+        net.parameters(),
+        lr=cfg.lr,
+        betas=(cfg.beta1, cfg.beta2),
+        eps=cfg.eps,
+        weight_decay=cfg.weight_decay,
+    )
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience
+    )
+    Pt = torch.tensor(P, dtype=torch.float32, device=device)
+    iod = float(np.linalg.norm(P[0, EYE_OUTER[0]] - P[0, EYE_OUTER[1]]))
+
+    augmenter = None
+    singles = (cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)
+    if any(singles) or cfg.augment_kinds:
+        from avalips.training.augment import Augmenter
+
+        # Copies of the utterances with video only: they carry what the augmentation is for
+        # (landmark targets under another voice and channel); audio-only corpora bring voices.
+        video_u = [u for u in train_u if u.video]
+        rest = [u.targets[rest_mask_of(u) & u.valid] for u in video_u]
+        rest_target = np.concatenate(rest).mean(axis=0) if sum(map(len, rest)) else P[0]
+        cache = Path(cfg.augment_cache) if cfg.augment_cache else run_dir / "augment_cache"
+        augmenter = Augmenter(cfg, cache, rest_target=rest_target)
+        augmenter.prepare(
+            video_u, progress=progress and rank == 0, workers=max(1, cfg.augment_workers)
+        )
+        train_u = train_u + augmenter.extra
+    # Several corpora (or set weights): draws by source weight and speaker, with replacement;
+    # one corpus keeps the plain permutation of every utterance once an epoch.
+    several = len({u.corpus for u in train_u}) > 1
+    draws = (
+        draw_weights(train_u, cfg)
+        if several or cfg.source_weights or cfg.epoch_utterances
+        else None
+    )
+
+    start_epoch, best, best_epoch = 0, math.inf, -1
+    if resume:
+        state = torch.load(run_dir / "last.pt", map_location=device, weights_only=False)
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start_epoch, best, best_epoch = state["epoch"] + 1, state["best"], state["best_epoch"]
+        torch.set_rng_state(state["torch_rng"])
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(run_dir / "config.json", resolved)
+        _truncate_log(run_dir / "log.csv", start_epoch)
+
+    tqdm = require("tqdm", "train").tqdm
+    writer = _tensorboard(run_dir) if rank == 0 else None
+    rng = np.random.default_rng(cfg.seed + 1000 * start_epoch + rank)  # augmentation draws
+    # Every rank must see the same permutation, or their shards overlap and miss utterances.
+    order_rng = np.random.default_rng(cfg.seed + 1000 * start_epoch)
+    lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
+    training_summary = {
+        "prepared": str(prepared),
+        "utterances": {k: len(v) for k, v in split.items()},
+        "corpora": _corpus_counts(utts, split),
+        "split_seed": cfg.seed,
+        "test_ids": split["test"],
+        "val_ids": split["val"],
+        "normalisation": cfg.normalisation,
+        "align": cfg.align,
+        "speakers": sorted(norms),
+        "speaker_norms": {s: n.to_dict() for s, n in norms.items()},
+        "config": cfg.to_dict(),
+        "viseme_shapes": shapes,
+    }
+
+    t_start = time.perf_counter()
+    epoch = start_epoch - 1
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        if draws is None:
+            order = order_rng.permutation(len(train_u))
+        else:
+            n_draws = cfg.epoch_utterances or len(train_u)
+            order = order_rng.choice(len(train_u), size=n_draws, p=draws)
+        batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
+        if world > 1:
+            # DDP all-reduces every backward pass: ranks must run equally many batches, so the
+            # shards are padded with the epoch's first batches (as DistributedSampler pads).
+            batches += batches[: -len(batches) % world]
+            batches = batches[rank::world]
+        sums = {"loss": 0.0, "land": 0.0, "phone": 0.0, "reg": 0.0}
+        frames = 0
+        pbar = tqdm(
+            batches,
+            desc=f"epoch {epoch}",
+            leave=False,
+            disable=not ((progress if bar is None else bar) and rank == 0),
+        )
+        for b, idx in enumerate(pbar):
+            items = [train_u[i] for i in idx]
+            if augmenter is not None:
+                items = [augmenter.pick(u, rng) for u in items]
+            x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
+            if model_cfg.stream_norm is not None:
+                x = stream_norm_torch(model_cfg.stream_norm, x)
+            alpha, logp = model(x)
+            loss, parts = total_loss(
+                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1], iod=iod,
+                reg_form=cfg.reg_form,
+            )
+            if not torch.isfinite(loss):
+                raise NonFiniteLoss(
+                    f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, "
+                    f"batch {b}; "
+                    f"the last good checkpoint is {run_dir / 'last.pt'}"
+                )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            opt.step()
+            sums["loss"] += float(loss.detach()) * len(items)
+            for k in ("land", "phone", "reg"):
+                if k in parts:
+                    sums[k] += float(parts[k]) * len(items)
+            frames += int(mask.sum())
+            pbar.set_postfix(land=f"{float(parts.get('land', loss)):.4f}")
+        n_train = sum(len(batches[i]) for i in range(len(batches)))
+        val = evaluate_split(net, val_u, mean, std, Pt, lam, cfg.batch_size, device, iod)
+        sched.step(val["land"])
+        seconds = time.perf_counter() - t0
+        row = {
+            "epoch": epoch,
+            "train_loss": sums["loss"] / n_train,
+            "train_land": sums["land"] / n_train,
+            "train_phone": sums["phone"] / n_train,
+            "train_reg": sums["reg"] / n_train,
+            "val_loss": val["loss"],
+            "val_land": val["land"],
+            "val_lip_error_pct": val["lip_error_pct"],
+            "val_class_acc": val["class_acc"],
+            "val_agreement": val["agreement"],
+            **{f"val_agreement_{c}": a for c, a in val["agreement_by_corpus"].items()},
+            "lr": opt.param_groups[0]["lr"],
+            "seconds": seconds,
+            "frames_per_s": frames * world / seconds,
+        }
+        improved = val["land"] < best
+        if improved:
+            best, best_epoch = val["land"], epoch
+        if rank == 0:
+            if improved:
+                _save_best(
+                    run_dir / "best",
+                    net,
+                    model_cfg,
+                    vmap,
+                    mean,
+                    std,
+                    av,
+                    training_summary,
+                    epoch,
+                    val,
+                )
+            _append_log(run_dir / "log.csv", row)
+            if writer is not None:
+                for k, v in row.items():
+                    if k != "epoch":
+                        writer.add_scalar(k, v, epoch)
+            tmp = run_dir / "last.pt.tmp"
+            torch.save(
+                {
+                    "model": net.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(),
+                    "epoch": epoch,
+                    "best": best,
+                    "best_epoch": best_epoch,
+                    "torch_rng": torch.get_rng_state(),
+                },
+                tmp,
+            )
+            os.replace(tmp, run_dir / "last.pt")
+            if progress:
+                print(
+                    f"epoch {epoch}: train land {row['train_land']:.4f}  "
+                    f"val land {val['land']:.4f}  "
+                    f"val lip {val['lip_error_pct']:.3f}%  agree {val['agreement']:.3f}  "
+                    f"lr {row['lr']:.2g}  {seconds:.1f}s" + ("  *" if improved else ""),
+                    flush=True,
+                )
+        if epoch - best_epoch >= cfg.early_stop:
+            break
+    if writer is not None:
+        writer.close()
+    if rank == 0:
+        _finish(run_dir, time.perf_counter() - t_start, epoch, best_epoch)
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return run_dir / "best"
+
+
+def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device, iod: float = 1.0) -> dict:
+    """``net`` in eval mode over ``utts``: the mean losses and lip error (% IOD) over the
+    utterances with video, the phoneme head's class accuracy, and the viseme agreement
+    (speech frames whose largest weight ``argmax_{j≥1} α_j`` is the aligned class), pooled and
+    per corpus."""
+    import torch
+
+    from avalips.training.losses import total_loss
+
+    net.eval()
+    sums = {"loss": 0.0, "land": 0.0}
+    n_video = 0
+    err, nerr, correct, total = 0.0, 0.0, 0, 0
+    agree: dict[str, list[int]] = {}
+    with torch.no_grad():
+        for i in range(0, len(utts), batch_size):
+            items = utts[i : i + batch_size]
+            x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
+            sn = getattr(getattr(net, "cfg", None), "stream_norm", None)
+            if sn is not None:
+                x = stream_norm_torch(sn, x)
+            alpha, logp = net(x)
+            has = torch.tensor([u.video for u in items], device=device)
+            if bool(has.any()):
+                loss, parts = total_loss(
+                    alpha[has],
+                    None if logp is None else logp[has],
+                    tgt[has],
+                    valid[has],
+                    cls[has],
+                    mask[has],
+                    Pt,
+                    lambda1=lam[0],
+                    lambda2=lam[1],
+                    iod=iod,
+                )
+                k = int(has.sum())
+                sums["loss"] += float(loss.detach()) * k
+                sums["land"] += float(parts.get("land", loss)) * k
+                n_video += k
+                e, n = lip_error_parts(blend_project(alpha, Pt), tgt, valid)
+                err, nerr = err + e, nerr + n
+            if logp is not None:
+                correct += int(((logp.argmax(-1) == cls) & mask).sum())
+                total += int(mask.sum())
+            speech = mask & (cls > 0)
+            hit = (alpha[..., 1:].argmax(-1) + 1 == cls) & speech
+            for b, u in enumerate(items):
+                tally = agree.setdefault(u.corpus, [0, 0])
+                tally[0] += int(hit[b].sum())
+                tally[1] += int(speech[b].sum())
+    net.train()
+    hits, frames = sum(t[0] for t in agree.values()), sum(t[1] for t in agree.values())
+    return {
+        "loss": sums["loss"] / max(n_video, 1),
+        "land": sums["land"] / max(n_video, 1),
+        "lip_error_pct": 100.0 * err / max(nerr, 1.0),
+        "class_acc": correct / total if total else float("nan"),
+        "agreement": hits / frames if frames else float("nan"),
+        "agreement_by_corpus": {c: t[0] / t[1] if t[1] else float("nan") for c, t in agree.items()},
+    }
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def projection_for(avatar, vmap, shapes: dict | None = None) -> np.ndarray:
+    """``P [N+1, 68, 2]`` of the avatar for the map: its own viseme shapes, or, for a derived
+    map carrying per-class ``shapes`` (ARKit mixes), those mixes of the avatar's shapes."""
+    if shapes and avatar.missing_shapes(vmap):
+        from avalips.training.derive import recipe_projection
+
+        return recipe_projection(avatar, vmap, shapes)
+    return avatar.projection(vmap)
+
+
+def map_shapes(name_or_path) -> dict | None:
+    """The per-class ARKit mixes of a derived map file (``"shapes"``), if it has them."""
+    p = Path(str(name_or_path))
+    if p.suffix == ".json" and p.is_file():
+        try:
+            return json.loads(p.read_text()).get("shapes")
+        except ValueError:
+            return None
+    return None
+
+
+def _avatar(avatar):
+    if isinstance(avatar, (str, Path)):
+        from avalips.avatar import load_avatar
+
+        return load_avatar(avatar)
+    return avatar
+
+
+def _open_store(prepared):
+    from avalips.training.dataset import open_store
+
+    return open_store(prepared)
+
+
+def _viseme_map(name_or_path):
+    if hasattr(name_or_path, "phone_ids_to_classes"):
+        return name_or_path
+    from avalips.core.phonemes import load_viseme_map
+
+    return load_viseme_map(str(name_or_path))
+
+
+def _save_best(path: Path, net, model_cfg, vmap, mean, std, avatar, summary, epoch, val) -> None:
+    from avalips.network.checkpoint import save_checkpoint
+
+    training = dict(summary, best_epoch=epoch, val=val)
+    save_checkpoint(
+        path,
+        model_cfg,
+        net.state_tensors(),
+        viseme_map=vmap,
+        feature_mean=mean,
+        feature_std=std,
+        avatar={"name": avatar.name, "sha256": avatar.sha256},
+        training=training,
+    )
+
+
+def _finish(run_dir: Path, seconds: float, last_epoch: int, best_epoch: int) -> None:
+    """Record the run's totals in ``summary.json`` and in the best checkpoint's training info
+    (seconds accumulate over resumed sessions)."""
+    from avalips.network.checkpoint import load_checkpoint, save_checkpoint
+
+    path = run_dir / "summary.json"
+    before = json.loads(path.read_text()).get("train_seconds", 0.0) if path.exists() else 0.0
+    summary = {
+        "train_seconds": round(before + seconds, 1),
+        "epochs_run": last_epoch + 1,
+        "best_epoch": best_epoch,
+    }
+    _write_json(path, summary)
+    best = run_dir / "best"
+    if (best / "config.json").exists():
+        ck = load_checkpoint(best)
+        save_checkpoint(
+            best,
+            ck.config,
+            ck.tensors,
+            viseme_map=ck.viseme_map,
+            feature_mean=ck.feature_mean,
+            feature_std=ck.feature_std,
+            avatar=ck.avatar,
+            training=dict(ck.training, **summary),
+        )
+
+
+def _tensorboard(run_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    try:
+        return SummaryWriter(str(run_dir / "tb"))
+    except Exception:  # tensorboard installed but unusable: the CSV log is enough
+        return None
+
+
+def _append_log(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def _truncate_log(path: Path, start_epoch: int) -> None:
+    """On resume, drop log rows of epochs after the checkpoint (a run killed mid-epoch)."""
+    if not path.exists():
+        return
+    if start_epoch == 0:
+        path.unlink()
+        return
+    rows = read_log(path)
+    keep = [r for r in rows if int(r["epoch"]) < start_epoch]
+    path.unlink()
+    for r in keep:
+        _append_log(path, r)
+
+
+def read_log(path) -> list[dict]:
+    """The rows of a run's ``log.csv``, numbers as floats (epoch as int)."""
+    with Path(path).open() as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for r in rows:
+        out.append({k: (int(v) if k == "epoch" else float(v)) for k, v in r.items()})
+    return out
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise AvalipsError(f"{path}: cannot read the run's config ({exc})") from None
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def cli_train(args) -> int:
+    base = TrainConfig(phoneme_reg=not args.no_phoneme_reg)
+    cfg = parse_overrides(list(getattr(args, "overrides", []) or []), base)
+    prepared = args.prepared
+    if isinstance(prepared, list) and len(prepared) == 1:
+        prepared = prepared[0]
+    best = train(
+        prepared,
+        args.output,
+        config=cfg,
+        avatar=args.avatar,
+        viseme_set=args.viseme_set,
+        resume=args.resume,
+        progress=True,
+        bar=sys.stderr.isatty(),
+    )
+    if _dist()[0] == 0:
+        print(f"best checkpoint: {best}")
+    return 0
+
+
+__all__ = ["TrainConfig", "parse_overrides", "split_ids", "train", "cli_train", "FPS"]
