@@ -64,10 +64,15 @@ export class FeatureExtractor {
    */
   compute(x, offset, out, outOffset = 0) {
     const W = this.window, e = this.frame, a = this.preemph;
-    let sq = 0;
-    for (let i = 0; i < W; i++) sq += x[offset + i] * x[offset + i];
-    e[0] = x[offset];
-    for (let i = 1; i < W; i++) e[i] = x[offset + i] - a * x[offset + i - 1];
+    // the window's energy and its pre-emphasis in one pass
+    let prev = x[offset], sq = prev * prev;
+    e[0] = prev;
+    for (let i = 1; i < W; i++) {
+      const v = x[offset + i];
+      sq += v * v;
+      e[i] = v - a * prev;
+      prev = v;
+    }
     const P = this.power;
     this.fft.power(e, P); // |X_k|^2 / nfft
     let energy = 0, anyZero = false;
@@ -235,6 +240,8 @@ export class WasmRealFFTPower {
   }
 }
 
+const NO_FRAMES = Object.freeze({ features: new Float32Array(0), rms: new Float32Array(0), k: 0 });
+
 /**
  * Cuts a 25 kHz stream into frames as avalips.audio.FeatureStream does: frame t once the
  * samples up to t*hop + lookahead have arrived; flush() the rest, zero-padded,
@@ -290,6 +297,7 @@ export class FeatureStream {
 
   _cut(upto) {
     const k = Math.max(0, upto - this.framesEmitted);
+    if (k === 0) return NO_FRAMES; // most pushes of a live stream: nothing to allocate
     const { dim, hop } = this.fx;
     const features = new Float32Array(k * dim), rms = new Float32Array(k);
     for (let i = 0; i < k; i++) rms[i] = this.fx.compute(this.buf, i * hop, features, i * dim);

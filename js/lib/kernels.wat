@@ -102,15 +102,18 @@
       (br $rows))))
 
   ;; The polyphase resampler's outputs j0..j1 (resample.js): output j = q*up + p is
-  ;; sum_m in[q*down + base[p] - k0 - start + m] * taps[p*ntaps + m], in float64 (two lanes,
-  ;; then one for an odd tap), rounded to float32 into out[j - j0]. in: float64 samples,
-  ;; zeros past the last one; base: int32 per phase.
+  ;; sum_m in[q*down + base[p] - k0 - start + m] * taps[p*ntaps + m], in float64 (four
+  ;; two-lane sums over eight taps at a time, so that the additions do not wait on each
+  ;; other, then two lanes, then one for an odd tap), rounded to float32 into out[j - j0].
+  ;; in: float64 samples, zeros past the last one; base: int32 per phase.
   (func (export "poly") (param $out i32) (param $in i32) (param $taps i32) (param $base i32)
         (param $j0 i32) (param $j1 i32) (param $up i32) (param $down i32) (param $k0 i32)
         (param $ntaps i32) (param $start i32)
     (local $j i32) (local $q i32) (local $p i32) (local $first i32) (local $tp i32)
-    (local $m i32) (local $end i32) (local $acc v128) (local $s f64) (local $o i32)
+    (local $m i32) (local $end i32) (local $end8 i32) (local $s f64) (local $o i32)
+    (local $a0 v128) (local $a1 v128) (local $a2 v128) (local $a3 v128) (local $xa i32) (local $ta i32)
     (local.set $end (i32.shl (i32.and (local.get $ntaps) (i32.const -2)) (i32.const 3)))
+    (local.set $end8 (i32.shl (i32.and (local.get $ntaps) (i32.const -8)) (i32.const 3)))
     (local.set $j (local.get $j0))
     (local.set $o (local.get $out))
     (block $done (loop $outs
@@ -124,16 +127,35 @@
                  (local.get $start))
         (i32.const 3))))
       (local.set $tp (i32.add (local.get $taps) (i32.shl (i32.mul (local.get $p) (local.get $ntaps)) (i32.const 3))))
-      (local.set $acc (v128.const i32x4 0 0 0 0))
+      (local.set $a0 (v128.const i32x4 0 0 0 0))
+      (local.set $a1 (v128.const i32x4 0 0 0 0))
+      (local.set $a2 (v128.const i32x4 0 0 0 0))
+      (local.set $a3 (v128.const i32x4 0 0 0 0))
       (local.set $m (i32.const 0))
-      (block $mdone (loop $taps_
-        (br_if $mdone (i32.ge_u (local.get $m) (local.get $end)))
-        (local.set $acc (f64x2.add (local.get $acc)
+      (block $mdone (loop $taps8
+        (br_if $mdone (i32.ge_u (local.get $m) (local.get $end8)))
+        (local.set $xa (i32.add (local.get $first) (local.get $m)))
+        (local.set $ta (i32.add (local.get $tp) (local.get $m)))
+        (local.set $a0 (f64x2.add (local.get $a0)
+          (f64x2.mul (v128.load offset=0 (local.get $xa)) (v128.load offset=0 (local.get $ta)))))
+        (local.set $a1 (f64x2.add (local.get $a1)
+          (f64x2.mul (v128.load offset=16 (local.get $xa)) (v128.load offset=16 (local.get $ta)))))
+        (local.set $a2 (f64x2.add (local.get $a2)
+          (f64x2.mul (v128.load offset=32 (local.get $xa)) (v128.load offset=32 (local.get $ta)))))
+        (local.set $a3 (f64x2.add (local.get $a3)
+          (f64x2.mul (v128.load offset=48 (local.get $xa)) (v128.load offset=48 (local.get $ta)))))
+        (local.set $m (i32.add (local.get $m) (i32.const 64)))
+        (br $taps8)))
+      (block $pdone (loop $taps2
+        (br_if $pdone (i32.ge_u (local.get $m) (local.get $end)))
+        (local.set $a0 (f64x2.add (local.get $a0)
           (f64x2.mul (v128.load (i32.add (local.get $first) (local.get $m)))
                      (v128.load (i32.add (local.get $tp) (local.get $m))))))
         (local.set $m (i32.add (local.get $m) (i32.const 16)))
-        (br $taps_)))
-      (local.set $s (f64.add (f64x2.extract_lane 0 (local.get $acc)) (f64x2.extract_lane 1 (local.get $acc))))
+        (br $taps2)))
+      (local.set $a0 (f64x2.add (f64x2.add (local.get $a0) (local.get $a1))
+                                (f64x2.add (local.get $a2) (local.get $a3))))
+      (local.set $s (f64.add (f64x2.extract_lane 0 (local.get $a0)) (f64x2.extract_lane 1 (local.get $a0))))
       (if (i32.and (local.get $ntaps) (i32.const 1))
         (then (local.set $s (f64.add (local.get $s)
           (f64.mul (f64.load (i32.add (local.get $first) (local.get $end)))
@@ -145,54 +167,118 @@
 
   ;; |FFT|^2 * scale of a real frame of 2m float64 samples at $x (features.js's RealFFTPower,
   ;; the same operations in the same order, two lanes per complex number): the complex FFT
-  ;; of z[n] = x[2n] + i x[2n+1] in $work (m complex), loaded in bit-reversed order ($rev:
-  ;; int32 indices), radix-2 stages with twiddles $tw (per stage half h, entry h + j: the
-  ;; pair of vectors (wr, wr), (-wi, wi)), then the split into m + 1 bins with $ws (entry k:
-  ;; the same pair for e^{-2 pi i k / 2m}) into $out (float64).
+  ;; of z[n] = x[2n] + i x[2n+1] in $work (m complex, m a power of two >= 4), loaded in
+  ;; bit-reversed order ($rev: int32 indices) and through the first two radix-2 stages
+  ;; (twiddles 1 and -i: no products), then the other radix-2 stages two at a time (each
+  ;; butterfly's operations as one stage after the other would do them, with twiddles $tw:
+  ;; per stage half h, entry h + j: the pair of vectors (wr, wr), (-wi, wi); a pass over
+  ;; the data per two stages), then the split into m + 1 bins with $ws (entry k: the same
+  ;; pair for e^{-2 pi i k / 2m}) into $out (float64).
   (func $cmul (param $b v128) (param $tw i32) (result v128)
     (f64x2.add (f64x2.mul (local.get $b) (v128.load (local.get $tw)))
                (f64x2.mul (i8x16.shuffle 8 9 10 11 12 13 14 15 0 1 2 3 4 5 6 7 (local.get $b) (local.get $b))
                           (v128.load offset=16 (local.get $tw)))))
+  ;; z * -i = (z_im, -z_re)
+  (func $mul_mi (param $z v128) (result v128)
+    (f64x2.mul (i8x16.shuffle 8 9 10 11 12 13 14 15 0 1 2 3 4 5 6 7 (local.get $z) (local.get $z))
+               (v128.const f64x2 1 -1)))
+  (func $load_z (param $x i32) (param $rev i32) (result v128)
+    (v128.load (i32.add (local.get $x) (i32.shl (i32.load (local.get $rev)) (i32.const 4)))))
   (func (export "fftpow") (param $x i32) (param $work i32) (param $rev i32) (param $tw i32)
         (param $ws i32) (param $out i32) (param $m i32) (param $scale f64)
-    (local $i i32) (local $h i32) (local $s i32) (local $j i32) (local $pa i32) (local $pb i32)
-    (local $a v128) (local $t v128) (local $z v128) (local $zc v128) (local $e v128) (local $o v128)
+    (local $h i32) (local $s i32) (local $j i32) (local $pa i32) (local $pb i32) (local $pc i32)
+    (local $pd i32) (local $t1 i32) (local $t2 i32) (local $t3 i32) (local $end i32)
+    (local $a v128) (local $b v128) (local $c v128) (local $d v128) (local $t v128)
+    (local $z v128) (local $zc v128) (local $e v128) (local $o v128)
     (local $hb i32) (local $mb i32) (local $k i32)
-    ;; bit-reversed load, fused with the first stage (h = 1: twiddle 1)
+    ;; bit-reversed load through the stages h = 1 and h = 2, four points at a time
+    (local.set $pa (local.get $work))
+    (local.set $pb (local.get $rev))
+    (local.set $end (i32.add (local.get $work) (i32.shl (local.get $m) (i32.const 4))))
     (block $d0 (loop $l0
-      (br_if $d0 (i32.ge_u (local.get $i) (local.get $m)))
-      (local.set $a (v128.load (i32.add (local.get $x) (i32.shl (i32.load (i32.add (local.get $rev) (i32.shl (local.get $i) (i32.const 2)))) (i32.const 4)))))
-      (local.set $t (v128.load (i32.add (local.get $x) (i32.shl (i32.load offset=4 (i32.add (local.get $rev) (i32.shl (local.get $i) (i32.const 2)))) (i32.const 4)))))
-      (local.set $pa (i32.add (local.get $work) (i32.shl (local.get $i) (i32.const 4))))
-      (v128.store (local.get $pa) (f64x2.add (local.get $a) (local.get $t)))
-      (v128.store offset=16 (local.get $pa) (f64x2.sub (local.get $a) (local.get $t)))
-      (local.set $i (i32.add (local.get $i) (i32.const 2)))
+      (br_if $d0 (i32.ge_u (local.get $pa) (local.get $end)))
+      (local.set $a (call $load_z (local.get $x) (local.get $pb)))
+      (local.set $b (call $load_z (local.get $x) (i32.add (local.get $pb) (i32.const 4))))
+      (local.set $c (call $load_z (local.get $x) (i32.add (local.get $pb) (i32.const 8))))
+      (local.set $d (call $load_z (local.get $x) (i32.add (local.get $pb) (i32.const 12))))
+      ;; h = 1: (a, b), (c, d)
+      (local.set $t (f64x2.sub (local.get $a) (local.get $b)))
+      (local.set $a (f64x2.add (local.get $a) (local.get $b)))
+      (local.set $b (local.get $t))
+      (local.set $t (f64x2.sub (local.get $c) (local.get $d)))
+      (local.set $c (f64x2.add (local.get $c) (local.get $d)))
+      (local.set $d (call $mul_mi (local.get $t)))
+      ;; h = 2: (a, c) with twiddle 1, (b, d) with -i (applied above)
+      (v128.store offset=0 (local.get $pa) (f64x2.add (local.get $a) (local.get $c)))
+      (v128.store offset=32 (local.get $pa) (f64x2.sub (local.get $a) (local.get $c)))
+      (v128.store offset=16 (local.get $pa) (f64x2.add (local.get $b) (local.get $d)))
+      (v128.store offset=48 (local.get $pa) (f64x2.sub (local.get $b) (local.get $d)))
+      (local.set $pa (i32.add (local.get $pa) (i32.const 64)))
+      (local.set $pb (i32.add (local.get $pb) (i32.const 16)))
       (br $l0)))
     (local.set $mb (i32.shl (local.get $m) (i32.const 4)))
-    (local.set $h (i32.const 2))
+    ;; stages h and 2h together: groups of 4h points, butterflies (j, j+h), (j+2h, j+3h) at
+    ;; stage h, then (j, j+2h), (j+h, j+3h) at stage 2h
+    (local.set $h (i32.const 4))
     (block $d1 (loop $stages
-      (br_if $d1 (i32.ge_u (local.get $h) (local.get $m)))
+      (br_if $d1 (i32.gt_u (i32.shl (local.get $h) (i32.const 2)) (local.get $m)))
       (local.set $hb (i32.shl (local.get $h) (i32.const 4)))
-      (local.set $s (i32.const 0))
+      (local.set $s (local.get $work))
       (block $d2 (loop $groups
-        (br_if $d2 (i32.ge_u (local.get $s) (local.get $mb)))
+        (br_if $d2 (i32.ge_u (local.get $s) (local.get $end)))
+        (local.set $pa (local.get $s))
+        (local.set $t1 (i32.add (local.get $tw) (i32.shl (local.get $h) (i32.const 5))))
+        (local.set $t2 (i32.add (local.get $tw) (i32.shl (local.get $h) (i32.const 6))))
+        (local.set $t3 (i32.add (local.get $t2) (i32.shl (local.get $h) (i32.const 5))))
         (local.set $j (i32.const 0))
         (block $d3 (loop $bfly
           (br_if $d3 (i32.ge_u (local.get $j) (local.get $h)))
-          (local.set $pa (i32.add (local.get $work) (i32.add (local.get $s) (i32.shl (local.get $j) (i32.const 4)))))
           (local.set $pb (i32.add (local.get $pa) (local.get $hb)))
-          (local.set $t (call $cmul (v128.load (local.get $pb))
-            (i32.add (local.get $tw) (i32.shl (i32.add (local.get $h) (local.get $j)) (i32.const 5)))))
+          (local.set $pc (i32.add (local.get $pb) (local.get $hb)))
+          (local.set $pd (i32.add (local.get $pc) (local.get $hb)))
           (local.set $a (v128.load (local.get $pa)))
-          (v128.store (local.get $pb) (f64x2.sub (local.get $a) (local.get $t)))
+          (local.set $t (call $cmul (v128.load (local.get $pb)) (local.get $t1)))
+          (local.set $b (f64x2.sub (local.get $a) (local.get $t)))
+          (local.set $a (f64x2.add (local.get $a) (local.get $t)))
+          (local.set $c (v128.load (local.get $pc)))
+          (local.set $t (call $cmul (v128.load (local.get $pd)) (local.get $t1)))
+          (local.set $d (f64x2.sub (local.get $c) (local.get $t)))
+          (local.set $c (f64x2.add (local.get $c) (local.get $t)))
+          (local.set $t (call $cmul (local.get $c) (local.get $t2)))
+          (v128.store (local.get $pc) (f64x2.sub (local.get $a) (local.get $t)))
           (v128.store (local.get $pa) (f64x2.add (local.get $a) (local.get $t)))
+          (local.set $t (call $cmul (local.get $d) (local.get $t3)))
+          (v128.store (local.get $pd) (f64x2.sub (local.get $b) (local.get $t)))
+          (v128.store (local.get $pb) (f64x2.add (local.get $b) (local.get $t)))
+          (local.set $pa (i32.add (local.get $pa) (i32.const 16)))
+          (local.set $t1 (i32.add (local.get $t1) (i32.const 32)))
+          (local.set $t2 (i32.add (local.get $t2) (i32.const 32)))
+          (local.set $t3 (i32.add (local.get $t3) (i32.const 32)))
           (local.set $j (i32.add (local.get $j) (i32.const 1)))
           (br $bfly)))
-        (local.set $s (i32.add (local.get $s) (i32.shl (local.get $hb) (i32.const 1))))
+        (local.set $s (i32.add (local.get $s) (i32.shl (local.get $hb) (i32.const 2))))
         (br $groups)))
-      (local.set $h (i32.shl (local.get $h) (i32.const 1)))
+      (local.set $h (i32.shl (local.get $h) (i32.const 2)))
       (br $stages)))
+    ;; an odd number of stages: the last one alone (h = m / 2)
+    (if (i32.lt_u (local.get $h) (local.get $m)) (then
+      (local.set $hb (i32.shl (local.get $h) (i32.const 4)))
+      (local.set $pa (local.get $work))
+      (local.set $t1 (i32.add (local.get $tw) (i32.shl (local.get $h) (i32.const 5))))
+      (local.set $j (i32.const 0))
+      (block $d5 (loop $last
+        (br_if $d5 (i32.ge_u (local.get $j) (local.get $h)))
+        (local.set $pb (i32.add (local.get $pa) (local.get $hb)))
+        (local.set $t (call $cmul (v128.load (local.get $pb)) (local.get $t1)))
+        (local.set $a (v128.load (local.get $pa)))
+        (v128.store (local.get $pb) (f64x2.sub (local.get $a) (local.get $t)))
+        (v128.store (local.get $pa) (f64x2.add (local.get $a) (local.get $t)))
+        (local.set $pa (i32.add (local.get $pa) (i32.const 16)))
+        (local.set $t1 (i32.add (local.get $t1) (i32.const 32)))
+        (local.set $j (i32.add (local.get $j) (i32.const 1)))
+        (br $last)))))
     ;; the split: X_k = E_k + W^k O_k, E = (Z_k + conj Z_{m-k}) / 2, O = (Z_k - conj Z_{m-k}) / 2i
+    ;; (halving as a product by 0.5: the same numbers as a division by 2)
     (local.set $k (i32.const 0))
     (block $d4 (loop $bins
       (br_if $d4 (i32.gt_u (local.get $k) (local.get $m)))
@@ -201,12 +287,12 @@
       (local.set $zc (f64x2.mul (v128.load (i32.add (local.get $work) (i32.shl
         (select (i32.const 0) (i32.sub (local.get $m) (local.get $k)) (i32.eqz (local.get $k))) (i32.const 4))))
         (v128.const f64x2 1 -1)))
-      (local.set $e (f64x2.div (f64x2.add (local.get $z) (local.get $zc)) (v128.const f64x2 2 2)))
+      (local.set $e (f64x2.mul (f64x2.add (local.get $z) (local.get $zc)) (v128.const f64x2 0.5 0.5)))
       ;; (Z - conj) / 2i = (d_im / 2, -d_re / 2)
       (local.set $o (f64x2.sub (local.get $z) (local.get $zc)))
-      (local.set $o (f64x2.div
+      (local.set $o (f64x2.mul
         (f64x2.mul (i8x16.shuffle 8 9 10 11 12 13 14 15 0 1 2 3 4 5 6 7 (local.get $o) (local.get $o)) (v128.const f64x2 1 -1))
-        (v128.const f64x2 2 2)))
+        (v128.const f64x2 0.5 0.5)))
       (local.set $t (f64x2.add (local.get $e)
         (call $cmul (local.get $o) (i32.add (local.get $ws) (i32.shl (local.get $k) (i32.const 5))))))
       (local.set $t (f64x2.mul (local.get $t) (local.get $t)))

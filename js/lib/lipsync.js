@@ -98,7 +98,7 @@ export class LipSync {
     } else if (sampleRate !== this.resampler.srIn) {
       throw new Error(`sample rate ${sampleRate}: this stream started at ${this.resampler.srIn} Hz (reset() first)`);
     }
-    const y = this.resampler.push(pcm);
+    const y = this.resampler.pushView(pcm); // copied into the feature stream's buffer
     this.samplesIn += pcm.length;
     this.samplesOut += y.length;
     const { features, rms, k } = this.features.push(y);

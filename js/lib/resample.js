@@ -99,6 +99,7 @@ export class StreamResampler {
     this.tapsAt = 16;
     this.baseAt = this.tapsAt + up * nTaps * 8;
     this.outAt = (this.baseAt + up * 4 + 15) & ~15;
+    this.outBuf = new Float32Array(OUT_BATCH);
     this.inAt = this.outAt + OUT_BATCH * 4;
     this.capIn = 0;
     this._capacity(1 << 16);
@@ -116,6 +117,7 @@ export class StreamResampler {
     this.in64 = new Float64Array(mem.buffer, this.inAt, this.capIn);
     this.out32 = new Float32Array(mem.buffer, this.outAt, OUT_BATCH);
   }
+
 
   reset() {
     const k0 = this.fir ? this.fir.k0 : 0;
@@ -136,6 +138,11 @@ export class StreamResampler {
 
   /** The output samples whose inputs have all arrived (Float32Array). */
   push(x) {
+    return this.fir && this.wasm ? this._wasmPush(x).slice() : this.pushView(x);
+  }
+
+  /** push(), but the result may be a view that the next call overwrites (no allocation). */
+  pushView(x) {
     if (!this.fir) return Float32Array.from(x);
     if (this.wasm) return this._wasmPush(x);
     if (this.fill + x.length > this.buf.length) {
@@ -156,7 +163,8 @@ export class StreamResampler {
     if (!this.fir) return new Float32Array(0);
     const { up, down } = this.fir;
     const total = Math.floor((2 * this.nIn * up + down) / (2 * down)); // round(n * up / down)
-    const y = this._emit(total);
+    if (this.wasm) this.in64.fill(0, this.fill, this.fill + this.fir.nTaps + 2); // the signal ends
+    const y = this._emit(total).slice();
     this.reset();
     return y;
   }
@@ -166,30 +174,33 @@ export class StreamResampler {
     this._capacity(this.fill + x.length + nTaps + 2);
     this.in64.set(x, this.fill);
     this.fill += x.length;
-    this.in64.fill(0, this.fill, this.fill + nTaps + 2); // what the last outputs read past the end
     this.nIn += x.length;
-    return this._emit(Math.max(0, Math.ceil(((this.nIn - k0) * up) / down)));
+    return this._wasmEmit(Math.max(0, Math.ceil(((this.nIn - k0) * up) / down)));
   }
 
+  // outputs [nOut, upto) as a view of this.outBuf, valid until the next call; the inputs
+  // they read have all arrived, except in flush(), which zero-fills past the last one first
   _wasmEmit(upto) {
     const j0 = this.nOut;
     const { up, down, k0, nTaps } = this.fir;
-    const out = new Float32Array(upto - j0);
-    const poly = this.wasm.exports.poly;
+    if (upto - j0 > this.outBuf.length) this.outBuf = new Float32Array(upto - j0);
+    const out = this.outBuf, poly = this.wasm.exports.poly;
     for (let j = j0; j < upto; j += OUT_BATCH) {
       const j1 = Math.min(upto, j + OUT_BATCH);
       poly(this.outAt, this.inAt, this.tapsAt, this.baseAt, j, j1, up, down, k0, nTaps, this.start);
-      out.set(this.out32.subarray(0, j1 - j), j - j0);
+      out.set(j1 - j === OUT_BATCH ? this.out32 : this.out32.subarray(0, j1 - j), j - j0);
     }
     this.nOut = upto;
+    // the inputs the next outputs read start at `keep`: drop the older ones once they fill
+    // half the buffer (one move now and then instead of one per push)
     const keep = Math.floor(upto / up) * down - k0;
     const drop = keep - this.start;
-    if (drop > 0) {
-      this.in64.copyWithin(0, drop, this.fill + nTaps + 2);
+    if (drop > 0 && 2 * this.fill > this.capIn) {
+      this.in64.copyWithin(0, drop, this.fill);
       this.fill -= drop;
       this.start = keep;
     }
-    return out;
+    return out.subarray(0, upto - j0);
   }
 
   _emit(upto) {
