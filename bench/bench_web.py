@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_web.py
 
 Serves js/ and the shared speech clips from a temporary folder (``python -m http.server``)
-and runs tests/browser/web_check.mjs's ``bench`` task in Debian's chromium. Prints one line
+and runs bench/web_bench.mjs's ``bench`` task in Debian's chromium. Prints one line
 per figure:
 
 - offline real-time factor: a whole clip in one ``push`` on the page's main thread (one
@@ -11,6 +11,14 @@ per figure:
   renderer processes' utime + stime from /proc, 10 ms ticks) and in wall time (best of 3);
 - the AudioWorklet's real-time factor: jfk at 48 kHz, 4 times over, rendered through an
   OfflineAudioContext (the worklet's audio thread, one core), render time against audio;
+  then 16 times over: the difference is the worklet warm (each OfflineAudioContext gets a
+  fresh worklet scope, whose code starts cold);
+- real time: the AudioWorklet in a running AudioContext at 48 kHz, fed by a looping
+  AudioBufferSource (128-sample render quanta) for LIVE_S seconds: Chromium's own underrun
+  count (``AudioContext.playbackStats``: the audible glitches; headless Chromium plays into
+  a null sink that keeps real time and counts them) by second, and each process() call's
+  time (Date.now in the worklet: 1 ms steps) against the 2.67 ms quantum; the same for an
+  empty worklet (the machine's floor) and the peers' worklets;
 - streaming: the clip pushed in 128-sample render quanta at its own rate (and jfk at 48 kHz,
   a browser's usual rate); CPU ms per 40 ms frame over all pushes, the wall time of the push
   that completes a frame (features, network, post-processing), and quanta whose push took
@@ -48,10 +56,10 @@ import soundfile as sf
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("AVALIPS_SHARED", ROOT.parent / "shared"))
 SPEECH = SHARED / "data" / "speech"
-BROWSER = ROOT / "tests" / "browser"
 JS = ROOT / "js"
 CLIPS = ("jfk", "english", "arctic_a0009")
 LIVE_RATE = 48000  # a browser's usual AudioContext rate: 128 samples are 2.67 ms
+LIVE_S = 20  # seconds of each real-time run
 
 
 def _serve(www: Path) -> tuple[subprocess.Popen, str]:
@@ -157,14 +165,16 @@ def main() -> int:
         try:
             load = os.getloadavg()[0]
             run = subprocess.run(
-                ["node", "web_check.mjs", url, "bench", tmp],
-                cwd=BROWSER,
+                ["node", str(ROOT / "bench" / "web_bench.mjs"), url, "bench", tmp],
+                cwd=ROOT,
                 capture_output=True,
                 text=True,
                 timeout=900,
                 env={
                     **os.environ,
                     "CLIPS": json.dumps([*CLIPS, f"{CLIPS[0]}@48k"]),
+                    "LIVE_CLIP": f"{CLIPS[0]}@48k",
+                    "LIVE_S": str(LIVE_S),
                     "HEADAUDIO": "1" if peers["headaudio"] else "",
                     "WLIPSYNC": "1" if peers["wlipsync"] else "",
                 },
@@ -200,6 +210,14 @@ def main() -> int:
         f"({w['seconds'] * 1000 / w['renderMs']:.1f}x wall), {w['frames']} frames; "
         f"{w['over']} of {w['quanta']} quanta over their budget, longest {w['maxMs']:.2f} ms"
     )
+    wl = result["workletLong"]
+    warm = (wl["seconds"] - w["seconds"]) / max(wl["cpuS"] - w["cpuS"], 0.01)
+    print(
+        f"AudioWorklet, 4x longer ({wl['seconds']:.0f} s): {wl['seconds'] / wl['cpuS']:.1f}x real "
+        f"time in CPU time ({wl['seconds'] * 1000 / wl['renderMs']:.1f}x wall); the extra "
+        f"{wl['seconds'] - w['seconds']:.0f} s alone (the worklet's code compiled and warm): "
+        f"{warm:.1f}x in CPU time"
+    )
     e = result["emptyWorklet"]
     print(
         f"floor: an empty AudioWorklet the same way: {e['seconds'] / max(e['cpuS'], 0.01):.1f}x "
@@ -229,6 +247,31 @@ def main() -> int:
             f"({w['seconds'] * 1000 / w['renderMs']:.1f}x wall), {w['messages']} results; "
             f"wlipsync-single.js {size / 1e3:.1f} KB (worklet and WebAssembly inlined) + a profile"
         )
+    for kind, r in result["realtime"].items():
+        label = {
+            "avalips": "avalips-web",
+            "empty": "an empty AudioWorklet (the floor)",
+            "headaudio": "peer @met4citizen/headaudio",
+            "wlipsync": "peer wlipsync",
+        }[kind]
+        line = (
+            f"real time, {label} (AudioContext {r['sampleRate']} Hz, {r['clip']} looping, "
+            f"{r['seconds']} s, load {r['load']:.1f}): {r['underrunEvents']} underruns "
+            f"(Chromium's playbackStats: {r['underrunS'] * 1000:.0f} ms of "
+            f"{r['totalS']:.1f} s played; by second {r['underrunsBySecond']}); audio clock "
+            f"{r['audioS']:.2f} s in {r['wallS']:.2f} s wall; latency base "
+            f"{r['baseLatency'] * 1000:.1f} ms, output {r['outputLatency'] * 1000:.1f} ms"
+        )
+        q = r.get("worklet")
+        if q:
+            over3 = sum(q["hist"][3:])
+            line += (
+                f"; process() calls: {q['quanta']}, {q['over']} over the "
+                f"{128 / r['sampleRate'] * 1000:.2f} ms quantum (Date.now: {over3} took >= 3 ms), "
+                f"longest {q['maxMs']:.0f} ms, {q['totalMs'] / max(q['quanta'], 1) * 1000:.0f} us "
+                f"mean; ms histogram {q['hist']}"
+            )
+        print(line)
     c = result["cold"]
     print(
         f"cold start: import + fetch + parse model {c['loadMs']:.0f} ms, first frame "

@@ -65,6 +65,8 @@ export class LipSync {
   flush(): Frame[];
   /** Start a new stream at frame 0. */
   reset(): void;
+  /** Build the resampler for input at `sampleRate` now instead of in the first push. */
+  prepare(sampleRate: number): void;
 }
 
 export function parseModel(buffer: ArrayBuffer | ArrayBufferView, where?: string): Model;
@@ -118,6 +120,8 @@ export class StreamResampler {
   constructor(srIn: number, srOut?: number);
   readonly delayMs: number;
   push(x: Float32Array): Float32Array;
+  /** push(), but the result may be a view that the next call overwrites (no allocation). */
+  pushView(x: Float32Array): Float32Array;
   flush(): Float32Array;
   reset(): void;
 }

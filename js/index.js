@@ -51,18 +51,20 @@ export async function createLipSync(options = {}) {
  */
 export async function createLipSyncNode(context, options = {}) {
   const { model, onframe = null, ...rest } = options;
-  const bytes = await loadModelBytes(model);
-  const info = parseModel(bytes.slice(0), "model"); // names and shapes for this thread
+  // parsed here, not on the audio thread: the worklet gets the tensors ready to use, so that
+  // creating the node does not hold up the context's rendering (the float16 decode of the
+  // weights is ~0.1 s of cold code)
+  const parsed = await loadModel(model);
   await context.audioWorklet.addModule(WORKLET_URL);
   const node = new AudioWorkletNode(context, "avalips-lipsync", {
     numberOfInputs: 1,
     numberOfOutputs: 1,
     outputChannelCount: [1],
-    processorOptions: { model: bytes, options: rest },
+    processorOptions: { model: parsed, options: rest },
   });
   node.connect(context.destination);
   node.onprocessorerror = (e) => console.error(`avalips-web worklet failed: ${e.message || e.type}`);
-  const probe = new LipSync(info, rest); // the stream's names, without running it
+  const probe = new LipSync(parsed, rest); // the stream's names, without running it
   const handle = {
     node,
     shapes: probe.shapes,

@@ -9,9 +9,14 @@ class AvalipsLipSync extends AudioWorkletProcessor {
   constructor(options) {
     super();
     const { model, options: opts } = options.processorOptions;
-    this.lips = new LipSync(parseModel(model, "model"), { ...opts, sampleRate });
+    // a parsed model (createLipSyncNode), or the file's bytes
+    const parsed = model && model.tensors ? model : parseModel(model, "model");
+    this.lips = new LipSync(parsed, { ...opts, sampleRate });
+    this.lips.prepare(sampleRate); // the resampler now, not in the first process() call
     this.mono = new Float32Array(128);
-    this.stats = { quanta: 0, maxMs: 0, totalMs: 0, over: 0 };
+    // per process() call: count, longest, total, over the quantum's duration, and how many took
+    // 0, 1, ... 9, >= 10 ms (Date.now steps where the scope has no performance.now)
+    this.stats = { quanta: 0, maxMs: 0, totalMs: 0, over: 0, hist: new Array(11).fill(0) };
     this.budgetMs = (128 / sampleRate) * 1000;
     this.port.onmessage = (ev) => this.message(ev.data);
   }
@@ -61,6 +66,7 @@ class AvalipsLipSync extends AudioWorkletProcessor {
     s.totalMs += ms;
     if (ms > s.maxMs) s.maxMs = ms;
     if (ms > this.budgetMs) s.over++;
+    s.hist[Math.min(10, Math.floor(ms))]++;
     this.send(frames);
     return true;
   }

@@ -59,8 +59,16 @@ export class LipSync {
     return out;
   }
 
+  /** Make the resampler for input at sampleRate now (else the first push makes it). */
+  prepare(sampleRate) {
+    if (!this.resampler && !(this.spare && this.spare.srIn === sampleRate))
+      this.spare = new StreamResampler(sampleRate, this.rate, { wasm: this.useWasm });
+  }
+
   /** Forget everything: the next push starts a new stream at frame 0. */
   reset() {
+    // a resampler is kept for the next stream at the same rate (reset, not rebuilt)
+    if (this.resampler) this.spare = this.resampler;
     this.resampler = null;
     this.features.reset();
     this.net.reset();
@@ -94,7 +102,10 @@ export class LipSync {
       if (!Number.isFinite(pcm[i])) throw new Error("audio chunk: contains NaN or infinite samples");
     if (!this.resampler) {
       this.sampleRate = sampleRate;
-      this.resampler = new StreamResampler(sampleRate, this.rate, { wasm: this.useWasm });
+      const spare = this.spare;
+      if (spare && spare.srIn === sampleRate) spare.reset();
+      this.resampler = spare && spare.srIn === sampleRate ? spare
+        : new StreamResampler(sampleRate, this.rate, { wasm: this.useWasm });
     } else if (sampleRate !== this.resampler.srIn) {
       throw new Error(`sample rate ${sampleRate}: this stream started at ${this.resampler.srIn} Hz (reset() first)`);
     }
