@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from avalips.core.errors import AvalipsError
-from avalips.training.dataset import open_store
-from avalips.training.prepare import MANIFEST, _atomic_savez, record_path, store_config
+from avalips.training.dataset import MANIFEST, open_store, record_path
+from avalips.training.prepare import _atomic_savez, store_config
 
 
 def _store(root, speakers):

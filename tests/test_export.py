@@ -14,7 +14,8 @@ import soundfile as sf
 from avalips import AvalipsError
 from avalips.avatar import ARKIT_NAMES, read_gltf, visemes_to_arkit
 from avalips.runtime import export
-from avalips.runtime.inference import Animation, animate
+from avalips.runtime.animation import Animation
+from avalips.runtime.inference import animate
 
 ROOT = Path(__file__).resolve().parents[1]
 

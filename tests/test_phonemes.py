@@ -9,7 +9,7 @@ import types
 import numpy as np
 import pytest
 
-from avalips.core import phonemes
+from avalips.cli.visemes import cli_visemes
 from avalips.core.errors import AvalipsError
 from avalips.core.phonemes import (
     PHONES,
@@ -160,9 +160,9 @@ def test_bad_maps_are_refused_with_the_file_and_fault(tmp_path):
 
 
 def test_cli_list_and_show(capsys):
-    assert phonemes.cli_visemes(types.SimpleNamespace(visemes_command="list")) == 0
+    assert cli_visemes(types.SimpleNamespace(visemes_command="list")) == 0
     out = capsys.readouterr().out
     assert "oculus15" in out and "neti13" in out and "(default)" in out
-    assert phonemes.cli_visemes(types.SimpleNamespace(visemes_command="show", name="oculus15")) == 0
+    assert cli_visemes(types.SimpleNamespace(visemes_command="show", name="oculus15")) == 0
     out = capsys.readouterr().out
     assert "15 classes" in out and "bilabial stop" in out

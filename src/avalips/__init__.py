@@ -22,7 +22,11 @@ __all__ = ["AvalipsError", "animate", "Streamer", "Animation", "__version__"]
 
 def __getattr__(name: str):
     # The inference stack is imported on first use so `import avalips` stays light.
-    if name in ("animate", "Streamer", "Animation", "BatchedStreamer"):
+    if name == "Animation":
+        from avalips.runtime.animation import Animation
+
+        return Animation
+    if name in ("animate", "Streamer", "BatchedStreamer"):
         from avalips.runtime import inference
 
         return getattr(inference, name)

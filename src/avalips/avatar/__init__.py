@@ -17,7 +17,13 @@ from avalips.avatar.core import (
     vertex_normals,
 )
 from avalips.avatar.gltf import read_gltf, write_glb
-from avalips.avatar.load import DEFAULT_AVATAR, default_avatar_path, landmarks_path, load_avatar
+from avalips.avatar.load import (
+    DEFAULT_AVATAR,
+    as_avatar,
+    default_avatar_path,
+    landmarks_path,
+    load_avatar,
+)
 from avalips.avatar.recipe import (
     ARKIT_NAMES,
     DEFAULT_RECIPE,
@@ -38,6 +44,7 @@ __all__ = [
     "RIGID_LANDMARKS",
     "Recipe",
     "SILENCE_TARGET",
+    "as_avatar",
     "blend",
     "default_avatar_path",
     "g",

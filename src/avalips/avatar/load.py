@@ -43,6 +43,12 @@ def landmarks_path(path: Path) -> Path:
     )
 
 
+def as_avatar(avatar) -> Avatar:
+    """``avatar`` itself when it is already loaded, else :func:`load_avatar` of the path or
+    packaged name."""
+    return load_avatar(avatar) if isinstance(avatar, (str, Path)) else avatar
+
+
 def load_avatar(path_or_name: str | Path = DEFAULT_AVATAR, *, recipe=None) -> Avatar:
     """Load a .glb/.gltf, an OBJ folder (or its neutral.obj), or "default".
 

@@ -1,7 +1,8 @@
 """The `avalips` command line: a thin layer over the package's functions.
 
 Each subcommand's arguments are declared here; its work is `cli_<name>(args)` in the module
-that owns it, imported only when that command runs (so `--help` stays fast and light).
+that owns it, imported by name only when that command runs (so `--help` and the cold start of
+`avalips animate` stay light): the one import in the package made by name, not by statement.
 """
 
 from __future__ import annotations
@@ -202,7 +203,7 @@ COMMANDS = {
     "prepare": ("avalips.training.prepare", "corpus → training records", _add_prepare),
     "train": ("avalips.training.train", "train a model on prepared records", _add_train),
     "eval": ("avalips.training.evaluate", "evaluate a model and the baselines", _add_eval),
-    "visemes": ("avalips.core.phonemes", "viseme maps: list, show, derive", _add_visemes),
+    "visemes": ("avalips.cli.visemes", "viseme maps: list, show, derive", _add_visemes),
     "export-onnx": (
         "avalips.network.onnx_export",
         "export the streaming step to ONNX",
@@ -228,6 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _handler(args: argparse.Namespace) -> tuple[str, str]:
+    """The module and the function that run a parsed command (imported when it runs)."""
+    if args.command == "eval" and args.voices:
+        return "avalips.training.voices", "cli_voices"  # voices builds on evaluate
+    return COMMANDS[args.command][0], "cli_" + args.command.replace("-", "_")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -238,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognised arguments: {' '.join(extra)}")
     if args.command == "train":
         args.overrides = list(args.overrides) + extra
-    module_name = COMMANDS[args.command][0]
+    module_name, function = _handler(args)
     previous = _exit_on_terminate()
     try:
         try:
@@ -248,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise
             print(f"avalips {args.command}: not built yet in this version", file=sys.stderr)
             return 2
-        handler = getattr(module, "cli_" + args.command.replace("-", "_"))
+        handler = getattr(module, function)
         return int(handler(args) or 0)
     except AvalipsError as exc:
         print(f"avalips {args.command}: error: {exc}", file=sys.stderr)

@@ -369,7 +369,7 @@ def _pyav_open(path: Path) -> tuple[int, Iterator[np.ndarray]]:
     return int(rate), _pyav_blocks(path, container, stream, int(rate))
 
 
-def _declared_seconds(container, stream) -> float | None:
+def declared_seconds(container, stream) -> float | None:
     """The audio's duration as the file's header states it (the stream's, else the
     container's), or None where it states none."""
     if stream.duration is not None and stream.time_base is not None:
@@ -383,7 +383,7 @@ def _pyav_blocks(path: Path, container, stream, rate: int) -> Iterator[np.ndarra
     import av
 
     with container:
-        declared = _declared_seconds(container, stream)
+        declared = declared_seconds(container, stream)
         n = 0
         try:
             for frame in container.decode(stream):
@@ -470,7 +470,7 @@ class FeatureStream:
         # the clip); it is preallocated and grows only for a chunk larger than any before
         self._buf = np.zeros(2 * WINDOW, np.float32)
         self._fill = HISTORY
-        self._work = _Workspace()
+        self._work = Workspace()
         self._total = 0
         self._flushed = False
         self.frames_emitted = 0
@@ -482,19 +482,19 @@ class FeatureStream:
 
     def push(self, x: np.ndarray) -> np.ndarray:
         """Add samples (any count, even 0); ``[k, 65]`` features of the frames now complete."""
-        return self._compute(self.push_job(x))
+        return self.compute(self.push_job(x))
 
     def flush(self) -> np.ndarray:
         """``[k, 65]`` features of the frames left, zero-padded past the end of the signal."""
-        return self._compute(self.flush_job())
+        return self.compute(self.flush_job())
 
     def push_job(self, x: np.ndarray) -> tuple[np.ndarray, int]:
         """:meth:`push` without the arithmetic: ``(samples, k)``, the windows of the ``k``
         frames now complete (a copy) for :func:`frames_features`, which gives what ``push``
         would have returned. For computing the features elsewhere (another process)."""
-        return self._push_job(check_samples(x, "audio chunk"))
+        return self.push_job_checked(check_samples(x, "audio chunk"))
 
-    def _push_job(self, x: np.ndarray) -> tuple[np.ndarray, int]:
+    def push_job_checked(self, x: np.ndarray) -> tuple[np.ndarray, int]:
         """:meth:`push_job` of samples already checked (1-D float32, finite)."""
         if self._flushed:
             raise RuntimeError("FeatureStream.push after flush: call reset() first")
@@ -537,7 +537,9 @@ class FeatureStream:
         self.frames_emitted = upto
         return samples, k
 
-    def _compute(self, job: tuple[np.ndarray, int]) -> np.ndarray:
+    def compute(self, job: tuple[np.ndarray, int]) -> np.ndarray:
+        """``[k, 65]`` features of a job of :meth:`push_job` (what :meth:`push` returns),
+        :attr:`last_rms` set to its frames' window RMS."""
         if job[1] == 0:  # most pushes of a live stream complete no frame
             self.last_rms = _NO_RMS
             return _NO_FEATURES
@@ -551,7 +553,7 @@ _NO_RMS = np.zeros(0, np.float32)
 _NO_RMS.flags.writeable = False
 
 
-class _Workspace:
+class Workspace:
     """FFT input and output buffers of :func:`frames_features`, kept by a stream between
     calls (the input's zero padding past the window stays zero)."""
 
@@ -583,7 +585,7 @@ def _padded(x: np.ndarray, t: int) -> np.ndarray:
 
 
 def frames_features(
-    padded: np.ndarray, t: int, work: _Workspace | None = None
+    padded: np.ndarray, t: int, work: Workspace | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Features ``[t, 65]`` and window RMS ``[t]`` of the ``t`` windows
     ``padded[j*HOP : j*HOP + WINDOW]`` (the jobs of :meth:`FeatureStream.push_job`)."""
@@ -593,7 +595,7 @@ def frames_features(
     raw = padded[: (t - 1) * HOP + WINDOW].astype(np.float64)
     rms = _window_rms(raw, t)
     windows = _frames_view(raw, t, WINDOW, HOP)
-    block, spec = (work or _Workspace()).get(min(t, _BLOCK_FRAMES))
+    block, spec = (work or Workspace()).get(min(t, _BLOCK_FRAMES))
     for i in range(0, t, _BLOCK_FRAMES):
         w = windows[i : i + _BLOCK_FRAMES]
         e = block[: len(w)]
@@ -612,12 +614,12 @@ def _preemphasise(windows: np.ndarray, out: np.ndarray) -> None:
 
 
 def frames_features_many(
-    jobs: list[tuple[np.ndarray, int]], work: _Workspace | None = None
+    jobs: list[tuple[np.ndarray, int]], work: Workspace | None = None
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """:func:`frames_features` of each job (the jobs of many streams), their FFTs and filter
     sums batched across jobs: a live stream's one frame costs what it costs in a file."""
     out_all = np.empty((sum(k for _, k in jobs), FEATURE_DIM), np.float32)
-    block, spec = (work or _Workspace()).get(min(len(out_all), _BLOCK_FRAMES))
+    block, spec = (work or Workspace()).get(min(len(out_all), _BLOCK_FRAMES))
     rms_all, views = [], []
     for samples, k in jobs:
         raw = samples[: (k - 1) * HOP + WINDOW].astype(np.float64) if k else samples

@@ -26,6 +26,7 @@ import numpy as np
 
 from avalips.core import streamnorm
 from avalips.core.errors import AvalipsError
+from avalips.core.threads import thread_pool
 from avalips.network.checkpoint import BN_EPS, Checkpoint, load_checkpoint
 
 State = tuple  # (conv_0, ..., conv_{L-1}, h, c) float32 arrays
@@ -39,7 +40,6 @@ def _conv_pool():
     (``AVALIPS_ENGINE_THREADS=1`` keeps the engine to one thread)."""
     if (os.cpu_count() or 1) < 2 or os.environ.get("AVALIPS_ENGINE_THREADS") == "1":
         return None
-    from avalips.runtime.parallel import thread_pool
 
     return thread_pool("avalips-conv")
 

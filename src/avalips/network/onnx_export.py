@@ -25,6 +25,7 @@ import warnings
 from pathlib import Path
 
 from avalips.core.errors import check_output, require, write_error
+from avalips.core.streamnorm import step_torch
 from avalips.core.timebase import FPS
 from avalips.network.checkpoint import Checkpoint, load_checkpoint
 
@@ -69,7 +70,6 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
             if sn is None:
                 alpha, new_state = self.net.step(x, state)
                 return (alpha, *new_state)
-            from avalips.core.streamnorm import step_torch
 
             k, stats = state[-2], state[-1] + self.prior
             x, k, stats = step_torch(sn, x, k, stats)

@@ -1,4 +1,5 @@
-"""Write an :class:`~avalips.runtime.inference.Animation` in the formats engines and tools import.
+"""Write an :class:`~avalips.runtime.animation.Animation` in the formats engines and tools
+import.
 
 =============  ==================  ==========================================================
 format         suffix              what
@@ -48,8 +49,11 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.core import errors
+from avalips.avatar import ARKIT_NAMES, load_avatar, visemes_to_arkit, write_glb
+from avalips.core import audio, errors
 from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import load_viseme_map
+from avalips.core.timebase import SAMPLE_RATE
 
 FORMATS = ("json", "csv", "arkit-csv", "glb", "rhubarb-tsv", "rhubarb-json")
 JSON_FORMAT = "avalips.animation"
@@ -190,39 +194,6 @@ def to_json(anim) -> str:
     return json.dumps(doc, separators=(",", ":")) + "\n"
 
 
-def load_json(path):
-    """An Animation from its JSON (as :func:`to_json` writes it), validated."""
-    from avalips.runtime.inference import Animation
-
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except OSError as exc:
-        raise AvalipsError(f"{path}: cannot read ({exc.strerror})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise AvalipsError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != JSON_FORMAT:
-        raise AvalipsError(f"{path}: not an avalips animation (format is not '{JSON_FORMAT}')")
-    if doc.get("version", 0) > JSON_VERSION:
-        raise AvalipsError(f"{path}: animation version {doc['version']} is newer than this avalips")
-    shapes = doc.get("shapes")
-    try:
-        weights = np.asarray(doc.get("weights"), dtype=np.float32).reshape(-1, len(shapes))
-    except (TypeError, ValueError):
-        raise AvalipsError(f"{path}: 'weights' is not a frames x shapes table") from None
-    return Animation(
-        weights=weights,
-        shapes=list(shapes),
-        fps=int(doc.get("fps", 25)),
-        start_s=float(doc.get("start_s", 0.0)),
-        viseme_set=doc.get("viseme_set", ""),
-        classes=tuple(doc.get("classes", ())),
-        lookahead_ms=int(doc.get("lookahead_ms", 130)),
-        model_info=dict(doc.get("model", {})),
-        source=dict(doc.get("source", {})),
-    )
-
-
 def to_csv(anim) -> str:
     """``time_s`` and one column per shape; one row per frame."""
     buf = io.StringIO()
@@ -238,8 +209,6 @@ def to_csv(anim) -> str:
 
 def arkit_weights(anim) -> tuple[list[str], np.ndarray]:
     """(ARKit's 52 names, ``[T, 52]``): the visemes expanded through the ARKit recipe."""
-    from avalips.avatar import visemes_to_arkit
-
     cols = [i for i, s in enumerate(anim.shapes) if not s.endswith("_sil")]
     return visemes_to_arkit(anim.weights[:, cols], [anim.shapes[i] for i in cols])
 
@@ -304,7 +273,6 @@ def rhubarb_shapes(anim) -> list[str]:
         raise AvalipsError("animation does not record its viseme classes (needed for Rhubarb)")
     if anim.viseme_set == "oculus15" and set(classes) == set(RHUBARB_OCULUS):
         return [RHUBARB_OCULUS[c] for c in classes]
-    from avalips.core.phonemes import load_viseme_map
 
     vm = load_viseme_map(anim.viseme_set)
     votes = [collections.Counter() for _ in classes]
@@ -407,8 +375,6 @@ def _glb_bytes(doc: dict, blob: bytes) -> bytes:
 
 def _arkit_canonical(target: str) -> tuple[str, float] | None:
     """ARKit name a target realises (ICT's ``_L``/``_R`` sides and halves included)."""
-    from avalips.avatar import ARKIT_NAMES
-
     if target in ARKIT_NAMES:
         return target, 1.0
     for suffix, side in (("_L", "Left"), ("_R", "Right")):
@@ -454,8 +420,6 @@ def animated_glb(anim, avatar) -> bytes:
     if source and Path(source).suffix.lower() == ".glb" and Path(source).is_file():
         doc, blob = _read_glb(Path(source))
     else:
-        from avalips.avatar import write_glb
-
         with tempfile.TemporaryDirectory() as tmp:
             write_glb(Path(tmp) / "avatar.glb", avatar.meshes)
             doc, blob = _read_glb(Path(tmp) / "avatar.glb")
@@ -568,8 +532,6 @@ def _save_glb(anim, path: Path, avatar, audio_path, wav: Path | None) -> None:
     if avatar is None:
         avatar = anim.avatar
     if avatar is None or isinstance(avatar, (str, Path)):
-        from avalips.avatar import load_avatar
-
         avatar = load_avatar(avatar or "default")
     data = animated_glb(anim, avatar)
     tmp_wav = None
@@ -589,15 +551,12 @@ def _write_wav_tmp(audio_path: Path, wav: Path) -> str:
     """The source audio (25 kHz mono, streamed chunk by chunk) in a temp file beside ``wav``."""
     import soundfile
 
-    from avalips.core.audio import iter_audio
-    from avalips.core.timebase import SAMPLE_RATE
-
     tmp = errors.temp_beside(wav)
     try:
         with soundfile.SoundFile(
             tmp, "w", samplerate=SAMPLE_RATE, channels=1, subtype="PCM_16", format="WAV"
         ) as f:
-            for chunk in iter_audio(audio_path):
+            for chunk in audio.iter_audio(audio_path):
                 f.write(chunk)
         os.chmod(tmp, errors.output_mode())
     except BaseException:

@@ -26,15 +26,34 @@ import sys
 import threading
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
+from avalips.avatar import load_avatar
+from avalips.core import streamnorm
+from avalips.core.audio import (
+    FeatureStream,
+    StreamResampler,
+    Workspace,
+    declared_seconds,
+    frames_features,
+    frames_features_many,
+    iter_audio,
+    sample_path,
+)
 from avalips.core.errors import AvalipsError, require
-from avalips.core.timebase import FPS, HOP, LOOKAHEAD, LOOKAHEAD_MS, SAMPLE_RATE, frame_time
+from avalips.core.phonemes import load_viseme_map
+from avalips.core.threads import thread_pool
+from avalips.core.timebase import HOP, LOOKAHEAD, SAMPLE_RATE, frame_time
+from avalips.network.checkpoint import load_checkpoint
+from avalips.network.engine import Engine
+from avalips.runtime import export
+from avalips.runtime.animation import Animation
+from avalips.runtime.parallel import SLOTS, feature_worker
 from avalips.runtime.postprocess import SILENCE_GATE_DB, PostProcess
 
 ENGINES = ("numpy", "torch")
@@ -72,77 +91,6 @@ class Latency:
         return self.lookahead_ms + self.buffering_ms + self.compute_ms
 
 
-@dataclass
-class Animation:
-    """Viseme weights of a clip: ``weights [T, K]`` float32 in [0, 1], row ``t`` at time
-    ``start_s + t / fps``, column ``k`` driving morph target ``shapes[k]``.
-
-    ``classes`` are the viseme set's classes (``classes[0]`` silence); ``shapes`` are the
-    avatar's targets for classes 1..N in class order, preceded by the silence target
-    (``viseme_sil``, receiving alpha_0) when the avatar has one. ``model_info`` is
-    ``{"name", "sha256"}``; ``source`` ``{"audio", "duration_s", "sample_rate"}``.
-    """
-
-    weights: np.ndarray
-    shapes: list[str]
-    fps: int = FPS
-    start_s: float = 0.0
-    viseme_set: str = "oculus15"
-    classes: tuple[str, ...] = ()
-    lookahead_ms: int = LOOKAHEAD_MS
-    model_info: dict[str, str] = field(default_factory=dict)
-    source: dict[str, Any] = field(default_factory=dict)
-    avatar: Any = field(default=None, repr=False)  # the Avatar it was made for (glb export)
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.weights.shape[0])
-
-    @property
-    def times(self) -> np.ndarray:
-        """``[T]`` seconds of each row."""
-        return self.start_s + np.arange(self.n_frames) / self.fps
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.source.get("duration_s") or self.n_frames / self.fps)
-
-    def alpha(self) -> np.ndarray:
-        """``[T, N+1]`` weights of every class (alpha_0 rebuilt when no shape carries it)."""
-        n = len(self.classes)
-        if n == 0:
-            raise AvalipsError("animation does not record its viseme classes")
-        if len(self.shapes) == n:
-            return self.weights.astype(np.float32)
-        if len(self.shapes) != n - 1:
-            raise AvalipsError(f"animation has {len(self.shapes)} shapes for {n} classes")
-        rest = np.clip(1.0 - self.weights.sum(axis=1, keepdims=True), 0.0, 1.0)
-        return np.concatenate([rest, self.weights], axis=1).astype(np.float32)
-
-    def save(
-        self, path, format: str | None = None, avatar=None, audio=None, audio_out=None
-    ) -> Path:
-        """Write to ``path`` in ``format`` (default: from the suffix; see
-        :mod:`avalips.runtime.export`).
-
-        ``avatar`` (an Avatar or name) and ``audio`` (source file) are used by the ``glb``
-        format; they default to what the animation was made from. ``glb`` writes the audio
-        to ``audio_out`` (default ``<path>.wav``, e.g. ``talk.glb.wav``).
-        """
-        from avalips.runtime import export
-
-        return export.save(
-            self, path, format=format, avatar=avatar, audio_path=audio, audio_out=audio_out
-        )
-
-    @classmethod
-    def load(cls, path) -> Animation:
-        """Read an animation JSON written by :meth:`save`."""
-        from avalips.runtime import export
-
-        return export.load_json(path)
-
-
 # --------------------------------------------------------------------------- the pipeline
 
 
@@ -164,8 +112,6 @@ class _TorchEngine:
 
     def _norm(self, raw: np.ndarray, sn_state=None, step: bool = False):
         """Raw features → (the network's inputs as torch, the stream normalisation's state)."""
-        from avalips.core import streamnorm
-
         x = ((raw - self.mean) / self.std).astype(np.float32)
         if self.sn is not None:
             if step:
@@ -175,8 +121,6 @@ class _TorchEngine:
         return self.torch.from_numpy(x), sn_state
 
     def _sn_init(self, batch: int) -> tuple:
-        from avalips.core import streamnorm
-
         return () if self.sn is None else streamnorm.init_state(len(self.mean), batch)
 
     def run(self, raw: np.ndarray) -> np.ndarray:
@@ -238,14 +182,10 @@ class _Runtime:
     """A loaded model, engine and avatar: what every stream of one configuration shares."""
 
     def __init__(self, model, avatar, viseme_set, engine) -> None:
-        from avalips.network.checkpoint import load_checkpoint
-
         self.ckpt = load_checkpoint(model)
         self.viseme_map = _viseme_map(self.ckpt.viseme_map)
         self.classes = tuple(self.viseme_map.classes)
         if viseme_set is not None and viseme_set != self.viseme_map.name:
-            from avalips.core.phonemes import load_viseme_map
-
             load_viseme_map(viseme_set)  # an unknown name or a bad file says so first
             raise AvalipsError(
                 f"viseme set '{viseme_set}': model '{self.ckpt.name}' predicts the classes of "
@@ -315,8 +255,6 @@ def _make_engine(ckpt, engine):
     if not isinstance(engine, str):
         return engine  # an object with run / init_state / step (tests, custom engines)
     if engine == "numpy":
-        from avalips.network.engine import Engine
-
         return Engine(ckpt)
     if engine == "torch":
         return _TorchEngine(ckpt)
@@ -326,7 +264,6 @@ def _make_engine(ckpt, engine):
 def _load_avatar(avatar):
     if avatar is None or not isinstance(avatar, (str, Path)):
         return avatar
-    from avalips.avatar import load_avatar
 
     return load_avatar(avatar)
 
@@ -397,8 +334,6 @@ class _Stream:
     """
 
     def __init__(self, rt: _Runtime, sample_rate: int, post: dict) -> None:
-        from avalips.core.audio import FeatureStream
-
         self.rt = rt
         self.sample_rate = sample_rate
         self._post_args = post
@@ -407,8 +342,6 @@ class _Stream:
         self.reset()
 
     def reset(self) -> None:
-        from avalips.core.audio import StreamResampler
-
         self.resampler = (
             StreamResampler(self.sample_rate) if self.sample_rate != SAMPLE_RATE else None
         )
@@ -438,7 +371,7 @@ class _Stream:
     def analyse(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Features ``[k, 65]`` and window RMS ``[k]`` of the frames ``x`` completes."""
         # the chunk was checked (_check_chunk), and what the resampler makes of it is finite
-        feats = self.features._compute(self.features._push_job(self.resample(x)))
+        feats = self.features.compute(self.features.push_job_checked(self.resample(x)))
         return feats, self.features.last_rms
 
     def end_jobs(self) -> list[tuple[np.ndarray, int]]:
@@ -455,8 +388,6 @@ class _Stream:
 
     def analyse_end(self) -> tuple[np.ndarray, np.ndarray]:
         """Features and RMS of every frame left at the end of the signal."""
-        from avalips.core.audio import frames_features
-
         parts = [frames_features(*job) for job in self.end_jobs()]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
@@ -556,8 +487,6 @@ def animate(
     rt = _runtime(model, avatar, viseme_set, engine)
     post = _post_args(rt, smoothing_ms, silence_gate_db, gains)
     if isinstance(audio, (str, Path)):
-        from avalips.core.audio import iter_audio
-
         path = Path(audio)
         chunks: Iterable[np.ndarray] = iter_audio(path, chunk_seconds=chunk_seconds)
         stream = _Stream(rt, SAMPLE_RATE, post)  # iter_audio resampled with the same stream
@@ -610,7 +539,6 @@ def _feature_worker(seconds: float | None):
     there is none to have."""
     if seconds is not None and seconds < WORKER_SECONDS:
         return None
-    from avalips.runtime.parallel import feature_worker
 
     return feature_worker()
 
@@ -629,14 +557,12 @@ def _pipeline_worker(stream: _Stream, chunks: Iterable[np.ndarray], bar, worker)
     piece's windows (:meth:`audio.FeatureStream.push_job`) into a slot and runs the network
     on the oldest piece whenever every slot is full. Pieces are computed in order, so the
     result is the sequential one, bit for bit."""
-    from avalips.runtime.parallel import SLOTS
-
     weights: list[np.ndarray] = []
     step = max(1, int(PIPELINE_SECONDS * stream.sample_rate))
     for chunk in chunks:
         for i in range(0, len(chunk), step):
             piece = chunk[i : i + step]
-            job = stream.features._push_job(stream.resample(piece))  # checked by the decoder
+            job = stream.features.push_job_checked(stream.resample(piece))  # checked by the decoder
             if len(worker) == SLOTS:
                 weights.append(stream.run(*worker.result()))
             worker.submit(*job)
@@ -681,8 +607,6 @@ def _pipeline_thread(stream: _Stream, chunks: Iterable[np.ndarray], bar) -> list
 
 def _analysis_pool():
     """The worker thread of :func:`_pipeline_thread`."""
-    from avalips.runtime.parallel import thread_pool
-
     return thread_pool("avalips-analysis")
 
 
@@ -709,13 +633,12 @@ def _duration(path: Path) -> float | None:
         import av  # the [video] extra: without it the file fails to decode anyway
     except ImportError:
         return None
-    from avalips.core.audio import _declared_seconds
 
     try:
         with av.open(str(path)) as container:
             if not container.streams.audio:
                 return None
-            return _declared_seconds(container, container.streams.audio[0])
+            return declared_seconds(container, container.streams.audio[0])
     except Exception:
         return None
 
@@ -979,9 +902,8 @@ class BatchedStreamer:
         self._state = None  # batched engine state, one row per slot
         self._rows = 0
         self._next_id = 0
-        from avalips.core.audio import _Workspace
 
-        self._work = _Workspace()  # the FFT buffers of the batched features
+        self._work = Workspace()  # the FFT buffers of the batched features
 
     @property
     def shapes(self) -> list[str]:
@@ -1010,15 +932,13 @@ class BatchedStreamer:
         """Add a chunk of stream ``sid`` (resampled now); its frames come out of the next
         :meth:`step`, which computes the features of every stream's new frames at once."""
         stream = self._get(sid)
-        job = stream.features._push_job(stream.resample(_check_chunk(chunk)))
+        job = stream.features.push_job_checked(stream.resample(_check_chunk(chunk)))
         if job[1]:
             self._pending[sid].append(job)
 
     def _features(self, jobs: dict[int, list]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """``{stream id: feature jobs}`` (never an empty list) → ``{stream id: (features,
         rms)}``, the FFTs of all streams batched."""
-        from avalips.core.audio import frames_features_many
-
         flat = [job for parts in jobs.values() for job in parts]
         results = iter(frames_features_many(flat, self._work))
         out = {}
@@ -1108,9 +1028,6 @@ def _parse_gains(items: Iterable[str]) -> dict[str, float]:
 
 def cli_animate(args) -> int:
     """``avalips animate [AUDIO] -o OUT``: animate a file (default: the packaged sample)."""
-    from avalips.core.audio import sample_path
-    from avalips.runtime import export
-
     audio = Path(args.audio) if args.audio else sample_path()
     out = Path(args.output) if args.output else Path(audio.stem + ".json")
     fmt = export.resolve_format(out, args.format)  # fail on a bad format before any work

@@ -29,7 +29,7 @@ import warnings
 
 import numpy as np
 
-from avalips.core.audio import FEATURE_DIM, _Workspace, frames_features
+from avalips.core.audio import FEATURE_DIM, Workspace, frames_features
 from avalips.core.timebase import HOP, WINDOW
 
 JOB_FRAMES = 128  # frames per job at most (a 4 s piece is 100 or 101)
@@ -46,7 +46,7 @@ def _serve(conn, parent_end, samples_buf, out_buf) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     samples = np.frombuffer(samples_buf, np.float32).reshape(SLOTS, _MAX_SAMPLES)
     out = np.frombuffer(out_buf, np.float32).reshape(SLOTS, JOB_FRAMES, _OUT_COLS)
-    work = _Workspace()
+    work = Workspace()
     while True:
         try:
             job = conn.recv()
@@ -182,26 +182,11 @@ def feature_worker() -> FeatureWorker | None:
     return worker
 
 
-_POOLS: dict = {}  # name -> the one-thread executor of that name
-
-
-def thread_pool(name: str):
-    """A one-thread executor of this process by ``name`` (made on first use), for the
-    overlapping stages of the engine and the pipeline."""
-    pool = _POOLS.get(name)
-    if pool is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = _POOLS.setdefault(name, ThreadPoolExecutor(1, thread_name_prefix=name))
-    return pool
-
-
 def _forget_in_child() -> None:
     """In a process forked from this one (a prefork server's worker, a multiprocessing
-    child): the worker and its lock are the parent's, and the thread pools have no thread
-    (work sent to them would never run), so start afresh."""
+    child): the worker and its lock are the parent's, so start afresh (core.threads forgets
+    its thread pools likewise)."""
     global _WORKER, _WORKER_LOCK
-    _POOLS.clear()
     if _WORKER is not None:
         # multiprocessing lists it among this process's children: left there, this
         # process's exit would terminate and join the parent's worker

@@ -21,8 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.avatar import load_avatar
+from avalips.avatar.core import head_mesh_index
+from avalips.core.audio import load_audio
 from avalips.core.errors import AvalipsError, check_output, require, write_error
 from avalips.core.timebase import FPS
+from avalips.runtime import inference
 
 SKIN = (0.80, 0.58, 0.47)  # linear RGB of a mesh that carries no colour of its own
 TEETH = (0.90, 0.87, 0.80)
@@ -133,8 +137,6 @@ def landmark_mesh_index(avatar) -> int:
     """The mesh that carries (or should carry) the landmarks: the avatar's own choice when it
     is annotated, else its head by the loader's rule (`avatar.head_mesh_index`: the largest
     mesh with morph targets, not an eye)."""
-    from avalips.avatar.core import head_mesh_index
-
     if getattr(avatar, "landmark_indices", None) is not None:
         return int(avatar.landmark_mesh)
     return head_mesh_index(avatar.meshes)
@@ -440,8 +442,6 @@ def write_video(
         if isinstance(audio, np.ndarray):
             samples = np.asarray(audio, dtype=np.float32).reshape(-1)
         else:
-            from avalips.core.audio import load_audio
-
             samples = load_audio(audio, sample_rate=AUDIO_RATE)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
     n = 0
@@ -605,8 +605,6 @@ def _sheet_frames(spec: str, n: int, count: int = 8) -> list[int]:
 def cli_render(args) -> int:
     """``avalips render``: an animation JSON (``--weights``) or an audio file through the model,
     rendered on the avatar to H.264 with the audio muxed in, optionally a contact sheet."""
-    from avalips.avatar import load_avatar
-
     # Outputs first, so a typo fails before the model or the renderer runs.
     if Path(args.output).suffix.lower() not in VIDEO_FORMATS:
         raise AvalipsError(f"{args.output}: video must end in {', '.join(VIDEO_FORMATS)}")
@@ -620,14 +618,7 @@ def cli_render(args) -> int:
     if args.weights:
         names, weights, fps = _read_animation(args.weights)
     elif args.audio:
-        try:
-            from avalips.runtime.inference import animate
-        except ImportError:
-            raise AvalipsError(
-                "rendering from audio needs avalips.runtime.inference, which this build lacks; "
-                "render an animation JSON instead: avalips render --weights anim.json -o out.mp4"
-            ) from None
-        anim = animate(args.audio, model=args.model, avatar=args.avatar)
+        anim = inference.animate(args.audio, model=args.model, avatar=args.avatar)
         names, weights, fps = list(anim.shapes), np.asarray(anim.weights), int(anim.fps)
     else:
         raise AvalipsError("give an AUDIO file to animate, or --weights anim.json")

@@ -49,6 +49,7 @@ import numpy as np
 
 from avalips.core.errors import AvalipsError, require
 from avalips.core.timebase import FPS, LOOKAHEAD_MS
+from avalips.runtime import inference
 
 log = logging.getLogger("avalips.server")
 
@@ -472,8 +473,6 @@ def _resolve(results: list) -> None:
 
 def _load_batched(model: str, avatar: str, n: int):
     """``n`` BatchedStreamers and a probe Streamer of one model and avatar (loaded once)."""
-    from avalips.runtime import inference
-
     probe = inference.Streamer(sample_rate=16_000, model=model, avatar=avatar)
     return [inference.BatchedStreamer(model=model, avatar=avatar) for _ in range(n)], probe
 
@@ -484,15 +483,11 @@ def default_streamer_factory(model: str = "default", avatar: str = "default") ->
     inference caches the loaded runtime per configuration, so each session's Streamer
     costs only its own stream state.
     """
-    from avalips.runtime import inference
-
     inference.Streamer(sample_rate=16_000, model=model, avatar=avatar)
     return functools.partial(_make_streamer, model, avatar)
 
 
 def _make_streamer(model: str, avatar: str, sample_rate: int):
-    from avalips.runtime import inference
-
     return inference.Streamer(sample_rate=sample_rate, model=model, avatar=avatar)
 
 

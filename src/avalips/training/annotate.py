@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.avatar import landmarks_path, load_avatar
 from avalips.core.errors import AvalipsError, check_output, require, write_atomic
+from avalips.core.phonemes import load_viseme_map, viseme_map_names
 from avalips.runtime.render import (
     Renderer,
     contact_sheet,
@@ -23,6 +25,7 @@ from avalips.runtime.render import (
     landmark_mesh_index,
     save_png,
 )
+from avalips.training.landmarks import predictor_path
 
 ANNOTATION_SIZE = 1024  # render size for dlib: the face fills ~600 px, well above its 80 px window
 RIGID_LANDMARKS = (0, 16, 28, 31, 35, 36, 39, 42, 45)  # ICT-FaceKit's nine, DESIGN step 6
@@ -61,7 +64,6 @@ def detect_landmarks(image: np.ndarray) -> np.ndarray | None:
     """``[68, 2]`` float64 dlib landmarks (pixels, y down) of the largest face in ``image
     [H, W, 3]`` uint8, or None when the detector finds no face (tried at upsample 0 and 1)."""
     dlib = require("dlib", "prepare")
-    from avalips.training.landmarks import predictor_path
 
     gray = np.ascontiguousarray(
         np.rint(image.astype(np.float32) @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
@@ -160,8 +162,6 @@ def write_landmarks(path: str | os.PathLike, indices: np.ndarray, mesh_name: str
 
 def supported_viseme_sets(avatar) -> dict[str, list[str]]:
     """``{viseme map name: missing classes}`` for every registered map (empty list: supported)."""
-    from avalips.core.phonemes import load_viseme_map, viseme_map_names
-
     return {n: avatar.missing_shapes(load_viseme_map(n)) for n in viseme_map_names()}
 
 
@@ -169,8 +169,6 @@ def viseme_grid(avatar, viseme_set: str = "oculus15", *, size: int = 320) -> np.
     """A labelled PNG-ready grid ``[H, W, 3]`` uint8: the neutral face, then each viseme class
     of ``viseme_set`` at weight 1 (the others 0), framed closer than a video so the mouth
     shows."""
-    from avalips.core.phonemes import load_viseme_map
-
     vm = load_viseme_map(viseme_set)
     shapes = avatar.viseme_shape_names(vm)
     frames, labels = [], []
@@ -189,8 +187,6 @@ def viseme_grid(avatar, viseme_set: str = "oculus15", *, size: int = 320) -> np.
 
 
 def _inspect(args) -> int:
-    from avalips.avatar import load_avatar
-
     out = args.output or f"{Path(str(args.avatar)).name.rsplit('.', 1)[0]}_visemes.png"
     check_output(out)
     avatar = load_avatar(args.avatar)
@@ -231,8 +227,6 @@ def landmarks_output(avatar, output: str | os.PathLike | None = None) -> Path:
     an avatar file (``<avatar>.landmarks.json``, which `load_avatar` then reads); for an
     avatar shipped inside the package (read-only where it is installed) the current folder,
     ``./<name>.landmarks.json``."""
-    from avalips.avatar import landmarks_path
-
     if output:
         return Path(output)
     source = Path(avatar.source) if avatar.source else None
@@ -245,8 +239,6 @@ def landmarks_output(avatar, output: str | os.PathLike | None = None) -> Path:
 
 
 def _annotate(args) -> int:
-    from avalips.avatar import load_avatar
-
     avatar = load_avatar(args.avatar)
     out = check_output(landmarks_output(avatar, args.output))
     png = Path(args.png) if args.png else out.with_name(out.name.removesuffix(".json") + ".png")

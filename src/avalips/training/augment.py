@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.core.audio import features, load_audio
 from avalips.core.errors import AvalipsError, install_hint
-from avalips.core.timebase import SAMPLE_RATE
+from avalips.core.timebase import SAMPLE_RATE, n_frames
 
 N_FFT = 1024
 STFT_HOP = 256
@@ -548,8 +549,6 @@ def _copy_arrays(u, y: np.ndarray, factor: float) -> dict:
     """The fields of ``u`` that change with the perturbed audio ``y``: the features, and
     after a speed ``factor`` != 1 the targets, validity and classes at the new frame times;
     otherwise the features cut or edge-padded to ``u``'s frame count."""
-    from avalips.core.audio import features
-
     feats = features(y).astype(np.float32)
     if factor != 1.0:
         tg, va, cl = resample_frames(u, factor, len(feats))
@@ -578,8 +577,6 @@ def _frames_of(u):
 def _chain_copies(job) -> tuple[list[dict] | None, list[str]]:
     """The chain copies of one utterance: ``([changed fields], [descriptions])``, ``(None,
     [])`` when its audio cannot be read. Runs in a worker process or in the caller's."""
-    from avalips.core.audio import load_audio
-
     u, (seed, kinds, probs, ranges, n) = job
     try:
         x = load_audio(u.source)
@@ -657,8 +654,6 @@ class Augmenter:
     def prepare(self, train: list, progress: bool = False, workers: int = 1) -> None:
         """Compute (or read from the cache) every utterance's copies; ``workers`` > 1 computes
         the chains in that many processes (the same numbers: each copy has its own seed)."""
-        from avalips.core.audio import load_audio
-
         tqdm = __import__("tqdm").tqdm
         rng = np.random.default_rng(self.cfg.seed + 7)
         kinds = self.kinds()
@@ -716,9 +711,6 @@ class Augmenter:
         return dataclasses.replace(u, **_copy_arrays(u, y, 1.0))
 
     def _silence_clips(self, train, rng) -> list:
-        from avalips.core.audio import features
-        from avalips.core.timebase import n_frames
-
         if self.rest_target is None:
             raise AvalipsError("silence augmentation needs the rest target")
         n = max(1, len(train) // 20)

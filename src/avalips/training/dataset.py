@@ -14,9 +14,19 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.core import timebase
+from avalips.core.audio import FEATURE_DIM
 from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import PHONES
 
+STORE_FORMAT = "avalips.prepared"
+STORE_VERSION = 1
+MANIFEST = "manifest.jsonl"
 _ARRAYS = ("features", "landmarks", "valid", "phones")
+
+
+def record_path(out: str | Path, speaker: str, uid: str) -> Path:
+    return Path(out) / "records" / speaker / f"{uid}.npz"
 
 
 @dataclass
@@ -120,8 +130,6 @@ class Store:
 
 def open_store(path: str | Path, *, workers: int = 4) -> Store:
     """Load the store at ``path``: every ``ok`` utterance of its manifest, in manifest order."""
-    from avalips.training.prepare import MANIFEST, STORE_VERSION
-
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise AvalipsError(f"{path}: not a prepared store (a file, not a folder)")
@@ -132,7 +140,7 @@ def open_store(path: str | Path, *, workers: int = 4) -> Store:
         raise AvalipsError(f"{path}: not a prepared store (no {Path(exc.filename).name})") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise AvalipsError(f"{path}: not a readable prepared store ({exc})") from None
-    if not isinstance(config, dict) or config.get("format") != "avalips.prepared":
+    if not isinstance(config, dict) or config.get("format") != STORE_FORMAT:
         raise AvalipsError(f"{path}/store.json: not a prepared store's description")
     version = config.get("version")
     if not isinstance(version, int) or version < 1:
@@ -145,9 +153,62 @@ def open_store(path: str | Path, *, workers: int = 4) -> Store:
     try:
         manifest = [json.loads(line) for line in lines if line.strip()]
         ok = [r for r in manifest if r["status"] == "ok"]
-        files = [path / "records" / r["speaker"] / f"{r['id']}.npz" for r in ok]
+        files = [record_path(path, r["speaker"], r["id"]) for r in ok]
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise AvalipsError(f"{path}/{MANIFEST}: corrupt manifest ({exc!r})") from None
     with ThreadPoolExecutor(workers) as pool:
         records = list(pool.map(load_record, files))
     return Store(path, config, manifest, records)
+
+
+def record_meta(record) -> dict:
+    """A record's ``meta`` as a dict (the store keeps it as a JSON string)."""
+    meta = getattr(record, "meta", None)
+    if isinstance(meta, (str, bytes)):
+        try:
+            meta = json.loads(meta)
+        except ValueError:
+            return {}
+    if hasattr(meta, "item") and not isinstance(meta, dict):  # a 0-d numpy array
+        return record_meta(type("R", (), {"meta": meta.item()}))
+    return meta if isinstance(meta, dict) else {}
+
+
+def record_source(record, kind: str = "audio") -> str | None:
+    """The path of a record's source audio (or ``kind="video"``), where the store names it."""
+    src = record_meta(record).get("source")
+    if isinstance(src, dict):
+        return src.get(kind) or src.get("video")
+    return src if isinstance(src, str) else None
+
+
+def check_store(store, prepared, avatar=None) -> None:
+    """Refuse a store whose records were made with another configuration than this code's, or
+    (where the store names one) for another avatar than ``avatar``."""
+    info = getattr(store, "config", None) or getattr(store, "info", None)
+    if not isinstance(info, dict):
+        path = Path(prepared) / "store.json"
+        info = json.loads(path.read_text()) if path.exists() else {}
+    tb = info.get("timebase") or {}
+    for key in ("sample_rate", "fps", "hop", "window", "lookahead_ms"):
+        if key in tb and int(tb[key]) != int(getattr(timebase, key.upper())):
+            raise AvalipsError(
+                f"{prepared}: records were made with {key} {tb[key]}, this avalips uses "
+                f"{getattr(timebase, key.upper())}: prepare them again"
+            )
+    dim = (info.get("features") or {}).get("dim")
+    if dim is not None and int(dim) != FEATURE_DIM:
+        raise AvalipsError(
+            f"{prepared}: records carry {dim} features per frame, this avalips uses "
+            f"{FEATURE_DIM}: another feature configuration, prepare them again"
+        )
+    phones = info.get("phones")
+    if phones is not None:
+        if tuple(phones) != tuple(PHONES):
+            raise AvalipsError(f"{prepared}: records use another phone set than this avalips")
+    made_for = info.get("avatar")
+    if made_for and avatar is not None and made_for.get("sha256") != avatar.sha256:
+        raise AvalipsError(
+            f"{prepared}: records were made for avatar '{made_for.get('name')}', "
+            f"not '{avatar.name}': prepare them again or train with that avatar"
+        )

@@ -24,7 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.avatar import as_avatar
+from avalips.avatar.core import project
+from avalips.avatar.recipe import ARKIT_NAMES, arkit_delta
 from avalips.core.errors import AvalipsError, check_output, write_atomic
+from avalips.core.phonemes import PHONES, VisemeMap, load_viseme_map
+from avalips.training.dataset import check_store, open_store
+from avalips.training.targets import make_targets
 
 MOUTH = np.arange(48, 68)
 EYE_OUTER = (36, 45)
@@ -74,8 +80,6 @@ def nnls(
 def phone_shapes(records, P0: np.ndarray, normalisation: str = "rest", align: str = "rigid"):
     """Per-frame mouth shapes ``[F, 40]`` (fraction of IOD, relative to ``P0``), their phone
     ids ``[F]``, and the same in avatar units relative to ``P0`` (``[F, 20, 2]``)."""
-    from avalips.training.targets import make_targets
-
     records = list(records)
     targets, _ = make_targets(records, P0, normalisation=normalisation, subset=align)
     shapes, phones, deltas = [], [], []
@@ -132,8 +136,6 @@ def derive_map(
     Returns ``(VisemeMap, info)``; ``info`` holds frames per phone and the class mean shapes
     (avatar units, relative to ``P0``, ``[20, 2]`` each) for the shape fit.
     """
-    from avalips.core.phonemes import PHONES, VisemeMap, load_viseme_map
-
     if n_classes < 3:
         raise AvalipsError(
             f"--classes {n_classes}: need at least 3 (silence, a vowel, a consonant)"
@@ -208,9 +210,6 @@ def derive_map(
 
 def _arkit_basis(avatar):
     """ARKit names the avatar has, and their projected landmark deltas ``[K, 68, 2]``."""
-    from avalips.avatar.core import project
-    from avalips.avatar.recipe import ARKIT_NAMES, arkit_delta
-
     mesh = avatar.meshes[avatar.landmark_mesh]
     idx = avatar.landmark_vertices()
     names, basis = [], []
@@ -246,8 +245,6 @@ def fit_class_shapes(avatar, class_means: dict, classes: tuple) -> tuple[dict, d
 
 def recipe_projection(avatar, vmap, shapes: dict) -> np.ndarray:
     """``P [N+1, 68, 2]`` for a map whose classes are ARKit mixes: ``Pr(B_0 + Σ w_i D_i)``."""
-    from avalips.avatar.core import project
-
     names, basis = _arkit_basis(avatar)
     P0 = project(avatar.shape_positions(avatar.silence_target), avatar.landmark_vertices())
     out = [P0]
@@ -266,22 +263,18 @@ def recipe_projection(avatar, vmap, shapes: dict) -> np.ndarray:
 
 
 def neutral_projection(avatar) -> np.ndarray:
-    from avalips.avatar.core import project
-
     return project(avatar.shape_positions(avatar.silence_target), avatar.landmark_vertices())
 
 
 def derive(prepared, output, n_classes: int = 12, avatar="default", store=None) -> dict:
     """Derive a map from a prepared store and write it (with class shapes) to ``output``."""
-    from avalips.training.train import _avatar, _open_store, check_store
-
     out = check_output(output)
     if n_classes < 3:
         raise AvalipsError(
             f"--classes {n_classes}: need at least 3 (silence, a vowel, a consonant)"
         )
-    av = _avatar(avatar)
-    store = store or _open_store(prepared)
+    av = as_avatar(avatar)
+    store = store or open_store(prepared)
     check_store(store, prepared, av)
     P0 = neutral_projection(av)
     try:

@@ -22,9 +22,19 @@ from pathlib import Path
 
 import numpy as np
 
-from avalips.core.errors import AvalipsError, write_error
+from avalips.avatar import as_avatar
+from avalips.core.audio import features, frame_rms, load_audio
+from avalips.core.errors import AvalipsError, require, write_error
+from avalips.core.phonemes import VisemeMap
 from avalips.core.streamnorm import network_inputs
 from avalips.core.timebase import HOP, WINDOW
+from avalips.network.checkpoint import DEFAULT_MODEL_DIR, load_checkpoint
+from avalips.network.engine import Engine
+from avalips.runtime.render import AUDIO_RATE, Renderer, write_video
+from avalips.training import augment
+from avalips.training.dataset import open_store, record_source
+from avalips.training.targets import make_targets
+from avalips.training.train import projection_for, read_log, split_ids
 
 MOUTH = np.arange(48, 68)
 EYE_OUTER = (36, 45)
@@ -144,18 +154,14 @@ def loudness(features: np.ndarray) -> np.ndarray:
 
 def frame_loudness(item_or_audio) -> np.ndarray:
     """Frame RMS ``[T]``: ``audio.frame_rms`` of the audio where it can be read."""
-    from avalips.core.audio import frame_rms
-
     return frame_rms(item_or_audio)
 
 
 def _items(store, ckpt_or_training: dict, vmap, P, normalisation, align, limit=0):
-    from avalips.training.train import _record_source
 
     records = list(store.records)
     if limit:
         records = records[:limit]
-    from avalips.training.targets import make_targets
 
     targets, norms = make_targets(records, P[0], normalisation=normalisation, subset=align)
     items = {}
@@ -171,8 +177,8 @@ def _items(store, ckpt_or_training: dict, vmap, P, normalisation, align, limit=0
             valid=valid,
             classes=vmap.phone_ids_to_classes(np.asarray(r.phones)).astype(np.int64),
             rms=loudness(feats),
-            source=_record_source(r),
-            video=_record_source(r, "video"),
+            source=record_source(r),
+            video=record_source(r, "video"),
             landmarks_px=np.asarray(r.landmarks),
         )
     return items, norms
@@ -205,7 +211,7 @@ def model_alpha(net, ckpt, features: np.ndarray):
     return alpha[0].numpy().astype(np.float64), cls
 
 
-def _load_net(ckpt):
+def load_net(ckpt):
     from avalips.network.model import AvalipsNet
 
     net = AvalipsNet.from_checkpoint(ckpt)
@@ -215,8 +221,6 @@ def _load_net(ckpt):
 
 def resolve_model(path) -> tuple[object, Path | None]:
     """A checkpoint name/folder or a run folder → (Checkpoint, folder holding its log or None)."""
-    from avalips.network.checkpoint import DEFAULT_MODEL_DIR, load_checkpoint
-
     if str(path) == "default":
         return load_checkpoint("default"), DEFAULT_MODEL_DIR
     p = Path(path)
@@ -231,8 +235,6 @@ def _log_of(folder: Path | None):
         return None
     for name in ("log.csv", "training_log.csv"):
         if (folder / name).exists():
-            from avalips.training.train import read_log
-
             return read_log(folder / name)
     return None
 
@@ -288,18 +290,16 @@ def evaluate(
     Returns ``{"methods": [MethodResult], "items", "ids", "P", "still", "floor", "latency",
     "ckpt", "logs", "perturbed", "norms", "train_ids", "store"}``.
     """
-    from avalips.training.train import _avatar, _open_store, projection_for, split_ids
-
     ckpt, folder = resolve_model(model)
     vmap = _vmap(ckpt)
-    av = _avatar(avatar)
+    av = as_avatar(avatar)
     tr = ckpt.training or {}
     P = np.asarray(projection_for(av, vmap, tr.get("viseme_shapes")), np.float64)
     if prepared is None:
         prepared = tr.get("prepared")
         if not prepared:
             raise AvalipsError("no prepared store given and the model does not name one")
-    store = store or _open_store(prepared)
+    store = store or open_store(prepared)
     items, norms = _items(
         store, tr, vmap, P, tr.get("normalisation", "rest"), tr.get("align", "rigid"), limit
     )
@@ -357,7 +357,7 @@ def evaluate(
     logs = {}
     nets = []
     for mk, mf, _kind in models:
-        net = _load_net(mk)
+        net = load_net(mk)
         nets.append(net)
         preds, correct, total = {}, 0, 0
         for i in ids:
@@ -380,7 +380,7 @@ def evaluate(
         kind="reference",
     )
     methods.append(floor)
-    perturbed = _perturbed(nets[0], ckpt, items, ids, P) if perturb else {}
+    perturbed = perturbed_errors(nets[0], ckpt, items, ids, P) if perturb else {}
     return {
         "methods": methods,
         "items": items,
@@ -424,8 +424,6 @@ def _regularisation_lines(result: dict) -> list[str]:
 
 
 def _vmap(ckpt):
-    from avalips.core.phonemes import VisemeMap
-
     vm = ckpt.viseme_map
     return vm if isinstance(vm, VisemeMap) else VisemeMap.from_dict(vm)
 
@@ -455,8 +453,6 @@ def latency(net, ckpt, frames: int = 200) -> dict:
     """The model's lookahead + measured compute per frame: the median over ``frames`` steps of
     the engine that inference runs (the numpy engine, batch 1), so a busy machine's stalls do
     not masquerade as compute. ``net`` is unused (kept for callers)."""
-    from avalips.network.engine import Engine
-
     engine = Engine(ckpt)
     x = np.zeros((1, ckpt.config.n_features), np.float32)
     state = engine.init_state(1)
@@ -485,12 +481,9 @@ PERTURBATIONS = {
 }
 
 
-def _perturbed(net, ckpt, items, ids, P, perturbations=None) -> dict:
+def perturbed_errors(net, ckpt, items, ids, P, perturbations=None) -> dict:
     """Lip error of the model on the split played back perturbed (audio read from the source);
     ``perturbations`` ``{label: (augment.perturb kind, amount)}``, default PERTURBATIONS."""
-    from avalips.core.audio import features, load_audio
-    from avalips.training import augment
-
     out = {}
     audio = {}
     for i in ids:
@@ -563,10 +556,6 @@ def summary_dict(result: dict) -> dict:
 
 
 def cli_eval(args) -> int:
-    if getattr(args, "voices", False):
-        from avalips.training.voices import cli_voices
-
-        return cli_voices(args)
     compare = list(getattr(args, "compare", None) or [])
     if args.report and Path(args.report).exists() and not Path(args.report).is_dir():
         raise AvalipsError(f"--report {args.report}: is a file, expected a folder")
@@ -676,7 +665,7 @@ def _video_note(n: int) -> str:
     )
 
 
-def _plt():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -689,7 +678,7 @@ def _plot_curves(result: dict, path: Path) -> bool:
     logs = {k: v for k, v in result["logs"].items() if v}
     if not logs:
         return False
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     for (label, rows), color in zip(logs.items(), ("C0", "C1", "C2", "C3"), strict=False):
         ep = [r["epoch"] for r in rows]
@@ -707,7 +696,7 @@ def _plot_curves(result: dict, path: Path) -> bool:
 
 
 def _plot_per_utterance(result: dict, path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     methods = result["methods"]
     model = next(m for m in methods if m.kind == "model")
     per = model.per_utterance()
@@ -735,20 +724,16 @@ def _draw_points(img: np.ndarray, pts: np.ndarray, color=(0, 255, 0)) -> None:
 
 def side_by_side_video(result: dict, path: Path, n: int = 3) -> Path:
     """A few test utterances: the video frame with its landmarks | the avatar from the model."""
-    from avalips.runtime.render import Renderer, write_video
-
     av = require_av()
     items, ids = result["items"], result["ids"]
     ckpt = result["ckpt"]
-    net = _load_net(ckpt)
+    net = load_net(ckpt)
     vmap = result["vmap"]
     avatar = result["avatar"]
     names = avatar.viseme_shape_names(vmap)
     sil = avatar.silence_target
     chosen = ids[:: max(1, len(ids) // n)][:n]
     frames, audio = [], []
-    from avalips.core.audio import load_audio
-    from avalips.runtime.render import AUDIO_RATE
 
     with Renderer(avatar, size=288) as r:
         for uid in chosen:
@@ -783,15 +768,11 @@ def side_by_side_video(result: dict, path: Path, n: int = 3) -> Path:
 
 
 def require_av():
-    from avalips.core.errors import require
-
     return require("av", "render")
 
 
 def _bundled_compare(model) -> list:
     """Ablation checkpoints shipped inside a model folder (``<model>/ablations/*``)."""
-    from avalips.network.checkpoint import DEFAULT_MODEL_DIR
-
     folder = DEFAULT_MODEL_DIR if str(model) == "default" else Path(model)
     abl = folder / "ablations"
     if not abl.is_dir():

@@ -60,12 +60,10 @@ from avalips.training.align import (
     phones_per_frame,
 )
 from avalips.training.corpus import Utterance, Word, load_corpus
-from avalips.training.landmarks import MIN_VALID_FRACTION, track_video, video_fps
+from avalips.training.dataset import MANIFEST, STORE_FORMAT, STORE_VERSION, load_record, record_path
+from avalips.training.landmarks import MIN_VALID_FRACTION, iter_gray_frames, track_video, video_fps
 
-STORE_FORMAT = "avalips.prepared"
-STORE_VERSION = 1
 MAX_FRAME_MISMATCH = 2  # audio vs video frames; more means the two do not belong together
-MANIFEST = "manifest.jsonl"
 JOURNAL = "manifest.partial.jsonl"
 _TOOLS = ("avalips", "numpy", "av", "dlib-bin", "pocketsphinx", "soxr", "soundfile")
 
@@ -129,10 +127,6 @@ def _atomic_savez(path: Path, **arrays) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-def record_path(out: str | Path, speaker: str, uid: str) -> Path:
-    return Path(out) / "records" / speaker / f"{uid}.npz"
 
 
 def _row(utt: Utterance, status: str, reason: str = "", **extra) -> dict:
@@ -550,13 +544,9 @@ def write_report(
 ) -> list[Path]:
     """PNGs for up to ``n`` prepared utterances: a video frame with its 68 landmarks, the
     mouth opening over time and the phone/word timeline."""
-    from avalips.training.dataset import load_record
-
     mpl = require("matplotlib", "train")
     mpl.use("Agg")
     import matplotlib.pyplot as plt
-
-    from avalips.training.landmarks import iter_gray_frames
 
     report_dir = Path(report_dir)
     report_dir.mkdir(parents=True, exist_ok=True)
@@ -664,4 +654,4 @@ def cli_prepare(args) -> int:
 
 
 __all__ = ["prepare_corpus", "prepare_utterance", "summarize", "alignment_quality",
-           "write_report", "cli_prepare", "record_path", "store_config", "Word"]  # fmt: skip
+           "write_report", "cli_prepare", "store_config", "Word"]  # fmt: skip

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from avalips.core.errors import AvalipsError
+from avalips.core.procrustes import RIGID_LANDMARKS, align
 from avalips.core.timebase import HOP_MS
 
 NORMALISATIONS = ("rest", "mean", "none")
@@ -59,8 +60,6 @@ def align_to_avatar(
 
     ``neutral [68, 2]`` is ``Pr(B_0)`` (y up). Invalid (NaN) frames stay NaN.
     """
-    from avalips.core.procrustes import RIGID_LANDMARKS, align
-
     if subset not in ALIGN_SUBSETS:
         raise AvalipsError(f"alignment subset '{subset}' is not one of {', '.join(ALIGN_SUBSETS)}")
     flipped = np.asarray(landmarks_px, dtype=np.float64) * np.array([1.0, -1.0])

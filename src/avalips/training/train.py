@@ -28,11 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.avatar import as_avatar
+from avalips.core.audio import FEATURE_DIM
 from avalips.core.errors import AvalipsError, require
+from avalips.core.phonemes import load_viseme_map
 from avalips.core.streamnorm import apply_torch as stream_norm_torch
 from avalips.core.streamnorm import parse as parse_stream_norm
 from avalips.core.timebase import FPS, HOP_MS, LOOKAHEAD_MS
-from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets
+from avalips.network.checkpoint import ModelConfig, load_checkpoint, save_checkpoint
+from avalips.training.augment import Augmenter
+from avalips.training.dataset import check_store, open_store, record_meta, record_source
+from avalips.training.derive import recipe_projection
+from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets, rest_mask
 
 MOUTH = slice(48, 68)  # 0-based mouth landmarks of the 68-point markup
 EYE_OUTER = (36, 45)  # outer eye corners, for the inter-ocular distance
@@ -112,8 +119,6 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def model_config(self, n_classes: int):
-        from avalips.network.model import ModelConfig
-
         return ModelConfig(
             conv_layers=self.conv_layers,
             kernel_size=self.kernel_size,
@@ -295,7 +300,7 @@ def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Uttera
                 targets=np.nan_to_num(t),
                 valid=valid,
                 classes=vmap.phone_ids_to_classes(np.asarray(r.phones)).astype(np.int64),
-                source=_record_source(r),
+                source=record_source(r),
                 extra={k: meta[k] for k in ("corpus_split", "gender", "age") if k in meta},
                 corpus=record_corpus(r),
                 video=r.id in targets,
@@ -403,74 +408,12 @@ def draw_weights(utts: list[Utterance], cfg: TrainConfig) -> np.ndarray:
     return p / p.sum()
 
 
-def record_meta(record) -> dict:
-    """A record's ``meta`` as a dict (the store keeps it as a JSON string)."""
-    meta = getattr(record, "meta", None)
-    if isinstance(meta, (str, bytes)):
-        try:
-            meta = json.loads(meta)
-        except ValueError:
-            return {}
-    if hasattr(meta, "item") and not isinstance(meta, dict):  # a 0-d numpy array
-        return record_meta(type("R", (), {"meta": meta.item()}))
-    return meta if isinstance(meta, dict) else {}
-
-
 def rest_mask_of(u: Utterance) -> np.ndarray:
     """The rest frames (step 6) of an utterance, from its viseme classes (0 = silence)."""
-    from avalips.training.targets import rest_mask
-
     return rest_mask(np.where(u.classes == 0, 0, 1), u.valid)
 
 
-def _record_source(record, kind: str = "audio") -> str | None:
-    """The path of a record's source audio (or ``kind="video"``), where the store names it."""
-    src = record_meta(record).get("source")
-    if isinstance(src, dict):
-        return src.get(kind) or src.get("video")
-    return src if isinstance(src, str) else None
-
-
-def check_store(store, prepared, avatar=None) -> None:
-    """Refuse a store whose records were made with another configuration than this code's, or
-    (where the store names one) for another avatar than ``avatar``."""
-    from avalips.core import timebase
-    from avalips.core.audio import FEATURE_DIM
-
-    info = getattr(store, "config", None) or getattr(store, "info", None)
-    if not isinstance(info, dict):
-        path = Path(prepared) / "store.json"
-        info = json.loads(path.read_text()) if path.exists() else {}
-    tb = info.get("timebase") or {}
-    for key in ("sample_rate", "fps", "hop", "window", "lookahead_ms"):
-        if key in tb and int(tb[key]) != int(getattr(timebase, key.upper())):
-            raise AvalipsError(
-                f"{prepared}: records were made with {key} {tb[key]}, this avalips uses "
-                f"{getattr(timebase, key.upper())}: prepare them again"
-            )
-    dim = (info.get("features") or {}).get("dim")
-    if dim is not None and int(dim) != FEATURE_DIM:
-        raise AvalipsError(
-            f"{prepared}: records carry {dim} features per frame, this avalips uses "
-            f"{FEATURE_DIM}: another feature configuration, prepare them again"
-        )
-    phones = info.get("phones")
-    if phones is not None:
-        from avalips.core.phonemes import PHONES
-
-        if tuple(phones) != tuple(PHONES):
-            raise AvalipsError(f"{prepared}: records use another phone set than this avalips")
-    made_for = info.get("avatar")
-    if made_for and avatar is not None and made_for.get("sha256") != avatar.sha256:
-        raise AvalipsError(
-            f"{prepared}: records were made for avatar '{made_for.get('name')}', "
-            f"not '{avatar.name}': prepare them again or train with that avatar"
-        )
-
-
 def _check_utterances(utts: list[Utterance], split: dict, prepared) -> None:
-    from avalips.core.audio import FEATURE_DIM
-
     for u in utts:
         if u.features.ndim != 2 or u.features.shape[1] != FEATURE_DIM:
             raise AvalipsError(
@@ -610,12 +553,12 @@ def train(
 
     # --- everything that can refuse happens before the first step
     vmap = _viseme_map(viseme_set)
-    av = _avatar(avatar)
+    av = as_avatar(avatar)
     shapes = map_shapes(viseme_set)
     P = np.asarray(projection_for(av, vmap, shapes), np.float64)
     paths = list(prepared) if isinstance(prepared, (list, tuple)) else [prepared]
     stores = store if isinstance(store, (list, tuple)) else [store] if store else []
-    stores = stores or [_open_store(p) for p in paths]
+    stores = stores or [open_store(p) for p in paths]
     utts, norms = [], {}
     for st, path in zip(stores, paths, strict=False):
         check_store(st, path, av)
@@ -691,8 +634,6 @@ def train(
     augmenter = None
     singles = (cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)
     if any(singles) or cfg.augment_kinds:
-        from avalips.training.augment import Augmenter
-
         # Copies of the utterances with video only: they carry what the augmentation is for
         # (landmark targets under another voice and channel); audio-only corpora bring voices.
         video_u = [u for u in train_u if u.video]
@@ -945,8 +886,6 @@ def projection_for(avatar, vmap, shapes: dict | None = None) -> np.ndarray:
     """``P [N+1, 68, 2]`` of the avatar for the map: its own viseme shapes, or, for a derived
     map carrying per-class ``shapes`` (ARKit mixes), those mixes of the avatar's shapes."""
     if shapes and avatar.missing_shapes(vmap):
-        from avalips.training.derive import recipe_projection
-
         return recipe_projection(avatar, vmap, shapes)
     return avatar.projection(vmap)
 
@@ -962,31 +901,14 @@ def map_shapes(name_or_path) -> dict | None:
     return None
 
 
-def _avatar(avatar):
-    if isinstance(avatar, (str, Path)):
-        from avalips.avatar import load_avatar
-
-        return load_avatar(avatar)
-    return avatar
-
-
-def _open_store(prepared):
-    from avalips.training.dataset import open_store
-
-    return open_store(prepared)
-
-
 def _viseme_map(name_or_path):
     if hasattr(name_or_path, "phone_ids_to_classes"):
         return name_or_path
-    from avalips.core.phonemes import load_viseme_map
 
     return load_viseme_map(str(name_or_path))
 
 
 def _save_best(path: Path, net, model_cfg, vmap, mean, std, avatar, summary, epoch, val) -> None:
-    from avalips.network.checkpoint import save_checkpoint
-
     training = dict(summary, best_epoch=epoch, val=val)
     save_checkpoint(
         path,
@@ -1003,8 +925,6 @@ def _save_best(path: Path, net, model_cfg, vmap, mean, std, avatar, summary, epo
 def _finish(run_dir: Path, seconds: float, last_epoch: int, best_epoch: int) -> None:
     """Record the run's totals in ``summary.json`` and in the best checkpoint's training info
     (seconds accumulate over resumed sessions)."""
-    from avalips.network.checkpoint import load_checkpoint, save_checkpoint
-
     path = run_dir / "summary.json"
     before = json.loads(path.read_text()).get("train_seconds", 0.0) if path.exists() else 0.0
     summary = {

@@ -38,8 +38,26 @@ from pathlib import Path
 
 import numpy as np
 
+from avalips.avatar import load_avatar
+from avalips.core.audio import features, frame_rms, load_audio
 from avalips.core.errors import AvalipsError, write_error
+from avalips.core.phonemes import PHONES, normalize_phone
 from avalips.core.timebase import HOP, HOP_MS
+from avalips.network.engine import Engine
+from avalips.runtime.postprocess import PostProcess
+from avalips.runtime.render import (
+    Camera,
+    Renderer,
+    contact_sheet,
+    frame_camera,
+    landmark_mesh_index,
+    save_png,
+)
+from avalips.training import evaluate as ev
+from avalips.training import landmarks as lm
+from avalips.training.dataset import MANIFEST, load_record, record_path, record_source
+from avalips.training.evaluate import g_np, lip_error, loudness, pyplot, viseme_floor
+from avalips.training.targets import align_to_avatar
 
 QUIET_FRACTION = 0.2  # the share of a wild clip's valid frames that make its rest shape
 MIN_QUIET_FRAMES = 5
@@ -308,13 +326,9 @@ class _Animator:
     window RMS, through the numpy engine (equal to ``animate`` on the same audio)."""
 
     def __init__(self, ckpt):
-        from avalips.network.engine import Engine
-
         self.engine = Engine(ckpt)
 
     def __call__(self, feats: np.ndarray, rms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from avalips.runtime.postprocess import PostProcess
-
         raw = np.asarray(self.engine.run(np.asarray(feats, np.float32)), np.float64)
         return raw, np.asarray(PostProcess()(raw, _fit(rms, len(raw))), np.float64)
 
@@ -326,8 +340,6 @@ def _fit(a: np.ndarray, n: int) -> np.ndarray:
 
 def _audio(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(samples @25 kHz, features [T, 65], window RMS [T])`` of a file."""
-    from avalips.core.audio import features, frame_rms, load_audio
-
     x = load_audio(path)
     return x, features(x), frame_rms(x)
 
@@ -346,8 +358,6 @@ def _sha(path: Path) -> str:
 def wild_landmarks(path: Path, cache_dir: Path | None) -> tuple[np.ndarray, np.ndarray]:
     """``(landmarks [T, 68, 2] px, valid [T])`` of every frame (landmarks.track_video), cached
     by the file's content and the tracker's settings."""
-    from avalips.training import landmarks as lm
-
     key = f"{path.stem}-{_sha(path)[:16]}-d{lm.DETECT_EVERY}u{lm.UPSAMPLE}.npz"
     cached = cache_dir / "wild" / key if cache_dir else None
     if cached is not None and cached.exists():
@@ -366,9 +376,6 @@ def evaluate_wild_clip(
     path: Path, animator, P: np.ndarray, loud, cache_dir: Path | None, subset: str = "rigid"
 ) -> tuple[WildClip, dict]:
     """One clip of data/wild (see the module docstring); also its opening traces."""
-    from avalips.training.evaluate import g_np, lip_error, loudness, viseme_floor
-    from avalips.training.targets import align_to_avatar
-
     x, feats, rms = _audio(path)
     pts, valid = wild_landmarks(path, cache_dir)
     T = min(len(feats), len(valid))
@@ -485,7 +492,6 @@ class _Acc:
 
 def _store_rows(store: Path) -> list[dict]:
     """Manifest rows of a prepared store whose status is ok."""
-    from avalips.training.prepare import MANIFEST
 
     try:
         lines = (store / MANIFEST).read_text(encoding="utf-8").splitlines()
@@ -498,16 +504,11 @@ def _store_rows(store: Path) -> list[dict]:
 
 
 def _load(store: Path, row: dict):
-    from avalips.training.dataset import load_record
-    from avalips.training.prepare import record_path
-
     return load_record(record_path(store, row["speaker"], row["id"]))
 
 
 def _source(rec) -> str | None:
-    from avalips.training.train import _record_source
-
-    return _record_source(rec)
+    return record_source(rec)
 
 
 def _corpus_split(rec, split: dict[str, str]) -> str | None:
@@ -521,8 +522,6 @@ def so762_activity(
     """Per-speaker activity on speechocean762 and, from the store, the held-out speakers'
     ``(alpha, classes)`` pairs for agreement. With a store: its records (features, frame
     phones: speech / silence from the alignment); without: the audio and :func:`energy_vad`."""
-    from avalips.core.audio import frame_rms, load_audio
-
     info = so762_speakers(root)
     split = _read_table(root / "split")
     accs: dict[str, _Acc] = {}
@@ -673,8 +672,6 @@ def mouth_camera(avatar, margin: float = 1.5):
     """A frontal camera on the mouth: centred on the top of the box of the vertices the
     ``viseme_aa`` target moves (lips, jaw, chin), ``margin`` times the box's width across; the
     whole head when the avatar has no such target."""
-    from avalips.runtime.render import Camera, frame_camera, landmark_mesh_index
-
     cam = frame_camera(avatar)
     mesh = avatar.meshes[landmark_mesh_index(avatar)]
     delta = mesh.targets.get("viseme_aa")
@@ -695,11 +692,6 @@ def contact_sheet_tiles(
     one word; per phone of the word, the avatar at the frame nearest the phone's centre. One
     row per word. Returns the tiles, the sheet image (None when no word was found) and notes
     (words not found)."""
-    from avalips.avatar import load_avatar
-    from avalips.core.audio import features, frame_rms, load_audio
-    from avalips.core.phonemes import normalize_phone
-    from avalips.runtime.render import Renderer, contact_sheet
-
     animator = _Animator(ckpt)
     avatar = load_avatar(str(avatar_path))
     names = ["viseme_sil"] + [f"viseme_{c}" for c in vmap.classes[1:]]
@@ -751,8 +743,6 @@ def contact_sheet_tiles(
 def _phone_segments(rec, start: float, end: float) -> list[tuple[str, float]]:
     """``[(phone, centre s)]`` of the aligned phones (meta ``alignment.phones``, else runs of
     the frame phones) whose centre lies in ``[start, end)``, silence left out."""
-    from avalips.core.phonemes import PHONES
-
     phones = _intervals((rec.meta.get("alignment") or {}).get("phones"))
     if not phones:
         ids = np.asarray(rec.phones)
@@ -812,9 +802,6 @@ def evaluate_voices(
     wild clips' landmarks are kept (None: not cached); ``per_speaker``: speechocean762
     utterances per speaker (0: all 20).
     """
-    from avalips.core.audio import frame_rms, load_audio
-    from avalips.training import evaluate as ev
-
     t_start = time.perf_counter()
     shared = default_shared()
     wild = _folder(wild or shared / "data" / "wild", "--wild: the data/wild clips")
@@ -892,7 +879,7 @@ def evaluate_voices(
     activity += librispeech_activity(libri_root, animator, bar)
 
     step("perturbed playback of the s1 test split")
-    perturbed = ev._perturbed(ev._load_net(ckpt), ckpt, items, ids, P, PERTURBATIONS)
+    perturbed = ev.perturbed_errors(ev.load_net(ckpt), ckpt, items, ids, P, PERTURBATIONS)
     if not perturbed:
         notes.append("The s1 test split's source audio could not be read: no perturbation table.")
 
@@ -1204,9 +1191,7 @@ def report_markdown(res: VoicesResult, command: str = "") -> str:
 
 
 def _plot_confusion(res: VoicesResult, path: Path) -> None:
-    from avalips.training.evaluate import _plt
-
-    plt = _plt()
+    plt = pyplot()
     n = len(res.agreement)
     fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.8), squeeze=False)
     for ax, a in zip(axes[0], res.agreement, strict=True):
@@ -1238,9 +1223,7 @@ def _standardised(v) -> np.ndarray:
 
 
 def _plot_wild(res: VoicesResult, path: Path) -> None:
-    from avalips.training.evaluate import _plt
-
-    plt = _plt()
+    plt = pyplot()
     n = len(res.wild_traces)
     fig, axes = plt.subplots(n, 1, figsize=(9, 1.7 * n), squeeze=False)
     for ax, (name, tr) in zip(axes[:, 0], res.wild_traces.items(), strict=True):
@@ -1293,8 +1276,6 @@ def write_voices_report(res: VoicesResult, folder, command: str = "") -> Path:
     """``folder/voices.md`` with ``voices_confusion.png``, ``voices_wild.png``,
     ``voices_sheet.png`` and ``voices.json``; each file written whole through a rename, the
     markdown last."""
-    from avalips.runtime.render import save_png
-
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
