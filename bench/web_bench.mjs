@@ -353,6 +353,21 @@ async function setupPeers(index) {
     const { sr } = await (await fetch(`/clips/${name}.json`)).json();
     return { sr, pcm: new Float32Array(await (await fetch(`/clips/${name}.f32`)).arrayBuffer()) };
   };
+  // one OfflineAudioContext over a chunk, through the node makeNode(ctx) returns
+  window.renderChunk = async (name, makeNode) => {
+    const { sr, pcm } = await window.audio(name);
+    const ctx = new OfflineAudioContext(1, pcm.length, sr);
+    const node = await makeNode(ctx);
+    const buf = ctx.createBuffer(1, pcm.length, sr);
+    buf.copyToChannel(pcm, 0);
+    const src = ctx.createBufferSource();
+    src.buffer = buf;
+    src.connect(node);
+    src.start();
+    await ctx.startRendering();
+    await new Promise((r) => setTimeout(r, 500)); // the last messages
+    return sr;
+  };
 }
 
 async function avalipsClips(names) {
@@ -373,7 +388,7 @@ async function avalipsClips(names) {
 async function calibrateWlipsync() {
   const bytes = await (await fetch("/peers/wlipsync/dist/wlipsync.wasm")).arrayBuffer();
   const memory = new WebAssembly.Memory({ initial: 4 });
-  const { exports: ex } = await WebAssembly.instantiate(bytes, { env: { memory } });
+  const ex = (await WebAssembly.instantiate(bytes, { env: { memory } })).instance.exports;
   const settings = { targetSampleRate: 16000, sampleCount: 1024, melFilterBankChannels: 30, compareMethod: 2, useStandardization: false };
   const PER_CLASS = 32;
   const names = [...new Set(window.index.calibration.map((c) => c[3]))];
@@ -412,28 +427,13 @@ async function calibrateWlipsync() {
   return { counts: Object.fromEntries(names.map((n) => [n, found[n].length])), profile: window.profile };
 }
 
-async function renderChunk(name, makeNode) {
-  const { sr, pcm } = await window.audio(name);
-  const ctx = new OfflineAudioContext(1, pcm.length, sr);
-  const node = await makeNode(ctx);
-  const buf = ctx.createBuffer(1, pcm.length, sr);
-  buf.copyToChannel(pcm, 0);
-  const src = ctx.createBufferSource();
-  src.buffer = buf;
-  src.connect(node);
-  src.start();
-  await ctx.startRendering();
-  await new Promise((r) => setTimeout(r, 500)); // the last messages
-  return sr;
-}
-
 // headaudio's viseme events, then its own update() (the easing a render loop applies) run
 // every 10 ms of audio time on them: rows [t, 15 values in its visemeNames order]
 async function headaudioChunk(name) {
   const { HeadAudio } = await import("/peers/headaudio/modules/headaudio.mjs");
   const events = [];
   let node;
-  await renderChunk(name, async (ctx) => {
+  await window.renderChunk(name, async (ctx) => {
     await ctx.audioWorklet.addModule("/peers/headaudio/modules/headworklet.mjs");
     node = new HeadAudio(ctx, { processorOptions: { visemeEventsEnabled: true } });
     await node.loadModel("/peers/headaudio/dist/model-en-mixed.bin");
@@ -469,7 +469,7 @@ async function wlipsyncChunk(name) {
   const { createWLipSyncNode } = await import("/peers/wlipsync/dist/wlipsync-single.js");
   const rows = [];
   let node, sr;
-  sr = await renderChunk(name, async (ctx) => {
+  sr = await window.renderChunk(name, async (ctx) => {
     node = await createWLipSyncNode(ctx, window.profile);
     node.port.addEventListener("message", (e) => {
       const t = e.data.timestamp + 128 / ctx.sampleRate - 1024 / 16000 / 2;
