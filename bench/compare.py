@@ -11,7 +11,7 @@ peers run from ``bench/.peers`` (``bench/run_all`` installs them; see ``peers/__
 Quality, on common ground: the held-out GRID test utterances of the model's own split (the
 ids its checkpoint records, else ``train.split_ids`` with its seed), truth = the aligned,
 speaker-normalised landmarks of DESIGN step 6 (``targets.make_targets``), scored with
-``evaluate.lip_error`` (% of inter-ocular distance, DESIGN step 10). avalips, openfacefx and
+``face68.lip_error`` (% of inter-ocular distance, DESIGN step 10). avalips, openfacefx and
 the procedural baseline output Oculus visemes: their weights go through the default avatar's
 projection ``g``. pylipsync and Rhubarb output other sets: their per-frame outputs (weights,
 or one-hot cues), resampled to 25 fps, go through a least-squares affine map to the 68
@@ -325,14 +325,15 @@ def _speech_phones(speech) -> dict:
 
 def best_sigma(utts, ids, P, vmap) -> float:
     """The procedural baseline's coarticulation width (frames) that fits ``ids`` best."""
-    from avalips.training.evaluate import g_np, lip_error_frames, procedural_alpha
+    from avalips.core.face68 import g, lip_error_frames
+    from avalips.training.evaluate import procedural_alpha
 
     best, best_s = np.inf, 0.0
     for s in SIGMAS:
         e = []
         for i in ids:
             cls = vmap.phone_ids_to_classes(utts[i].phones)
-            pred = g_np(procedural_alpha(cls, vmap.n_classes, s), P)
+            pred = g(procedural_alpha(cls, vmap.n_classes, s), P)
             e.append(lip_error_frames(pred, utts[i].truth)[utts[i].valid])
         m = float(np.mean(np.concatenate(e)))
         if m < best:
@@ -482,7 +483,7 @@ def run_rhubarb(utts, ids, speech, recognizer: str, fit_from: System | None = No
 
 def lip_error_over(preds: dict, utts: dict, ids) -> tuple[float, float]:
     """Mean over all valid frames of ``ids``: (lip error, the seed's form), % IOD."""
-    from avalips.training.evaluate import lip_error_frames, seed_lip_error_frames
+    from avalips.core.face68 import lip_error_frames, seed_lip_error_frames
 
     e, s = [], []
     for i in ids:
@@ -495,7 +496,7 @@ def lip_error_over(preds: dict, utts: dict, ids) -> tuple[float, float]:
 def score_system(s: System, utts, fit_ids, test_ids, vmap_oc) -> dict:
     """Lip error through the system's own mapping and through a fitted affine map; class
     accuracy; speed."""
-    from avalips.training.evaluate import g_np
+    from avalips.core.face68 import g
 
     src = s.fit_from or s
     W = fit_affine(
@@ -505,7 +506,7 @@ def score_system(s: System, utts, fit_ids, test_ids, vmap_oc) -> dict:
     )
     affine = {i: apply_affine(W, s.outputs[i]) for i in test_ids}
     if s.mapping == "g":
-        own = {i: g_np(s.outputs[i], s.P) for i in test_ids}
+        own = {i: g(s.outputs[i], s.P) for i in test_ids}
         truth_cls = {i: s.vmap.phone_ids_to_classes(utts[i].phones) for i in utts}
         mapped = False
         pred_cls = {i: s.outputs[i].argmax(axis=1) for i in test_ids}
@@ -553,7 +554,8 @@ def score_system(s: System, utts, fit_ids, test_ids, vmap_oc) -> dict:
 def references(utts, fit_ids, test_ids, P) -> list[dict]:
     """Still face, loudness alone (frame RMS → affine) and the viseme floor, same test set."""
     from avalips.core.audio import frame_rms, load_audio
-    from avalips.training.evaluate import g_np, viseme_floor
+    from avalips.core.face68 import g
+    from avalips.training.evaluate import viseme_floor
 
     still = {i: np.broadcast_to(P[0], utts[i].truth.shape) for i in test_ids}
     rms = {}
@@ -562,7 +564,7 @@ def references(utts, fit_ids, test_ids, P) -> list[dict]:
     W = fit_affine([rms[i] for i in fit_ids], [utts[i].truth for i in fit_ids],
                    [utts[i].valid for i in fit_ids])  # fmt: skip
     loud = {i: apply_affine(W, rms[i]) for i in test_ids}
-    floor = {i: g_np(viseme_floor(utts[i].truth, P), P) for i in test_ids}
+    floor = {i: g(viseme_floor(utts[i].truth, P), P) for i in test_ids}
     out = []
     for name, preds in (
         ("still face (Pr(B_0), no motion)", still),

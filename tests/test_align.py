@@ -245,3 +245,20 @@ def test_aligner_importers_and_viseme_maps_fold_phones_by_one_table(tmp_path):
         # a viseme map reads a label through normalize_phone, so through the same table
         assert vmap.class_of(p) == vmap.class_of(PHONE_FOLDS[p]), p
         assert normalize_phone(p) == PHONE_FOLDS[p]
+
+
+def test_the_aligner_and_the_viseme_maps_read_the_same_fold_table(tmp_path, monkeypatch):
+    """One object, not two equal tables: a fold added to phonemes.PHONE_FOLDS reaches the
+    aligner's label readers and the viseme maps alike, and align.py keeps no table of its own
+    (two copies once disagreed: DX -> D in one, DX -> T in the other)."""
+    from avalips.training import align
+
+    monkeypatch.setitem(PHONE_FOLDS, "XQ", "B")  # a symbol no corpus writes
+    lab = tmp_path / "x.lab"
+    lab.write_text("0 1 sil\n1 2 xq\n2 3 sil\n")
+    assert [p.label for p in read_lab(lab).phones] == ["sil", "B", "sil"]
+    vmap = load_viseme_map("oculus15")
+    assert vmap.class_of("XQ") == vmap.class_of("B") == vmap.classes.index("PP")
+    tables = [n for n, v in vars(align).items() if isinstance(v, dict) and "DX" in v]
+    assert tables == ["PHONE_FOLDS"] or tables == [], tables
+    assert getattr(align, "PHONE_FOLDS", PHONE_FOLDS) is PHONE_FOLDS

@@ -166,6 +166,19 @@ def test_every_argument_has_help_and_model_options_name_every_model():
     assert onnx.metavar == "MODEL" and onnx in models
 
 
+def test_viseme_set_options_name_the_default_map_and_leave_it_to_the_command():
+    """--viseme-set's help names phonemes.DEFAULT_MAP (spelt out so --help imports no numpy);
+    its default is None, which the command reads as DEFAULT_MAP (defined once)."""
+    from avalips.cli import build_parser
+    from avalips.core.phonemes import DEFAULT_MAP
+
+    sets = [(p, a) for p, a in _arguments(build_parser()) if a.dest == "viseme_set"]
+    assert {p for p, _ in sets} >= {("avatar", "inspect"), ("train",)}
+    for path, action in sets:
+        assert f"default: {DEFAULT_MAP}" in action.help or path == ("animate",), action.help
+        assert action.default is None
+
+
 @pytest.mark.parametrize(
     "command, option, says",
     [

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from _synthetic import FakeAvatar, FakeMap, make_store
+from avalips.core.face68 import g, lip_error, seed_lip_error_frames
 from avalips.training import evaluate as E
 
 
@@ -20,18 +21,18 @@ def test_lip_error_hand_computed():
     truth = _face()[None]
     pred = truth.copy()
     pred[0, 48:68] += (0.3, 0.4)  # every mouth point 0.5 away; IOD 2 -> 25 %
-    assert E.lip_error(pred, truth) == pytest.approx(25.0)
+    assert lip_error(pred, truth) == pytest.approx(25.0)
     # the seed's literal form: sqrt(20 * 0.5^2) / 2 = sqrt(5) / 2
-    assert E.seed_lip_error_frames(pred, truth)[0] == pytest.approx(100 * np.sqrt(5) / 2)
+    assert seed_lip_error_frames(pred, truth)[0] == pytest.approx(100 * np.sqrt(5) / 2)
     # only one of two frames moved: the mean over frames; an invalid frame does not count
     pred2 = np.concatenate([pred, truth])
     truth2 = np.concatenate([truth, truth])
-    assert E.lip_error(pred2, truth2) == pytest.approx(12.5)
-    assert E.lip_error(pred2, truth2, valid=np.array([True, False])) == pytest.approx(25.0)
+    assert lip_error(pred2, truth2) == pytest.approx(12.5)
+    assert lip_error(pred2, truth2, valid=np.array([True, False])) == pytest.approx(25.0)
     # eye and other points do not enter
     pred3 = truth.copy()
     pred3[0, :48] += 5
-    assert E.lip_error(pred3, truth) == 0.0
+    assert lip_error(pred3, truth) == 0.0
 
 
 def test_project_simplex_known_answers():
@@ -48,7 +49,7 @@ def test_viseme_floor_is_no_worse_than_any_convex_mix():
     assert np.all(alpha >= 0) and np.allclose(alpha.sum(1), 1)
 
     def sq(a):
-        return ((E.g_np(a, P)[:, 48:68] - truth[:, 48:68]) ** 2).sum(axis=(1, 2))
+        return ((g(a, P)[:, 48:68] - truth[:, 48:68]) ** 2).sum(axis=(1, 2))
 
     best = sq(alpha)
     mixes = rng.dirichlet(np.ones(6) * 0.3, size=(2000, 20))

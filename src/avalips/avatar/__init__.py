@@ -4,14 +4,11 @@ numpy only: no renderer, no torch.
 """
 
 from avalips.avatar.core import (
-    N_LANDMARKS,
     OCULUS_CLASSES,
-    RIGID_LANDMARKS,
     SILENCE_TARGET,
     Avatar,
     Mesh,
     blend,
-    g,
     head_mesh_index,
     project,
     vertex_normals,
@@ -32,6 +29,7 @@ from avalips.avatar.recipe import (
     mix_targets,
     visemes_to_arkit,
 )
+from avalips.core.face68 import N_LANDMARKS, RIGID_LANDMARKS, g
 
 __all__ = [
     "ARKIT_NAMES",

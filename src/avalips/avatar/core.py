@@ -14,10 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avalips.core.errors import AvalipsError
+from avalips.core.face68 import RIGID_LANDMARKS
 
-N_LANDMARKS = 68
-# ICT-FaceKit's nine rigid landmarks (0-based iBUG numbers), the default of DESIGN step 6.
-RIGID_LANDMARKS = (0, 16, 28, 31, 35, 36, 39, 42, 45)
 SILENCE_TARGET = "viseme_sil"
 OCULUS_CLASSES = (
     "sil",
@@ -172,12 +170,6 @@ def project(vertices: np.ndarray, landmark_indices: np.ndarray) -> np.ndarray:
     The camera looks down -z, so the projection keeps x and y of the landmark vertices.
     """
     return np.asarray(vertices)[..., np.asarray(landmark_indices), :2]
-
-
-def g(alpha: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """g(alpha) = P_0 + sum_{j>=1} alpha_j (P_j - P_0): [..., N+1] -> [..., 68, 2]."""
-    alpha = np.asarray(alpha)
-    return P[0] + np.einsum("...j,jlc->...lc", alpha[..., 1:], P[1:] - P[0])
 
 
 def blend(

@@ -19,11 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from avalips.avatar import safety
-from avalips.avatar.core import N_LANDMARKS, RIGID_LANDMARKS, Avatar, head_mesh_index
+from avalips.avatar.core import Avatar, head_mesh_index
 from avalips.avatar.gltf import read_gltf
 from avalips.avatar.obj import read_obj_folder
 from avalips.avatar.recipe import DEFAULT_RECIPE, Recipe, arkit_coverage, load_recipe, mix_targets
 from avalips.core.errors import AvalipsError
+from avalips.core.face68 import N_LANDMARKS, RIGID_LANDMARKS
 
 DEFAULT_AVATAR = "default"
 MAX_LANDMARK_JSON = 1 << 20  # bytes: 68 indices and a mesh name need a few hundred

@@ -20,6 +20,8 @@ from avalips.core.errors import AvalipsError
 MODEL_HELP = (
     "checkpoint folder or name: default, fast, lowlat50, multivoice, tiny-random (default: default)"
 )
+# phonemes.DEFAULT_MAP, named here for the same reason (the commands fill it in when None)
+VISEME_SET_HELP = "viseme map (default: oculus15)"
 AVATAR_HELP = "avatar .glb/.gltf/OBJ folder, or a packaged name (default: default, ICT-FaceKit)"
 
 
@@ -86,7 +88,7 @@ def _add_avatar(p: argparse.ArgumentParser) -> None:
     i = sub.add_parser("inspect", help="list meshes and morph targets, render each viseme")
     i.add_argument("avatar", nargs="?", default="default", help=AVATAR_HELP)
     i.add_argument("-o", "--output", help="viseme grid PNG (default: <avatar>_visemes.png)")
-    i.add_argument("--viseme-set", default="oculus15", help="viseme map (default: oculus15)")
+    i.add_argument("--viseme-set", help=VISEME_SET_HELP)
     a = sub.add_parser("annotate", help="find the 68 landmark vertices with dlib on a render")
     a.add_argument("avatar", help="avatar .glb/.gltf/OBJ folder (or a packaged name)")
     a.add_argument(
@@ -125,7 +127,7 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("-o", "--output", required=True, help="run folder")
     p.add_argument("--avatar", default="default", help=AVATAR_HELP)
-    p.add_argument("--viseme-set", default="oculus15", help="viseme map (default: oculus15)")
+    p.add_argument("--viseme-set", help=VISEME_SET_HELP)
     p.add_argument("--no-phoneme-reg", action="store_true", help="the seed's baseline (no head)")
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
     p.add_argument("overrides", nargs="*", metavar="--key=value", help="config overrides")

@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# ICT-FaceKit's nine rigid landmarks (0-based iBUG 68): jaw ends, nose bridge and base, eye corners
-RIGID_LANDMARKS: tuple[int, ...] = (0, 16, 28, 31, 35, 36, 39, 42, 45)
+from avalips.core.face68 import RIGID_LANDMARKS
 
 
 def fit_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from avalips.core.errors import AvalipsError
+from avalips.core.phonemes import DEFAULT_MAP
 from avalips.core.timebase import FPS, LOOKAHEAD_MS
 from avalips.runtime import export
 from avalips.runtime.export import JSON_FORMAT, JSON_VERSION
@@ -35,7 +36,7 @@ class Animation:
     shapes: list[str]
     fps: int = FPS
     start_s: float = 0.0
-    viseme_set: str = "oculus15"
+    viseme_set: str = DEFAULT_MAP
     classes: tuple[str, ...] = ()
     lookahead_ms: int = LOOKAHEAD_MS
     model_info: dict[str, str] = field(default_factory=dict)
@@ -108,11 +109,11 @@ def load_json(path):
     return Animation(
         weights=weights,
         shapes=list(shapes),
-        fps=int(doc.get("fps", 25)),
+        fps=int(doc.get("fps", FPS)),
         start_s=float(doc.get("start_s", 0.0)),
         viseme_set=doc.get("viseme_set", ""),
         classes=tuple(doc.get("classes", ())),
-        lookahead_ms=int(doc.get("lookahead_ms", 130)),
+        lookahead_ms=int(doc.get("lookahead_ms", LOOKAHEAD_MS)),
         model_info=dict(doc.get("model", {})),
         source=dict(doc.get("source", {})),
     )

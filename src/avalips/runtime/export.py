@@ -52,7 +52,7 @@ import numpy as np
 from avalips.avatar import ARKIT_NAMES, load_avatar, visemes_to_arkit, write_glb
 from avalips.core import audio, errors
 from avalips.core.errors import AvalipsError
-from avalips.core.phonemes import load_viseme_map
+from avalips.core.phonemes import DEFAULT_MAP, load_viseme_map
 from avalips.core.timebase import SAMPLE_RATE
 
 FORMATS = ("json", "csv", "arkit-csv", "glb", "rhubarb-tsv", "rhubarb-json")
@@ -271,7 +271,7 @@ def rhubarb_shapes(anim) -> list[str]:
     classes = list(anim.classes)
     if not classes:
         raise AvalipsError("animation does not record its viseme classes (needed for Rhubarb)")
-    if anim.viseme_set == "oculus15" and set(classes) == set(RHUBARB_OCULUS):
+    if anim.viseme_set == DEFAULT_MAP and set(classes) == set(RHUBARB_OCULUS):
         return [RHUBARB_OCULUS[c] for c in classes]
 
     vm = load_viseme_map(anim.viseme_set)

@@ -25,6 +25,7 @@ from avalips.avatar import load_avatar
 from avalips.avatar.core import head_mesh_index
 from avalips.core.audio import load_audio
 from avalips.core.errors import AvalipsError, check_output, require, write_error
+from avalips.core.face68 import N_LANDMARKS
 from avalips.core.timebase import FPS
 from avalips.runtime import inference
 
@@ -119,7 +120,7 @@ def frame_camera(avatar, margin: float = 1.7) -> Camera:
     z_pad = 0.5 * (z_hi - z_lo) + 1e-6
     indices = getattr(avatar, "landmark_indices", None)
     mesh = avatar.meshes[landmark_mesh_index(avatar)]
-    if indices is not None and len(indices) == 68:
+    if indices is not None and len(indices) == N_LANDMARKS:
         lm = np.asarray(mesh.positions, dtype=np.float64)[np.asarray(indices)]
         lo, hi = lm[:, :2].min(0), lm[:, :2].max(0)
         side = float(max(hi - lo))

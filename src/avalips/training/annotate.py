@@ -17,7 +17,8 @@ import numpy as np
 
 from avalips.avatar import landmarks_path, load_avatar
 from avalips.core.errors import AvalipsError, check_output, require, write_atomic
-from avalips.core.phonemes import load_viseme_map, viseme_map_names
+from avalips.core.face68 import RIGID_LANDMARKS
+from avalips.core.phonemes import DEFAULT_MAP, load_viseme_map, viseme_map_names
 from avalips.runtime.render import (
     Renderer,
     contact_sheet,
@@ -28,7 +29,6 @@ from avalips.runtime.render import (
 from avalips.training.landmarks import predictor_path
 
 ANNOTATION_SIZE = 1024  # render size for dlib: the face fills ~600 px, well above its 80 px window
-RIGID_LANDMARKS = (0, 16, 28, 31, 35, 36, 39, 42, 45)  # ICT-FaceKit's nine, DESIGN step 6
 # A vertex counts as visible when it lies at most this many pixel widths behind the rendered
 # surface at its pixel: a surface at 75 degrees to the view changes depth by ~2 pixel widths
 # across one pixel, while the inside of the lips or a tooth lies many widths further back.
@@ -165,7 +165,7 @@ def supported_viseme_sets(avatar) -> dict[str, list[str]]:
     return {n: avatar.missing_shapes(load_viseme_map(n)) for n in viseme_map_names()}
 
 
-def viseme_grid(avatar, viseme_set: str = "oculus15", *, size: int = 320) -> np.ndarray:
+def viseme_grid(avatar, viseme_set: str = DEFAULT_MAP, *, size: int = 320) -> np.ndarray:
     """A labelled PNG-ready grid ``[H, W, 3]`` uint8: the neutral face, then each viseme class
     of ``viseme_set`` at weight 1 (the others 0), framed closer than a video so the mouth
     shows."""
@@ -217,7 +217,7 @@ def _inspect(args) -> int:
             f"landmarks: 68 vertices on mesh {avatar.meshes[avatar.landmark_mesh].name}, "
             f"rigid {list(avatar.rigid_landmarks)}"
         )
-    save_png(out, viseme_grid(avatar, args.viseme_set))
+    save_png(out, viseme_grid(avatar, args.viseme_set or DEFAULT_MAP))
     print(f"viseme grid: {out}")
     return 0
 

@@ -28,12 +28,11 @@ from avalips.avatar import as_avatar
 from avalips.avatar.core import project
 from avalips.avatar.recipe import ARKIT_NAMES, arkit_delta
 from avalips.core.errors import AvalipsError, check_output, write_atomic
-from avalips.core.phonemes import PHONES, VisemeMap, load_viseme_map
+from avalips.core.face68 import MOUTH, iod
+from avalips.core.phonemes import DEFAULT_MAP, PHONES, VisemeMap, load_viseme_map
 from avalips.training.dataset import check_store, open_store
 from avalips.training.targets import make_targets
 
-MOUTH = np.arange(48, 68)
-EYE_OUTER = (36, 45)
 MIN_FRAMES = 15  # a phone with fewer frames is too rare to measure
 SPEECH_SHAPES = ("jaw", "mouth", "cheek", "tongue")  # ARKit shapes a viseme may use (no blinks)
 VOWELS = frozenset("AA AE AH AO AW AY EH ER EY IH IY OW OY UH UW".split())
@@ -86,10 +85,10 @@ def phone_shapes(records, P0: np.ndarray, normalisation: str = "rest", align: st
     for r in records:
         t = targets[r.id].astype(np.float64)
         v = np.asarray(r.valid, bool) & np.isfinite(t).all(axis=(1, 2))
-        iod = np.linalg.norm(t[v, EYE_OUTER[0]] - t[v, EYE_OUTER[1]], axis=-1)
+        scale = iod(t[v])
         d = t[v][:, MOUTH] - P0[MOUTH]
         deltas.append(d)
-        shapes.append(d.reshape(len(d), -1) / iod[:, None])
+        shapes.append(d.reshape(len(d), -1) / scale[:, None])
         phones.append(np.asarray(r.phones)[v])
     return np.concatenate(shapes), np.concatenate(phones).astype(int), np.concatenate(deltas)
 
@@ -167,7 +166,7 @@ def derive_map(
             names.append(f"C{nc}")
         for i in c:
             phone_class[PHONES[seen[i]]] = len(names) - 1
-    oculus = load_viseme_map("oculus15")
+    oculus = load_viseme_map(DEFAULT_MAP)
     for p in PHONES[1:]:
         if p in phone_class:
             continue

@@ -25,6 +25,7 @@ import numpy as np
 from avalips.avatar import as_avatar
 from avalips.core.audio import features, frame_rms, load_audio
 from avalips.core.errors import AvalipsError, require, write_error
+from avalips.core.face68 import MOUTH, g, lip_error_frames, seed_lip_error_frames
 from avalips.core.phonemes import VisemeMap
 from avalips.core.streamnorm import network_inputs
 from avalips.core.timebase import HOP, WINDOW
@@ -36,44 +37,7 @@ from avalips.training.dataset import open_store, record_source
 from avalips.training.targets import make_targets
 from avalips.training.train import projection_for, read_log, split_ids
 
-MOUTH = np.arange(48, 68)
-EYE_OUTER = (36, 45)
-
-
 # ---------------------------------------------------------------- the metric
-
-
-def lip_error_frames(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Per-frame lip error in percent of IOD: ``pred, truth [F, 68, 2]`` → ``[F]``."""
-    d = np.linalg.norm(pred[:, MOUTH] - truth[:, MOUTH], axis=-1).mean(axis=-1)
-    return 100.0 * d / _iod(truth)
-
-
-def seed_lip_error_frames(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """The seed's literal form per frame: ``‖l − l̂‖_2`` over the 40 mouth values / IOD, %."""
-    diff = (pred[:, MOUTH] - truth[:, MOUTH]).reshape(len(truth), -1)
-    return 100.0 * np.linalg.norm(diff, axis=-1) / _iod(truth)
-
-
-def lip_error(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """Mean lip error (% IOD) over the valid frames of ``[F, 68, 2]`` arrays."""
-    e = lip_error_frames(pred, truth)
-    v = np.isfinite(e) if valid is None else (np.asarray(valid, bool) & np.isfinite(e))
-    if not v.any():
-        raise AvalipsError("no valid frames to measure the lip error on")
-    return float(e[v].mean())
-
-
-def _iod(truth: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(truth[:, EYE_OUTER[0]] - truth[:, EYE_OUTER[1]], axis=-1)
-
-
-def g_np(alpha: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """``g(α) = P_0 + Σ_{j≥1} α_j (P_j − P_0)``: ``alpha [..., C]``, ``P [C, 68, 2]``."""
-    return P[0] + np.einsum("...c,cpk->...pk", alpha[..., 1:], P[1:] - P[0])
-
-
-# ---------------------------------------------------------------- convex fits
 
 
 def project_simplex(v: np.ndarray) -> np.ndarray:
@@ -345,7 +309,7 @@ def evaluate(
     methods.append(
         _score(
             f"procedural text-driven (aligned phones, σ = {sigma * 40:.0f} ms)",
-            {i: g_np(procedural_alpha(items[i].classes, C, sigma), P) for i in ids},
+            {i: g(procedural_alpha(items[i].classes, C, sigma), P) for i in ids},
             items,
             ids,
         )
@@ -362,7 +326,7 @@ def evaluate(
         preds, correct, total = {}, 0, 0
         for i in ids:
             a, cls = model_alpha(net, mk, items[i].features)
-            preds[i] = g_np(a, P)
+            preds[i] = g(a, P)
             if cls is not None:
                 correct += int((cls == items[i].classes).sum())
                 total += len(cls)
@@ -374,7 +338,7 @@ def evaluate(
         logs[label] = _log_of(mf)
     floor = _score(
         "viseme floor (best convex mix per frame)",
-        {i: g_np(viseme_floor(items[i].truth, P), P) for i in ids},
+        {i: g(viseme_floor(items[i].truth, P), P) for i in ids},
         items,
         ids,
         kind="reference",
@@ -440,7 +404,7 @@ def _best_sigma(items, P, C) -> float:
     best, best_s = np.inf, 0.0
     for s in (0.0, 0.5, 1.0, 1.5, 2.0, 3.0):
         e = [
-            lip_error_frames(g_np(procedural_alpha(it.classes, C, s), P), it.truth)[it.valid]
+            lip_error_frames(g(procedural_alpha(it.classes, C, s), P), it.truth)[it.valid]
             for it in items
         ]
         m = float(np.mean(np.concatenate(e)))
@@ -504,7 +468,7 @@ def perturbed_errors(net, ckpt, items, ids, P, perturbations=None) -> dict:
             if len(f) < len(it.features):
                 f = np.pad(f, ((0, len(it.features) - len(f)), (0, 0)), mode="edge")
             a, _ = model_alpha(net, ckpt, f)
-            e = lip_error_frames(g_np(a, P), it.truth)
+            e = lip_error_frames(g(a, P), it.truth)
             errs.append(e[it.valid])
         out[label] = float(np.mean(np.concatenate(errs)))
     return out
@@ -781,9 +745,6 @@ def _bundled_compare(model) -> list:
 
 
 __all__ = [
-    "lip_error",
-    "lip_error_frames",
-    "seed_lip_error_frames",
     "project_simplex",
     "simplex_lsq",
     "viseme_floor",

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from avalips.core.errors import AvalipsError, require
+from avalips.core.face68 import N_LANDMARKS
 from avalips.core.timebase import FPS
 
-N_LANDMARKS = 68
 DETECT_EVERY = 10  # frames between scheduled detections
 UPSAMPLE = 0  # dlib HOG upsampling: 0 finds every GRID face at ~10 ms, 1 costs 3-4x
 MAX_CENTER_DRIFT = 0.25  # of the box width: the fit's centre may move this far from the box's

@@ -49,6 +49,7 @@ import numpy as np
 from avalips import __version__
 from avalips.core.audio import FEATURE_DIM, features, load_audio
 from avalips.core.errors import AvalipsError, require
+from avalips.core.face68 import MOUTH
 from avalips.core.phonemes import PHONES, SILENCE
 from avalips.core.timebase import FPS, HOP, LOOKAHEAD_MS, SAMPLE_RATE, WINDOW
 from avalips.training.align import (
@@ -567,7 +568,7 @@ def write_report(
         ax.imshow(gray, cmap="gray")
         pts = rec.landmarks[k]
         for lo, hi, colour in ((0, 17, "y"), (17, 27, "c"), (27, 36, "m"), (36, 48, "lime"),
-                               (48, 68, "r")):  # fmt: skip
+                               (MOUTH.start, MOUTH.stop, "r")):  # fmt: skip
             ax.plot(pts[lo:hi, 0], pts[lo:hi, 1], "o", ms=2.5, color=colour)
         ax.set_title(f"{r['speaker']}/{r['id']}  frame {k} ({k / FPS:.2f} s)  "
                      f"“{meta['transcript']}”  [{meta['align_method']}]", fontsize=9)  # fmt: skip

@@ -31,7 +31,8 @@ import numpy as np
 from avalips.avatar import as_avatar
 from avalips.core.audio import FEATURE_DIM
 from avalips.core.errors import AvalipsError, require
-from avalips.core.phonemes import load_viseme_map
+from avalips.core.face68 import EYE_OUTER, MOUTH
+from avalips.core.phonemes import DEFAULT_MAP, load_viseme_map
 from avalips.core.streamnorm import apply_torch as stream_norm_torch
 from avalips.core.streamnorm import parse as parse_stream_norm
 from avalips.core.timebase import FPS, HOP_MS, LOOKAHEAD_MS
@@ -40,9 +41,6 @@ from avalips.training.augment import Augmenter
 from avalips.training.dataset import check_store, open_store, record_meta, record_source
 from avalips.training.derive import recipe_projection
 from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets, rest_mask
-
-MOUTH = slice(48, 68)  # 0-based mouth landmarks of the 68-point markup
-EYE_OUTER = (36, 45)  # outer eye corners, for the inter-ocular distance
 
 
 @dataclass
@@ -534,7 +532,7 @@ def train(
     *,
     config: TrainConfig | None = None,
     avatar="default",
-    viseme_set="oculus15",
+    viseme_set=DEFAULT_MAP,
     resume: bool = False,
     progress: bool = True,
     store=None,
@@ -1024,7 +1022,7 @@ def cli_train(args) -> int:
         args.output,
         config=cfg,
         avatar=args.avatar,
-        viseme_set=args.viseme_set,
+        viseme_set=args.viseme_set or DEFAULT_MAP,
         resume=args.resume,
         progress=True,
         bar=sys.stderr.isatty(),

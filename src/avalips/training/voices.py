@@ -39,10 +39,12 @@ from pathlib import Path
 import numpy as np
 
 from avalips.avatar import load_avatar
+from avalips.core import face68
 from avalips.core.audio import features, frame_rms, load_audio
 from avalips.core.errors import AvalipsError, write_error
+from avalips.core.face68 import INNER_LIP_PAIRS, lip_error
 from avalips.core.phonemes import PHONES, normalize_phone
-from avalips.core.timebase import HOP, HOP_MS
+from avalips.core.timebase import HOP, HOP_MS, SAMPLE_RATE
 from avalips.network.engine import Engine
 from avalips.runtime.postprocess import PostProcess
 from avalips.runtime.render import (
@@ -56,7 +58,7 @@ from avalips.runtime.render import (
 from avalips.training import evaluate as ev
 from avalips.training import landmarks as lm
 from avalips.training.dataset import MANIFEST, load_record, record_path, record_source
-from avalips.training.evaluate import g_np, lip_error, loudness, pyplot, viseme_floor
+from avalips.training.evaluate import loudness, pyplot, viseme_floor
 from avalips.training.targets import align_to_avatar
 
 QUIET_FRACTION = 0.2  # the share of a wild clip's valid frames that make its rest shape
@@ -69,7 +71,6 @@ VAD_SILENCE_DB = 25.0  # silence more than this below it and within VAD_FLOOR_DB
 VAD_FLOOR_DB = 6.0  # (LibriSpeech's noise floors lie 15-70 dB under its speech)
 SILENCE_MARGIN_FRAMES = 2  # a silent frame lies 80 ms (as DESIGN's rest frames) from speech
 WORD_MARGIN_S = 0.2  # audio kept either side of a word cut out for the contact sheet
-INNER_LIP_PAIRS = ((61, 67), (62, 66), (63, 65))  # upper, lower inner-lip points (0-based)
 REVERB_RT60_S = 0.5
 
 # label -> (augment.perturb kind, amount); each row is reported beside the clean playback
@@ -386,9 +387,9 @@ def evaluate_wild_clip(
     quiet = quiet_frames(hop_rms(x, T), valid)
     truth = reference(aligned, quiet, P0)
     shapes = {
-        "model": g_np(alpha[:T], P),
+        "model": face68.g(alpha[:T], P),
         "still": np.broadcast_to(P0, truth.shape),
-        "floor": g_np(viseme_floor(np.where(valid[:, None, None], truth, P0), P), P),
+        "floor": face68.g(viseme_floor(np.where(valid[:, None, None], truth, P0), P), P),
         "loudness": loud.predict(loudness(feats)[:T]),
     }
     shapes = {k: reference(v, quiet, P0) for k, v in shapes.items()}
@@ -705,12 +706,12 @@ def contact_sheet_tiles(
                 continue
             rec, s, e = found
             x = load_audio(_source(rec))
-            a = max(0, int((s - WORD_MARGIN_S) * 25000))
-            b = min(len(x), int((e + WORD_MARGIN_S) * 25000))
+            a = max(0, int((s - WORD_MARGIN_S) * SAMPLE_RATE))
+            b = min(len(x), int((e + WORD_MARGIN_S) * SAMPLE_RATE))
             _, alpha = animator(features(x[a:b]), frame_rms(x[a:b]))
             row = []
             for ph, mid in _phone_segments(rec, s, e)[:SHEET_COLUMNS]:
-                t = int(np.clip(round((mid - a / 25000) * 1000 / HOP_MS), 0, len(alpha) - 1))
+                t = int(np.clip(round((mid - a / SAMPLE_RATE) * 1000 / HOP_MS), 0, len(alpha) - 1))
                 w = alpha[t]
                 expected = vmap.classes[vmap.class_of(ph)]
                 top = int(np.argmax(w))
