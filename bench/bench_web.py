@@ -33,7 +33,8 @@ other peers; skipped with a line saying why when npm cannot): ``@met4citizen/hea
 through its own AudioWorklet on the same clip the same way (CPU time, its package size).
 ``wlipsync`` likewise, but its npm package ships no profile (uLipSync's MFCC templates are
 made in Unity): it runs on uLipSync's default profile settings with made-up templates, for
-its speed only.
+its speed only. Their lip error beside avalips-web's (a calibrated wlipsync profile) is
+bench/web_peers.py's.
 
 The machine is shared: the load average is printed with the figures, and the Python
 streamer's median compute per frame is measured right after for a same-load reference.

@@ -101,9 +101,11 @@ def main() -> int:
 
     from avalips.avatar import load_avatar
     from avalips.core.audio import load_audio
+    from avalips.core.face68 import g as g_np
+    from avalips.core.face68 import lip_error
     from avalips.core.timebase import HOP
     from avalips.training import voices
-    from avalips.training.evaluate import g_np, lip_error, resolve_model
+    from avalips.training.evaluate import resolve_model
     from avalips.training.targets import align_to_avatar
     from avalips.training.train import projection_for
 
