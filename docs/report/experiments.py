@@ -174,7 +174,7 @@ def _silence_weight(ckpt_path, prepared, avatar="default"):
         perturb=False,
     )
     model = next(m for m in res["methods"] if m.kind == "model")
-    net = E._load_net(res["ckpt"])
+    net = E.load_net(res["ckpt"])
     w, pp = [], []
     for i in res["ids"]:
         it = res["items"][i]
