@@ -13,6 +13,7 @@ from avalips.training.losses import (  # noqa: E402
     land_loss,
     phone_loss,
     reg_loss,
+    reg_mixed_loss,
     reg_shape_loss,
     total_loss,
 )
@@ -155,6 +156,18 @@ def test_reg_shape_loss_leaves_the_opening_free():
     closed = torch.tensor([[[1.0, 0.0, 0.0]]], dtype=torch.float64)
     assert reg_shape_loss(half, sil, mask).item() == pytest.approx(0.5, abs=1e-9)
     assert reg_shape_loss(closed, sil, mask).item() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_reg_mixed_loss_takes_each_frame_s_form():
+    # Frame 0 has landmarks (DESIGN's form), frame 1 has none (the amplitude-free form).
+    alpha = torch.tensor([[[0.5, 0.4, 0.1], [0.5, 0.4, 0.1]]], dtype=torch.float64)
+    logp = torch.tensor([[[0.2, 0.6, 0.2], [0.2, 0.6, 0.2]]], dtype=torch.float64).log()
+    mask = torch.tensor([[True, True]])
+    valid = torch.tensor([[True, False]])
+    # full: .5·.8 + .4·.4 + .1·.8 = .64; shape: .38 (test_reg_shape_loss_by_hand)
+    got = reg_mixed_loss(alpha, logp, mask, valid).item()
+    assert got == pytest.approx((0.64 + 0.38) / 2, abs=1e-12)
+    assert reg_loss(alpha[:, :1], logp[:, :1], mask[:, :1]).item() == pytest.approx(0.64)
 
 
 def test_total_loss_weights_the_parts():

@@ -73,11 +73,11 @@ def phone_loss(logp: torch.Tensor, classes: torch.Tensor, mask: torch.Tensor) ->
 
 def reg_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """``L_reg = (1/T) Σ_t Σ_k α^t_k (1 − p^t_k)`` over each utterance's real frames."""
-    per_frame = (alpha * (1.0 - logp.exp())).sum(dim=-1)
-    return _utterance_mean(per_frame, mask)
+    return _utterance_mean(_reg_frames(alpha, logp), mask)
 
 
-REG_FORMS = ("full", "shape")
+def _reg_frames(alpha, logp):
+    return (alpha * (1.0 - logp.exp())).sum(dim=-1)
 
 
 def reg_shape_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -91,13 +91,23 @@ def reg_shape_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) 
     landmarks (the audio-only corpora) nothing holds it back, and the avatar's full-weight
     visemes are caricatures, far wider than real speech opens.
     """
+    return _utterance_mean(_shape_frames(alpha, logp), mask)
+
+
+def _shape_frames(alpha, logp):
     p = logp.exp()
     eps = torch.finfo(alpha.dtype).eps
     a_rest = alpha[..., 1:] / (alpha[..., 1:].sum(dim=-1, keepdim=True) + eps)
     p_rest = p[..., 1:] / (p[..., 1:].sum(dim=-1, keepdim=True) + eps)
     speech = (a_rest * (1.0 - p_rest)).sum(dim=-1)
-    per_frame = p[..., 0] * (1.0 - alpha[..., 0]) + (1.0 - p[..., 0]) * speech
-    return _utterance_mean(per_frame, mask)
+    return p[..., 0] * (1.0 - alpha[..., 0]) + (1.0 - p[..., 0]) * speech
+
+
+def reg_mixed_loss(alpha, logp, mask, valid):
+    """DESIGN's ``L_reg`` on frames with landmarks (``valid``), where ``L_land`` holds the
+    opening to the truth; the amplitude-free form elsewhere (audio-only corpora)."""
+    per = torch.where(valid, _reg_frames(alpha, logp), _shape_frames(alpha, logp))
+    return _utterance_mean(per, mask)
 
 
 def total_loss(
@@ -128,7 +138,10 @@ def total_loss(
     total = land
     if logp is not None:
         ph = phone_loss(logp, classes, mask)
-        reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
+        if reg_form == "mixed":
+            reg = reg_mixed_loss(alpha, logp, mask, valid)
+        else:
+            reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg
         parts["phone"], parts["reg"] = ph.detach(), reg.detach()
     parts["total"] = total.detach()

@@ -42,6 +42,9 @@ from avalips.training.dataset import check_store, open_store, record_meta, recor
 from avalips.training.derive import recipe_projection
 from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets, rest_mask
 
+# the forms of L_reg that losses.total_loss knows (its reg_form)
+REG_FORMS = ("full", "shape", "mixed")
+
 
 @dataclass
 class TrainConfig:
@@ -69,8 +72,9 @@ class TrainConfig:
     # (1.72 / 0.33 on test). The multivoice model's recipe (its MODEL_CARD.md) uses these.
     lambda1: float = 0.1
     lambda2: float = 0.02
-    # L_reg's form (losses.REG_FORMS): "full" is DESIGN's; "shape" leaves the mouth's opening
-    # to L_land and regularises only which visemes carry it (losses.reg_shape_loss)
+    # L_reg's form (REG_FORMS): "full" is DESIGN's; "shape" leaves the mouth's opening
+    # to L_land and regularises only which visemes carry it (losses.reg_shape_loss); "mixed"
+    # is "full" on frames with landmarks and "shape" on the others (losses.reg_mixed_loss)
     reg_form: str = "full"
     # network (DESIGN step 7)
     conv_layers: int = 4
@@ -170,8 +174,8 @@ def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> Tr
 def _check_config(cfg: TrainConfig) -> None:
     parse_stream_norm(cfg.stream_norm)  # refuses a malformed one with its own message
     parse_source_weights(cfg.source_weights)
-    if cfg.reg_form not in ("full", "shape"):
-        raise AvalipsError("--reg-form must be full or shape")
+    if cfg.reg_form not in REG_FORMS:
+        raise AvalipsError(f"--reg-form must be one of {', '.join(REG_FORMS)}")
     if cfg.audio_targets not in ("none", "class_mean"):
         raise AvalipsError("--audio-targets must be none or class_mean")
     if cfg.normalisation not in NORMALISATIONS:
