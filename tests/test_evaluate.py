@@ -107,14 +107,16 @@ def test_evaluate_on_a_synthetic_store(tmp_path):
         store=store,
     )
     res = E.evaluate(tmp_path / "run", "synthetic", avatar=FakeAvatar(), store=store, perturb=False)
-    names = [m.name for m in res["methods"]]
+    assert isinstance(res, E.EvalResult)
+    names = [m.name for m in res.methods]
     assert names[0] == "still face" and names[-1].startswith("viseme floor")
-    err = {m.name: m.overall() for m in res["methods"]}
-    model = next(m for m in res["methods"] if m.kind == "model")
+    err = {m.name: m.overall() for m in res.methods}
+    model = res.model
+    assert model.kind == "model" and model is res.methods[4]  # after the four baselines
     # the synthetic targets are exact viseme shapes: the floor reaches 0, the model beats still
-    assert res["floor"].overall() < 1e-3
+    assert res.floor.overall() < 1e-3
     assert model.overall() < err["still face"]
-    assert len(res["ids"]) == 4 and best.exists()
+    assert len(res.ids) == 4 and best.exists()
     md = E.table(res)
     assert "| still face |" in md and "gap closed" in md
 
@@ -141,17 +143,12 @@ def test_report_states_the_regularisation_result_plainly():
     nan = np.nan
     frames_with = {"u1": np.array([1.0, 3.0]), "u2": np.array([2.0, nan])}  # 2.0 overall
     frames_without = {"u1": np.array([2.0, 2.0]), "u2": np.array([1.0, nan])}  # 5/3 overall
-    result = {
-        "ids": ["u1", "u2"],
-        "methods": [
-            MethodResult("model m (with phoneme regularisation)", frames_with, {}, kind="model"),
-            MethodResult(
-                "model n (without phoneme regularisation)", frames_without, {}, kind="model"
-            ),  # fmt: skip
-        ],
-    }
-    (line, _) = _regularisation_lines(result)
+    methods = [
+        MethodResult("model m (with phoneme regularisation)", frames_with, {}, kind="model"),
+        MethodResult("model n (without phoneme regularisation)", frames_without, {}, kind="model"),
+    ]
+    (line, _) = _regularisation_lines(methods, ["u1", "u2"])
     # per utterance: u1 2.0 vs 2.0 (not lower), u2 2.0 vs 1.0 -> lower on 0 of 2
     assert "does not beat" in line and "2.000 against 1.667" in line
     assert "-0.333 points" in line and "lower on 0 of 2" in line
-    assert _regularisation_lines({"ids": [], "methods": result["methods"][:1]}) == []
+    assert _regularisation_lines(methods[:1], []) == []

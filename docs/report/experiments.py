@@ -173,12 +173,12 @@ def _silence_weight(ckpt_path, prepared, avatar="default"):
         avatar=_avatar(avatar) if avatar != "default" else "default",
         perturb=False,
     )
-    model = next(m for m in res["methods"] if m.kind == "model")
-    net = E.load_net(res["ckpt"])
+    model = res.model
+    net = E.load_net(res.ckpt)
     w, pp = [], []
-    for i in res["ids"]:
-        it = res["items"][i]
-        a, _ = E.model_alpha(net, res["ckpt"], it.features)
+    for i in res.ids:
+        it = res.items[i]
+        a, _ = E.model_alpha(net, res.ckpt, it.features)
         m = rest_mask(np.where(it.classes == 0, 0, 1), np.ones(len(a), bool))
         w.append(a[m, 1:].sum(1))
         pp.append(a[m, 1])
@@ -216,8 +216,8 @@ def extras(prepared):
             continue
         res, err, sil, pp = _silence_weight(RUNS / name, prepared)
         lines.append(
-            f"| {label} | {err:.3f} | {res['still'].overall():.3f} | "
-            f"{res['floor'].overall():.3f} | {sil:.3f} | {pp:.3f} |"
+            f"| {label} | {err:.3f} | {res.still.overall():.3f} | "
+            f"{res.floor.overall():.3f} | {sil:.3f} | {pp:.3f} |"
         )
     lines += [
         "",
@@ -235,8 +235,8 @@ def extras(prepared):
         if not run_done(name):
             continue
         res = E.evaluate(RUNS / name, prepared, perturb=True)
-        model = next(m for m in res["methods"] if m.kind == "model")
-        rows.append((label, model.overall(), res["perturbed"]))
+        model = res.model
+        rows.append((label, model.overall(), res.perturbed))
     if rows:
         keys = list(rows[0][2])
         lines.append("| training | as recorded | " + " | ".join(keys) + " |")
@@ -258,13 +258,13 @@ def extras(prepared):
         ]
         reuse = E.evaluate(RUNS / "full128", prepared, avatar=var, perturb=False)
         own = E.evaluate(RUNS / "ict_identity128", prepared, avatar=var, perturb=False)
-        m_reuse = next(m for m in reuse["methods"] if m.kind == "model").overall()
-        m_own = next(m for m in own["methods"] if m.kind == "model").overall()
+        m_reuse = reuse.model.overall()
+        m_own = own.model.overall()
         lines += [
-            f"| still face | {reuse['still'].overall():.3f} |",
+            f"| still face | {reuse.still.overall():.3f} |",
             f"| default model reused (trained on the default avatar) | {m_reuse:.3f} |",
             f"| trained for this avatar | {m_own:.3f} |",
-            f"| viseme floor | {reuse['floor'].overall():.3f} |",
+            f"| viseme floor | {reuse.floor.overall():.3f} |",
             "",
             f"Gain of training for the target geometry: {m_reuse - m_own:+.3f} points of IOD.",
         ]

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from avalips.avatar import as_avatar
-from avalips.core.audio import features, frame_rms, load_audio
-from avalips.core.errors import AvalipsError, require, write_error
+from avalips.core.audio import features, load_audio
+from avalips.core.errors import AvalipsError, require, write_atomic, write_error
 from avalips.core.face68 import MOUTH, g, lip_error_frames, seed_lip_error_frames
 from avalips.core.phonemes import VisemeMap
 from avalips.core.streamnorm import network_inputs
@@ -114,11 +114,6 @@ class EvalItem:
 def loudness(features: np.ndarray) -> np.ndarray:
     """Frame RMS from a feature vector's log energy (feature 0: log Σ power of the window)."""
     return np.sqrt(np.exp(np.asarray(features[:, 0], np.float64)) / WINDOW)
-
-
-def frame_loudness(item_or_audio) -> np.ndarray:
-    """Frame RMS ``[T]``: ``audio.frame_rms`` of the audio where it can be read."""
-    return frame_rms(item_or_audio)
 
 
 def _items(store, ckpt_or_training: dict, vmap, P, normalisation, align, limit=0):
@@ -238,6 +233,34 @@ def _score(name, preds: dict, items: dict, ids, kind="baseline", class_acc=None)
     return MethodResult(name, frames, seed, class_acc, kind)
 
 
+@dataclass
+class EvalResult:
+    """What :func:`evaluate` measured on one split, and what it measured it with."""
+
+    methods: list[MethodResult]  # baselines, models and the floor, in the table's order
+    items: dict[str, EvalItem]  # every record of the store, by id
+    ids: list[str]  # the evaluated split's utterances
+    split: str  # "test", "val" or "train"
+    P: np.ndarray  # [C, 68, 2] the avatar's viseme projection
+    still: MethodResult  # the still face (the table's upper reference)
+    floor: MethodResult  # the viseme floor (the lower reference)
+    latency: dict  # latency(): lookahead_ms, compute_ms, total_ms
+    ckpt: object  # the evaluated Checkpoint
+    logs: dict  # model label -> its training log rows (None without a log)
+    perturbed: dict  # perturbation label -> the model's lip error (% IOD); empty if skipped
+    norms: dict  # speaker -> the step-6 normalisation of its targets
+    avatar: object
+    vmap: VisemeMap
+    prepared: str
+    train_ids: list[str]  # the model's training utterances (the baselines' fit)
+    store: object
+
+    @property
+    def model(self) -> MethodResult:
+        """The evaluated model's result (the first model row; ``compare`` models follow)."""
+        return next(m for m in self.methods if m.kind == "model")
+
+
 def evaluate(
     model="default",
     prepared=None,
@@ -248,12 +271,8 @@ def evaluate(
     store=None,
     perturb: bool = True,
     limit: int = 0,
-) -> dict:
-    """Evaluate ``model`` (and ``compare`` models) with every baseline on a split.
-
-    Returns ``{"methods": [MethodResult], "items", "ids", "P", "still", "floor", "latency",
-    "ckpt", "logs", "perturbed", "norms", "train_ids", "store"}``.
-    """
+) -> EvalResult:
+    """Evaluate ``model`` (and ``compare`` models) with every baseline on a split."""
     ckpt, folder = resolve_model(model)
     vmap = _vmap(ckpt)
     av = as_avatar(avatar)
@@ -345,36 +364,35 @@ def evaluate(
     )
     methods.append(floor)
     perturbed = perturbed_errors(nets[0], ckpt, items, ids, P) if perturb else {}
-    return {
-        "methods": methods,
-        "items": items,
-        "ids": ids,
-        "split": split,
-        "P": P,
-        "still": still,
-        "floor": floor,
-        "latency": latency(nets[0], ckpt),
-        "ckpt": ckpt,
-        "logs": logs,
-        "perturbed": perturbed,
-        "norms": norms,
-        "avatar": av,
-        "vmap": vmap,
-        "prepared": str(prepared),
-        "train_ids": train_ids,
-        "store": store,
-    }
+    return EvalResult(
+        methods=methods,
+        items=items,
+        ids=ids,
+        split=split,
+        P=P,
+        still=still,
+        floor=floor,
+        latency=latency(nets[0], ckpt),
+        ckpt=ckpt,
+        logs=logs,
+        perturbed=perturbed,
+        norms=norms,
+        avatar=av,
+        vmap=vmap,
+        prepared=str(prepared),
+        train_ids=train_ids,
+        store=store,
+    )
 
 
-def _regularisation_lines(result: dict) -> list[str]:
+def _regularisation_lines(methods: list[MethodResult], ids: list[str]) -> list[str]:
     """A plain sentence on the phoneme head's effect, when both models were evaluated."""
-    models = [m for m in result["methods"] if m.kind == "model"]
+    models = [m for m in methods if m.kind == "model"]
     with_ = [m for m in models if "(with phoneme" in m.name]
     without = [m for m in models if "without phoneme" in m.name]
     if not (with_ and without):
         return []
     a, b = with_[0], without[0]
-    ids = result["ids"]
     ea, eb = a.overall(ids), b.overall(ids)
     ua, ub = a.per_utterance(), b.per_utterance()
     better = sum(ua[i] < ub[i] for i in ids if i in ua and i in ub)
@@ -477,46 +495,26 @@ def perturbed_errors(net, ckpt, items, ids, P, perturbations=None) -> dict:
 # ---------------------------------------------------------------- table
 
 
-def table(result: dict) -> str:
+def table(result: EvalResult) -> str:
     """The markdown table of every method on the split."""
-    still, floor = result["still"].overall(), result["floor"].overall()
-    ids = result["ids"]
-    speakers = sorted({result["items"][i].speaker for i in ids})
+    still, floor = result.still.overall(), result.floor.overall()
+    ids = result.ids
+    speakers = sorted({result.items[i].speaker for i in ids})
     head = "| method | lip error (% IOD) | seed's form (% IOD) | gap closed | class accuracy |"
     if len(speakers) > 1:
         head += "".join(f" {s} |" for s in speakers)
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    for m in result["methods"]:
+    for m in result.methods:
         e = m.overall()
         gap = (still - e) / (still - floor) if still != floor else float("nan")
         acc = "" if m.class_acc is None else f"{100 * m.class_acc:.1f} %"
         row = f"| {m.name} | {e:.3f} | {m.seed_overall():.3f} | {100 * gap:.1f} % | {acc} |"
         if len(speakers) > 1:
             for s in speakers:
-                sid = [i for i in ids if result["items"][i].speaker == s]
+                sid = [i for i in ids if result.items[i].speaker == s]
                 row += f" {m.overall(sid):.3f} |"
         lines.append(row)
     return "\n".join(lines)
-
-
-def summary_dict(result: dict) -> dict:
-    still, floor = result["still"].overall(), result["floor"].overall()
-    return {
-        "split": result["split"],
-        "utterances": len(result["ids"]),
-        "methods": [
-            {
-                "name": m.name,
-                "lip_error_pct": round(m.overall(), 4),
-                "seed_form_pct": round(m.seed_overall(), 4),
-                "gap_closed": round((still - m.overall()) / (still - floor), 4),
-                "class_acc": None if m.class_acc is None else round(m.class_acc, 4),
-            }
-            for m in result["methods"]
-        ],
-        "latency": {k: round(v, 3) for k, v in result["latency"].items()},
-        "perturbed_lip_error_pct": {k: round(v, 4) for k, v in result["perturbed"].items()},
-    }
 
 
 def cli_eval(args) -> int:
@@ -531,15 +529,15 @@ def cli_eval(args) -> int:
         compare=compare or _bundled_compare(args.model),
         perturb=not getattr(args, "no_perturb", False),
     )
-    print(f"{result['split']} split: {len(result['ids'])} utterances")
+    print(f"{result.split} split: {len(result.ids)} utterances")
     print(table(result))
-    lat = result["latency"]
+    lat = result.latency
     print(
         f"latency: {lat['lookahead_ms']} ms lookahead + {lat['compute_ms']:.2f} ms compute"
         " per frame"
         f" = {lat['total_ms']:.1f} ms"
     )
-    for k, v in result["perturbed"].items():
+    for k, v in result.perturbed.items():
         print(f"model on {k}: {v:.3f} % IOD")
     if args.report:
         try:
@@ -553,7 +551,7 @@ def cli_eval(args) -> int:
 # ---------------------------------------------------------------- the report
 
 
-def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) -> Path:
+def write_report(result: EvalResult, folder, *, video: bool = True, n_video: int = 3) -> Path:
     """``folder/report.md`` (the table, latency, perturbed playback), ``fig5_1_training.png``
     (landmark loss per epoch, train and validation, per model), ``per_utterance.png`` and
     ``side_by_side.mp4`` (real frame with its landmarks | the avatar from the prediction)."""
@@ -570,16 +568,16 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
             vid = side_by_side_video(result, folder / "side_by_side.mp4", n=n_video)
         except AvalipsError as exc:
             print(f"side-by-side video skipped: {exc}")
-    ck = result["ckpt"]
+    ck = result.ckpt
     tr = ck.training or {}
-    lat = result["latency"]
+    lat = result.latency
     lines = [
-        f"# Evaluation: {ck.name} on the {result['split']} split",
+        f"# Evaluation: {ck.name} on the {result.split} split",
         "",
-        f"Prepared store: `{result['prepared']}`; {len(result['ids'])} {result['split']} "
+        f"Prepared store: `{result.prepared}`; {len(result.ids)} {result.split} "
         "utterances "
-        f"({sum(int(result['items'][i].valid.sum()) for i in result['ids'])} valid frames); avatar "
-        f"`{result['avatar'].name}`; viseme set `{result['vmap'].name}`; targets: alignment on "
+        f"({sum(int(result.items[i].valid.sum()) for i in result.ids)} valid frames); avatar "
+        f"`{result.avatar.name}`; viseme set `{result.vmap.name}`; targets: alignment on "
         f"{tr.get('align', 'rigid')} landmarks, `{tr.get('normalisation', 'rest')}` normalisation.",
         "",
         "Lip error: mean over valid frames of the mean distance of the 20 mouth landmarks, in % of "
@@ -592,10 +590,10 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
         "compute "
         f"per frame (streaming step, batch 1) = {lat['total_ms']:.1f} ms.",
         "",
-        *_regularisation_lines(result),
+        *_regularisation_lines(result.methods, result.ids),
     ]
-    if result["perturbed"]:
-        model = next(m for m in result["methods"] if m.kind == "model")
+    if result.perturbed:
+        model = result.model
         lines += [
             "The model on the same utterances played back perturbed (features recomputed):",
             "",
@@ -603,7 +601,7 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
             "|---|---|",
             f"| as recorded | {model.overall():.3f} |",
         ]
-        lines += [f"| {k} | {v:.3f} |" for k, v in result["perturbed"].items()]
+        lines += [f"| {k} | {v:.3f} |" for k, v in result.perturbed.items()]
         lines.append("")
     for title, f in figs:
         lines += [f"## {title}", "", f"![{title}]({f})", ""]
@@ -616,9 +614,7 @@ def write_report(result: dict, folder, *, video: bool = True, n_video: int = 3) 
             "",
         ]
     path = folder / "report.md"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(path)
+    write_atomic(path, "\n".join(lines).encode())
     return path
 
 
@@ -638,8 +634,8 @@ def pyplot():
     return plt
 
 
-def _plot_curves(result: dict, path: Path) -> bool:
-    logs = {k: v for k, v in result["logs"].items() if v}
+def _plot_curves(result: EvalResult, path: Path) -> bool:
+    logs = {k: v for k, v in result.logs.items() if v}
     if not logs:
         return False
     plt = pyplot()
@@ -659,10 +655,10 @@ def _plot_curves(result: dict, path: Path) -> bool:
     return True
 
 
-def _plot_per_utterance(result: dict, path: Path) -> None:
+def _plot_per_utterance(result: EvalResult, path: Path) -> None:
     plt = pyplot()
-    methods = result["methods"]
-    model = next(m for m in methods if m.kind == "model")
+    methods = result.methods
+    model = result.model
     per = model.per_utterance()
     order = sorted(per, key=per.get)
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -686,14 +682,14 @@ def _draw_points(img: np.ndarray, pts: np.ndarray, color=(0, 255, 0)) -> None:
             img[yi - 1 : yi + 2, xi - 1 : xi + 2] = color
 
 
-def side_by_side_video(result: dict, path: Path, n: int = 3) -> Path:
+def side_by_side_video(result: EvalResult, path: Path, n: int = 3) -> Path:
     """A few test utterances: the video frame with its landmarks | the avatar from the model."""
     av = require_av()
-    items, ids = result["items"], result["ids"]
-    ckpt = result["ckpt"]
+    items, ids = result.items, result.ids
+    ckpt = result.ckpt
     net = load_net(ckpt)
-    vmap = result["vmap"]
-    avatar = result["avatar"]
+    vmap = result.vmap
+    avatar = result.avatar
     names = avatar.viseme_shape_names(vmap)
     sil = avatar.silence_target
     chosen = ids[:: max(1, len(ids) // n)][:n]
@@ -751,6 +747,7 @@ __all__ = [
     "procedural_alpha",
     "LoudnessBaseline",
     "evaluate",
+    "EvalResult",
     "table",
     "cli_eval",
     "HOP",

@@ -830,10 +830,10 @@ def evaluate_voices(
 
     step("s1 test split (evaluate)")
     result = ev.evaluate(model, prepared, avatar=avatar, perturb=False)
-    ckpt, P, vmap, items, ids = (result[k] for k in ("ckpt", "P", "vmap", "items", "ids"))
-    model_res = next(m for m in result["methods"] if m.kind == "model")
-    loud_res = next(m for m in result["methods"] if m.name.startswith("loudness"))
-    still, floor = result["still"].overall(), result["floor"].overall()
+    ckpt, P, vmap, items, ids = result.ckpt, result.P, result.vmap, result.items, result.ids
+    model_res = result.model
+    loud_res = next(m for m in result.methods if m.name.startswith("loudness"))
+    still, floor = result.still.overall(), result.floor.overall()
     s1 = {
         "utterances": len(ids),
         "model": model_res.overall(),
@@ -849,13 +849,13 @@ def evaluate_voices(
     for i in ids:
         it = items[i]
         if not it.source:
-            raise AvalipsError(f"{result['prepared']}: record {i} names no source audio")
+            raise AvalipsError(f"{result.prepared}: record {i} names no source audio")
         raw, post = animator(it.features, frame_rms(load_audio(it.source)))
         s1_pairs.append((raw, post, it.classes))
     agreements = [agreement("GRID s1 test split", s1_pairs, vmap)]
 
     step(f"data/wild: {len(clips)} clips (dlib landmarks cached in {cache})")
-    loud = ev.LoudnessBaseline().fit([items[i] for i in result["train_ids"]], P[0])
+    loud = ev.LoudnessBaseline().fit([items[i] for i in result.train_ids], P[0])
     wild_rows, traces = [], {}
     for c in clips:
         clip, tr = evaluate_wild_clip(c, animator, P, loud, cache)
@@ -908,12 +908,12 @@ def evaluate_voices(
     )
 
 
-def _grid_records(result: dict) -> list:
+def _grid_records(result: ev.EvalResult) -> list:
     """The records of the s1 store, test utterances first (GRID's spoken words)."""
-    store = result.get("store")
+    store = result.store
     if store is None:
         return []
-    test = set(result["ids"])
+    test = set(result.ids)
     return sorted(store.records, key=lambda r: (r.id not in test, r.id))
 
 
