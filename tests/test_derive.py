@@ -50,14 +50,16 @@ def _records(P0, basis_of, rng, n_utt=12):
     return recs
 
 
-def test_nnls_matches_scipy():
+def test_nnls_is_scipys_on_a_hand_made_problem():
+    """min (x-2)² + (y+1)² + (x+y-1)²: unconstrained (2, -1); with y ≥ 0 the optimum is on
+    y = 0, where (x-2)² + (x-1)² is least at x = 1.5 (and the y-gradient, 1.5, is positive)."""
     scipy_opt = pytest.importorskip("scipy.optimize")
+    A = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    b = np.array([2.0, -1.0, 1.0])
+    np.testing.assert_allclose(D.nnls(A, b), [1.5, 0.0], atol=1e-12)
     rng = np.random.default_rng(0)
-    for _ in range(5):
-        A = rng.normal(size=(40, 12))
-        b = rng.normal(size=40)
-        ref, _ = scipy_opt.nnls(A, b)
-        np.testing.assert_allclose(D.nnls(A, b), ref, atol=1e-8)
+    A, b = rng.normal(size=(40, 12)), rng.normal(size=40)
+    np.testing.assert_array_equal(D.nnls(A, b), scipy_opt.nnls(A, b)[0])
 
 
 def test_derive_merges_identical_shapes_and_recovers_their_mixes(tmp_path):

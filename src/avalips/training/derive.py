@@ -27,7 +27,7 @@ import numpy as np
 from avalips.avatar import as_avatar
 from avalips.avatar.core import project
 from avalips.avatar.recipe import ARKIT_NAMES, arkit_delta
-from avalips.core.errors import AvalipsError, check_output, write_atomic
+from avalips.core.errors import AvalipsError, check_output, require, write_atomic
 from avalips.core.face68 import MOUTH, iod
 from avalips.core.phonemes import DEFAULT_MAP, PHONES, VisemeMap, load_viseme_map
 from avalips.training.dataset import check_store, open_store
@@ -41,35 +41,11 @@ VOWELS = frozenset("AA AE AH AO AW AY EH ER EY IH IY OW OY UH UW".split())
 # ---------------------------------------------------------------- non-negative least squares
 
 
-def nnls(
-    A: np.ndarray, b: np.ndarray, max_iter: int | None = None, tol: float = 1e-10
-) -> np.ndarray:
-    """``argmin_{x ≥ 0} ‖A x − b‖`` by Lawson and Hanson's active-set method.
-
-    ``A [M, K]``, ``b [M]`` → ``x [K]``.
-    """
-    A = np.asarray(A, np.float64)
-    b = np.asarray(b, np.float64)
-    m, n = A.shape
-    x = np.zeros(n)
-    passive = np.zeros(n, bool)
-    w = A.T @ (b - A @ x)
-    for _ in range(max_iter or 3 * n):
-        if passive.all() or w[~passive].max(initial=-np.inf) <= tol:
-            break
-        j = int(np.argmax(np.where(passive, -np.inf, w)))
-        passive[j] = True
-        while True:
-            z = np.zeros(n)
-            z[passive] = np.linalg.lstsq(A[:, passive], b, rcond=None)[0]
-            if z[passive].min() > 0:
-                break
-            neg = passive & (z <= 0)
-            step = np.min(x[neg] / (x[neg] - z[neg]))
-            x = x + step * (z - x)
-            passive &= x > tol
-        x = z
-        w = A.T @ (b - A @ x)
+def nnls(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin_{x ≥ 0} ‖A x − b‖``: ``A [M, K]``, ``b [M]`` → ``x [K]`` (scipy's
+    Lawson-Hanson active-set solver; scipy comes with the ``train`` extra)."""
+    optimize = require("scipy.optimize", "train")
+    x, _ = optimize.nnls(np.asarray(A, np.float64), np.asarray(b, np.float64))
     return x
 
 
