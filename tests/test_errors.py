@@ -43,6 +43,26 @@ def test_write_atomic_leaves_only_the_output_and_says_which(tmp_path):
         write_atomic(tmp_path / "missing" / "a.json", b"{}")
 
 
+def test_atomic_output_keeps_the_old_file_until_the_writer_succeeds(tmp_path):
+    from avalips.core.errors import AvalipsError, atomic_output
+
+    out = tmp_path / "v.mp4"
+    out.write_bytes(b"old")
+    with atomic_output(out) as tmp:  # a writer that takes a file name (PyAV, PIL)
+        Path(tmp).write_bytes(b"new")
+        assert out.read_bytes() == b"old"  # nothing seen before the rename
+    assert out.read_bytes() == b"new" and [p.name for p in tmp_path.iterdir()] == ["v.mp4"]
+    for fault, error, says in [
+        (OSError(28, "No space left on device"), AvalipsError, r"v\.mp4: cannot write \(No space"),
+        (AvalipsError("no frames"), AvalipsError, "no frames"),  # the caller's own error
+        (KeyboardInterrupt(), KeyboardInterrupt, ""),
+    ]:
+        with pytest.raises(error, match=says), atomic_output(out) as tmp:
+            Path(tmp).write_bytes(b"part")
+            raise fault
+        assert out.read_bytes() == b"new" and [p.name for p in tmp_path.iterdir()] == ["v.mp4"]
+
+
 def test_only_temporaries_of_gone_processes_are_removed(tmp_path):
     import os
     import subprocess

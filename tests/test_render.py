@@ -276,6 +276,28 @@ def test_cli_render_bad_outputs_fail_before_work_in_one_line(tmp_path, capsys, e
     assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.json"]
 
 
+def test_cli_render_never_writes_over_an_input(tmp_path, capsys):
+    """An output that is the input (the audio muxed in, the animation, by any name) or the
+    other output is refused before any work, and the file is left byte for byte."""
+    from avalips.cli import main
+
+    anim = _anim(tmp_path / "anim.json", ["viseme_PP"], [[0.5], [0.0]])
+    talk = tmp_path / "talk.mp4"  # a video whose sound track is the audio to mux
+    talk.write_bytes(b"not touched")
+    (tmp_path / "link.mp4").symlink_to(talk)
+    for argv, fault in [
+        ([str(talk), "-o", str(talk)], "is the input"),
+        ([str(talk), "-o", str(tmp_path / "link.mp4")], "is the input"),
+        (["-o", str(tmp_path / "o.mp4"), "--sheet", str(tmp_path / "o.mp4")], "is the input"),
+        (["-o", str(tmp_path / "o.mp4"), "--sheet", str(anim)], "is the input"),
+    ]:
+        assert main(["render", "--weights", str(anim), "--size", "32", *argv]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and fault in err[0], err
+        assert talk.read_bytes() == b"not touched"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.json", "link.mp4", "talk.mp4"]
+
+
 def test_cli_render_unwritable_video_is_one_error(tmp_path, capsys, monkeypatch):
     from avalips.cli import main
 

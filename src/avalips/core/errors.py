@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import stat
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -171,11 +173,14 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def write_atomic(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file beside it and a rename, so a reader
-    sees the old file or the whole new one, never a part; a failure leaves nothing behind and
-    is :func:`write_error` naming ``path``. A symlink is written through; a device, FIFO or
-    socket is refused (:func:`check_output`)."""
+@contextlib.contextmanager
+def atomic_output(path) -> Iterator[str]:
+    """The name of a new temporary file beside ``path`` for the caller to write (by any
+    library that takes a file name: PyAV, PIL, soundfile); a clean exit renames it to
+    ``path`` with an ordinary file's mode, so a reader sees the old file or the whole new
+    one, never a part. Any failure removes it, and an OSError (the caller's or the rename's)
+    becomes :func:`write_error` naming ``path``. A symlink is written through; a device,
+    FIFO or socket is refused (:func:`check_output`)."""
     shown = path
     path = output_target(path)
     if path.exists() and not path.is_file():
@@ -185,11 +190,17 @@ def write_atomic(path, data: bytes) -> None:
     except OSError as exc:
         raise write_error(shown, exc) from None
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
+        yield tmp
         os.chmod(tmp, output_mode())  # mkstemp makes 0600; an output is an ordinary file
         os.replace(tmp, path)
     except OSError as exc:
         raise write_error(shown, exc) from None
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def write_atomic(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through :func:`atomic_output`: the old file or the whole
+    new one, nothing left behind on a failure, which is :func:`write_error` naming ``path``."""
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)

@@ -24,7 +24,7 @@ import numpy as np
 from avalips.avatar import load_avatar
 from avalips.avatar.core import head_mesh_index
 from avalips.core.audio import load_audio
-from avalips.core.errors import AvalipsError, check_output, require, write_error
+from avalips.core.errors import AvalipsError, atomic_output, check_output, require
 from avalips.core.face68 import N_LANDMARKS
 from avalips.core.timebase import FPS
 from avalips.runtime import inference
@@ -431,7 +431,7 @@ def write_video(
 ) -> int:
     """Encode ``frames`` (``[H, W, 3]`` uint8, even H and W) as H.264 at ``fps`` into ``path``
     (.mp4, .mov or .mkv), with ``audio`` (a file, or mono float32 samples at AUDIO_RATE) muxed
-    in as AAC. Written to a temporary file and renamed, so nothing partial is left.
+    in as AAC. Written through :func:`errors.atomic_output`, so nothing partial is left.
     Returns the number of frames."""
     av = require("av", "render")
     path = Path(path)
@@ -444,10 +444,10 @@ def write_video(
             samples = np.asarray(audio, dtype=np.float32).reshape(-1)
         else:
             samples = load_audio(audio, sample_rate=AUDIO_RATE)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
     n = 0
-    try:
-        with av.open(str(tmp), mode="w", format=fmt) as container:
+    # PyAV's errors are OSErrors too (a full disk): atomic_output names the output
+    with atomic_output(path) as tmp:
+        with av.open(tmp, mode="w", format=fmt) as container:
             video = None
             astream = None
             if samples is not None:
@@ -480,11 +480,6 @@ def write_video(
             if astream is not None:
                 _encode_audio(av, container, astream, samples, audio_done, len(samples))
                 container.mux(astream.encode())
-        os.replace(tmp, path)
-    except OSError as exc:  # PyAV's errors are OSErrors too: a missing or unwritable folder
-        raise write_error(path, exc) from None
-    finally:
-        tmp.unlink(missing_ok=True)
     return n
 
 
@@ -541,17 +536,10 @@ def contact_sheet(
 
 
 def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
-    """Write ``image [H, W, 3]`` uint8 as PNG through a temporary file and a rename."""
+    """Write ``image [H, W, 3]`` uint8 as PNG through :func:`errors.atomic_output`."""
     pil = require("PIL.Image", "render")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    try:
+    with atomic_output(path) as tmp:
         pil.fromarray(np.ascontiguousarray(image)).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise write_error(path, exc) from None
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _read_animation(path: str | os.PathLike) -> tuple[list[str], np.ndarray, int]:
@@ -609,9 +597,10 @@ def cli_render(args) -> int:
     # Outputs first, so a typo fails before the model or the renderer runs.
     if Path(args.output).suffix.lower() not in VIDEO_FORMATS:
         raise AvalipsError(f"{args.output}: video must end in {', '.join(VIDEO_FORMATS)}")
-    check_output(args.output)
+    inputs = (args.audio, args.weights, args.avatar)  # an output never replaces an input
+    video = check_output(args.output, inputs=inputs)
     if args.sheet:
-        check_output(args.sheet)
+        check_output(args.sheet, inputs=(*inputs, video))
     if not 16 <= args.size <= 4096:
         raise AvalipsError(f"--size {args.size}: must be 16 to 4096 pixels")
     if args.size % 2:
