@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib
 import os
+import shutil
 import stat
 import sys
 import tempfile
@@ -204,3 +206,45 @@ def write_atomic(path, data: bytes) -> None:
     new one, nothing left behind on a failure, which is :func:`write_error` naming ``path``."""
     with atomic_output(path) as tmp, open(tmp, "wb") as f:
         f.write(data)
+
+
+def write_folder_atomic(path, files: dict[str, bytes]) -> None:
+    """Write the folder ``path`` holding ``files`` (``{name: bytes}``) as one: built beside it
+    under a temporary name and renamed into place, replacing a folder there, so a reader sees
+    the old folder or the whole new one; a failure leaves the old one as it was, nothing else
+    behind, and is :func:`write_error` naming ``path``."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise AvalipsError(f"{path}: folder {path.parent} does not exist")
+    stem = f".{path.name}{TEMP_PREFIX[:-1]}-{os.getpid()}-"
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=stem, suffix=".tmp", dir=path.parent))
+    except OSError as exc:
+        raise write_error(path, exc) from None
+    old = None
+    try:
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=stem + "old-", suffix=".tmp", dir=path.parent))
+            os.replace(path, old)  # onto the empty folder: a rename of the old one
+        os.replace(tmp, path)
+    except OSError as exc:
+        if old is not None and not path.exists() and any(old.iterdir()):
+            os.replace(old, path)  # the new one did not arrive: the old one back
+        raise write_error(path, exc) from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def from_json_object(cls, d, what: str):
+    """``cls(**d)``, a dataclass from a parsed JSON object, refusing anything but an object
+    and any key ``cls`` has no field for, in one line naming ``what``."""
+    if not isinstance(d, dict):
+        raise AvalipsError(f"{what} must be a JSON object, not {type(d).__name__}")
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise AvalipsError(f"{what}: unknown key(s) {', '.join(unknown)}")
+    return cls(**d)
