@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -352,7 +353,7 @@ def test_formats_by_suffix_and_bad_outputs(tmp_path, anim, monkeypatch):
     monkeypatch.setattr(export, "arkit_weights", broken)
     with pytest.raises(AvalipsError, match="exploded"):
         anim.save(tmp_path / "b.arkit.csv")
-    monkeypatch.setattr(export, "_glb_bytes", lambda *a: (_ for _ in ()).throw(OSError("disk")))
+    monkeypatch.setattr(export, "glb_bytes", lambda *a: (_ for _ in ()).throw(OSError("disk")))
     with pytest.raises(AvalipsError, match=r"c\.glb: cannot write \(disk\)"):
         anim.save(tmp_path / "c.glb")
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing partial left
@@ -363,7 +364,7 @@ def test_unwritable_output_folder_is_one_error_naming_the_output(tmp_path, anim,
     def refuse(*a, **k):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(export.tempfile, "mkstemp", refuse)
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
     for name in ("a.json", "a.csv", "a.tsv", "a.rhubarb.json"):
         with pytest.raises(AvalipsError, match=rf"{name}: cannot write \(Permission denied\)"):
             anim.save(tmp_path / name)

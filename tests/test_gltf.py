@@ -56,6 +56,29 @@ def _glb(path: Path, doc: dict, blob: bytes) -> Path:
     return path
 
 
+def test_the_glb_codec_matches_a_hand_made_container_and_refuses_a_broken_one(tmp_path):
+    from avalips.avatar.gltf import glb_bytes, read_glb
+
+    doc, blob = _tiny()
+    data = glb_bytes(doc, blob)
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)  # 633 bytes of JSON: 3 spaces; the 108-byte BIN needs none
+    assert data == (
+        struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(text) + 8 + len(blob))
+        + struct.pack("<II", len(text), 0x4E4F534A) + text
+        + struct.pack("<II", len(blob), 0x004E4942) + blob
+    )  # fmt: skip
+    (tmp_path / "ours.glb").write_bytes(data)
+    assert read_glb(tmp_path / "ours.glb") == (doc, blob)
+    assert read_glb(_glb(tmp_path / "hand.glb", doc, blob)) == (doc, blob)
+    (tmp_path / "cut.glb").write_bytes(data[:-8])
+    with pytest.raises(AvalipsError, match=r"cut\.glb: GLB declares \d+ bytes"):
+        read_glb(tmp_path / "cut.glb")
+    (tmp_path / "a.gltf").write_text(json.dumps(doc))
+    with pytest.raises(AvalipsError, match=r"a\.gltf: not a binary glTF"):
+        read_glb(tmp_path / "a.gltf")
+
+
 def test_tiny_reads_with_node_transform(tmp_path):
     doc, blob = _tiny()
     content = read_gltf(_glb(tmp_path / "t.glb", doc, blob))

@@ -10,6 +10,11 @@ transforms are applied (for skinned meshes the rest pose of the joints, as the s
 Supports interleaved views, sparse accessors, normalized integers (KHR_mesh_quantization),
 data: URIs and external buffers. The writer emits what the default avatar needs: float
 positions, sparse int16 morph deltas (KHR_mesh_quantization), per-mesh materials, extras.
+
+The GLB container (12-byte header, JSON chunk, BIN chunk, 4-byte padding) is read by
+:func:`split_glb` and written by :func:`glb_bytes`, here only: the animated export
+(:mod:`avalips.runtime.export`) reads an avatar's file with :func:`read_glb` and writes it
+back with :func:`glb_bytes`.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import numpy as np
 
 from avalips.avatar import safety
 from avalips.avatar.core import Mesh
-from avalips.core.errors import AvalipsError
+from avalips.core.errors import AvalipsError, write_atomic
 
 _COMPONENTS = {
     5120: np.dtype("<i1"),
@@ -38,7 +43,8 @@ _COMPONENTS = {
 }
 _NORM = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
-_GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
+GLB_MAGIC, GLB_VERSION = 0x46546C67, 2  # b"glTF", container version 2
+_JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942  # b"JSON", b"BIN\0"
 _SUPPORTED_EXTENSIONS = {"KHR_mesh_quantization", "KHR_materials_unlit"}
 _QUANT = 32767.0  # SHORT normalized: decoded = c / 32767
 _ARRAYS = (
@@ -74,6 +80,65 @@ def _short(v) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+def split_glb(raw: memoryview, where: str) -> tuple[memoryview, memoryview | None]:
+    """``(JSON chunk, first BIN chunk or None)`` of the GLB container ``raw``, checked: the
+    header's magic, version and length, every chunk inside the declared length, at most
+    :data:`_MAX_CHUNKS`, the JSON chunk first; AvalipsError naming ``where`` otherwise."""
+
+    def fail(what: str) -> AvalipsError:
+        return AvalipsError(f"{where}: {what}")
+
+    if len(raw) < 20:
+        raise fail("truncated GLB header")
+    magic, version, length = struct.unpack_from("<III", raw, 0)
+    if magic != GLB_MAGIC or version != GLB_VERSION:
+        raise fail(f"GLB header magic/version {magic:#x}/{version}, want glTF/2")
+    if length > len(raw):
+        raise fail(f"GLB declares {length} bytes but the file has {len(raw)}")
+    pos, chunks = 12, []
+    while pos + 8 <= length:
+        size, kind = struct.unpack_from("<II", raw, pos)
+        if pos + 8 + size > length:
+            raise fail(f"GLB chunk at byte {pos} ({size} bytes) runs past the end")
+        chunks.append((kind, raw[pos + 8 : pos + 8 + size]))
+        pos += 8 + size
+        if len(chunks) > _MAX_CHUNKS:  # 8-byte empty chunks: a slow loop, not a model
+            raise fail(f"GLB has more than {_MAX_CHUNKS} chunks")
+    if not chunks or chunks[0][0] != _JSON_CHUNK:
+        raise fail("GLB does not start with a JSON chunk")
+    bins = [c for k, c in chunks[1:] if k == _BIN_CHUNK]
+    return chunks[0][1], bins[0] if bins else None
+
+
+def glb_bytes(doc: dict, binary: bytes) -> bytes:
+    """The GLB container of ``doc`` (compact JSON) and ``binary``: header, JSON chunk padded
+    with spaces and BIN chunk padded with zeros to 4 bytes, as the spec asks."""
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    binary = bytes(binary) + b"\0" * (-len(binary) % 4)
+    total = 12 + 8 + len(text) + 8 + len(binary)
+    return b"".join(
+        [
+            struct.pack("<III", GLB_MAGIC, GLB_VERSION, total),
+            struct.pack("<II", len(text), _JSON_CHUNK),
+            text,
+            struct.pack("<II", len(binary), _BIN_CHUNK),
+            binary,
+        ]
+    )
+
+
+def read_glb(path: str | Path, *, budget: safety.Budget | None = None) -> tuple[dict, bytes]:
+    """``(JSON document, binary chunk)`` of a .glb file, validated as :func:`read_gltf`
+    validates a file before it decodes a mesh (a regular file within the memory budget, the
+    container, the JSON, its top-level arrays and extensions); AvalipsError otherwise. For a
+    tool that edits the document and writes it back with :func:`glb_bytes`."""
+    rd = _Reader(Path(path), budget)
+    if not rd.glb:
+        raise rd.fail("not a binary glTF (.glb)")
+    return rd.doc, bytes(rd.bin) if rd.bin is not None else b""
+
+
 class _Reader:
     def __init__(self, path: Path, budget: safety.Budget | None = None, digest=None):
         self.path = path
@@ -85,7 +150,10 @@ class _Reader:
         raw = safety.read_regular(path, self.budget, str(path))
         self.digest = hashlib.sha256() if digest is None else digest
         self.digest.update(raw)
-        text = self._split_glb(memoryview(raw)) if raw[:4] == b"glTF" else raw
+        self.glb = raw[:4] == b"glTF"
+        text = raw
+        if self.glb:
+            text, self.bin = split_glb(memoryview(raw), str(path))
         text = bytes(text)
         safety.check_json(text, self.budget, str(path))
         try:
@@ -118,29 +186,6 @@ class _Reader:
 
     def fail(self, what: str) -> AvalipsError:
         return AvalipsError(f"{self.path}: {what}")
-
-    def _split_glb(self, raw: memoryview) -> memoryview:
-        if len(raw) < 20:
-            raise self.fail("truncated GLB header")
-        magic, version, length = struct.unpack_from("<III", raw, 0)
-        if magic != _GLB_MAGIC or version != 2:
-            raise self.fail(f"GLB header magic/version {magic:#x}/{version}, want glTF/2")
-        if length > len(raw):
-            raise self.fail(f"GLB declares {length} bytes but the file has {len(raw)}")
-        pos, chunks = 12, []
-        while pos + 8 <= length:
-            size, kind = struct.unpack_from("<II", raw, pos)
-            if pos + 8 + size > length:
-                raise self.fail(f"GLB chunk at byte {pos} ({size} bytes) runs past the end")
-            chunks.append((kind, raw[pos + 8 : pos + 8 + size]))
-            pos += 8 + size
-            if len(chunks) > _MAX_CHUNKS:  # 8-byte empty chunks: a slow loop, not a model
-                raise self.fail(f"GLB has more than {_MAX_CHUNKS} chunks")
-        if not chunks or chunks[0][0] != _JSON_CHUNK:
-            raise self.fail("GLB does not start with a JSON chunk")
-        bins = [c for k, c in chunks[1:] if k == _BIN_CHUNK]
-        self.bin = bins[0] if bins else None
-        return chunks[0][1]
 
     def item(self, kind: str, index, what: str) -> dict:
         items = self.doc.get(kind, [])
@@ -769,16 +814,22 @@ class _Blob:
         return len(self.accessors) - 1
 
 
-def write_glb(
-    path: str | Path,
+def write_glb(path: str | Path, meshes: list[Mesh], **options) -> None:
+    """Write meshes (sharing target names) to a .glb, atomically (:func:`errors.write_atomic`);
+    ``options`` are :func:`glb_document`'s."""
+    write_atomic(path, glb_bytes(*glb_document(meshes, **options)))
+
+
+def glb_document(
     meshes: list[Mesh],
     *,
     landmarks: dict | None = None,
     quantize: bool = True,
     generator: str = "avalips",
     extras: dict | None = None,
-) -> None:
-    """Write meshes (sharing target names) to a .glb, atomically.
+) -> tuple[dict, bytes]:
+    """The glTF document and binary buffer of meshes (sharing target names), for
+    :func:`glb_bytes`.
 
     Morph deltas go as sparse accessors; with `quantize`, as SHORT normalized values
     (KHR_mesh_quantization: steps of 1/32767 avatar units, so for metres 0.03 mm) when they
@@ -843,15 +894,4 @@ def write_glb(
         doc["extensionsUsed"] = doc["extensionsRequired"] = ["KHR_mesh_quantization"]
     if extras:
         doc["extras"] = extras
-    text = json.dumps(doc, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 4)
-    binary = b"".join(blob.parts)
-    binary += b"\0" * (-len(binary) % 4)
-    total = 12 + 8 + len(text) + 8 + len(binary)
-    out = struct.pack("<III", _GLB_MAGIC, 2, total)
-    out += struct.pack("<II", len(text), _JSON_CHUNK) + text
-    out += struct.pack("<II", len(binary), _BIN_CHUNK) + binary
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(out)
-    tmp.replace(path)
+    return doc, b"".join(blob.parts)

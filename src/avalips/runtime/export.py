@@ -43,13 +43,12 @@ import io
 import json
 import math
 import os
-import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from avalips.avatar import ARKIT_NAMES, load_avatar, visemes_to_arkit, write_glb
+from avalips.avatar import ARKIT_NAMES, load_avatar, visemes_to_arkit
+from avalips.avatar.gltf import glb_bytes, glb_document, read_glb
 from avalips.core import audio, errors
 from avalips.core.errors import AvalipsError
 from avalips.core.phonemes import DEFAULT_MAP, load_viseme_map
@@ -80,9 +79,6 @@ RHUBARB_PHONES = {
     "L": "H",
     "sil": "X",
 }  # every other phone (consonants, IY, IH) is B
-
-_GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
-
 
 # --------------------------------------------------------------------------- entry point
 
@@ -342,37 +338,6 @@ def to_rhubarb_json(anim, sound_file=None) -> str:
 # --------------------------------------------------------------------------- glb
 
 
-def _read_glb(path: Path) -> tuple[dict, bytes]:
-    data = Path(path).read_bytes()
-    if len(data) < 20 or struct.unpack_from("<I", data, 0)[0] != _GLB_MAGIC:
-        raise AvalipsError(f"{path}: not a binary glTF (.glb)")
-    n_json, kind = struct.unpack_from("<II", data, 12)
-    if kind != _JSON_CHUNK:
-        raise AvalipsError(f"{path}: .glb has no JSON chunk first")
-    doc = json.loads(data[20 : 20 + n_json])
-    off = 20 + n_json
-    blob = b""
-    if off + 8 <= len(data):
-        n_bin, kind = struct.unpack_from("<II", data, off)
-        if kind == _BIN_CHUNK:
-            blob = data[off + 8 : off + 8 + n_bin]
-    return doc, blob
-
-
-def _glb_bytes(doc: dict, blob: bytes) -> bytes:
-    text = json.dumps(doc, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 4)
-    blob += b"\0" * (-len(blob) % 4)
-    total = 12 + 8 + len(text) + 8 + len(blob)
-    return (
-        struct.pack("<III", _GLB_MAGIC, 2, total)
-        + struct.pack("<II", len(text), _JSON_CHUNK)
-        + text
-        + struct.pack("<II", len(blob), _BIN_CHUNK)
-        + blob
-    )
-
-
 def _arkit_canonical(target: str) -> tuple[str, float] | None:
     """ARKit name a target realises (ICT's ``_L``/``_R`` sides and halves included)."""
     if target in ARKIT_NAMES:
@@ -418,11 +383,9 @@ def animated_glb(anim, avatar) -> bytes:
     Khronos validator asks; the animation's views have none (they are not GPU buffers)."""
     source = getattr(avatar, "source", None)
     if source and Path(source).suffix.lower() == ".glb" and Path(source).is_file():
-        doc, blob = _read_glb(Path(source))
+        doc, blob = read_glb(source)  # the file as it is: materials, textures, skins kept
     else:
-        with tempfile.TemporaryDirectory() as tmp:
-            write_glb(Path(tmp) / "avatar.glb", avatar.meshes)
-            doc, blob = _read_glb(Path(tmp) / "avatar.glb")
+        doc, blob = glb_document(avatar.meshes)
     blob = bytearray(blob)
     doc.setdefault("bufferViews", [])
     doc.setdefault("accessors", [])
@@ -485,7 +448,7 @@ def animated_glb(anim, avatar) -> bytes:
     ]
     _set_buffer_view_targets(doc)
     doc["buffers"][0]["byteLength"] = len(blob)
-    return _glb_bytes(doc, bytes(blob))
+    return glb_bytes(doc, blob)
 
 
 def _clip_times(anim) -> tuple[np.ndarray, bool]:
