@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -30,7 +31,7 @@ import numpy as np
 
 from avalips.avatar import as_avatar
 from avalips.core.audio import FEATURE_DIM
-from avalips.core.errors import AvalipsError, require
+from avalips.core.errors import AvalipsError, require, write_atomic
 from avalips.core.face68 import EYE_OUTER, MOUTH
 from avalips.core.phonemes import DEFAULT_MAP, load_viseme_map
 from avalips.core.streamnorm import apply_torch as stream_norm_torch
@@ -497,13 +498,6 @@ def pad_batch(items: list[Utterance], mean: np.ndarray, std: np.ndarray):
 # ---------------------------------------------------------------- metrics
 
 
-def blend_project(alpha, P):
-    """``g(α)`` of DESIGN step 5: ``alpha [..., C]``, ``P [C, 68, 2]`` → ``[..., 68, 2]``."""
-    import torch
-
-    return P[0] + torch.einsum("...c,cpk->...pk", alpha[..., 1:], P[1:] - P[0])
-
-
 def lip_error_parts(pred, target, valid):
     """Sum over valid frames of the per-frame lip error (fraction of IOD) and their count.
 
@@ -530,30 +524,32 @@ def _dist():
     return 0, 1, 0
 
 
-def train(
-    prepared,
-    run_dir,
-    *,
-    config: TrainConfig | None = None,
-    avatar="default",
-    viseme_set=DEFAULT_MAP,
-    resume: bool = False,
-    progress: bool = True,
-    store=None,
-    bar: bool | None = None,
-) -> Path:
-    """Train a model; returns the path of the best checkpoint folder (``run_dir/best``)."""
-    torch = require("torch", "train")
-    from avalips.network.model import AvalipsNet
-    from avalips.training.losses import total_loss
+@dataclass
+class TrainData:
+    """What a run learns from: the map, the avatar's projection, the split utterances and
+    the training split's feature statistics (everything that can refuse, checked)."""
 
-    run_dir = Path(run_dir)
-    cfg = config or TrainConfig()
-    _check_config(cfg)
-    rank, world, local_rank = _dist()
-    torch.set_num_threads(max(1, cfg.threads))
+    vmap: object  # the VisemeMap
+    avatar: object
+    shapes: dict | None  # a derived map's per-class ARKit mixes (projection_for)
+    P: np.ndarray  # [C, 68, 2] float64 projection of the avatar's viseme shapes
+    prepared: object  # the store's path, or the list of paths of several stores
+    utts: list[Utterance]
+    norms: dict  # speaker -> step-6 normalisation
+    split: dict[str, list[str]]
+    train_u: list[Utterance]  # audio-only ones with class targets under --audio-targets
+    val_u: list[Utterance]
+    mean: np.ndarray  # [65] over the training utterances' frames
+    std: np.ndarray
 
-    # --- everything that can refuse happens before the first step
+    @property
+    def iod(self) -> float:
+        """The avatar's inter-ocular distance ‖Pr(B_0)_36 − Pr(B_0)_45‖ (L_land's unit)."""
+        return float(np.linalg.norm(self.P[0, EYE_OUTER[0]] - self.P[0, EYE_OUTER[1]]))
+
+
+def load_train_data(prepared, cfg: TrainConfig, avatar, viseme_set, store=None) -> TrainData:
+    """Stores, avatar and map → :class:`TrainData`; refuses bad data before any training."""
     vmap = _viseme_map(viseme_set)
     av = as_avatar(avatar)
     shapes = map_shapes(viseme_set)
@@ -578,75 +574,284 @@ def train(
     if cfg.audio_targets == "class_mean":
         templates = class_mean_targets(train_u, vmap.n_classes, P[0])
         train_u = [with_class_targets(u, templates) for u in train_u]
+    return TrainData(vmap, av, shapes, P, prepared, utts, norms, split, train_u, val_u, mean, std)
 
-    resolved = {
+
+def run_config(data: TrainData, cfg: TrainConfig) -> dict:
+    """The run's ``config.json``: the resolved configuration and the split."""
+    return {
         "format": "avalips.run",
-        "prepared": str(prepared),
-        "avatar": {"name": av.name, "sha256": av.sha256},
-        "viseme_map": vmap.to_dict(),
+        "prepared": str(data.prepared),
+        "avatar": {"name": data.avatar.name, "sha256": data.avatar.sha256},
+        "viseme_map": data.vmap.to_dict(),
         "train": cfg.to_dict(),
-        "split": split,
-        "speaker_norms": {s: n.to_dict() for s, n in norms.items()},
+        "split": data.split,
+        "speaker_norms": {s: n.to_dict() for s, n in data.norms.items()},
     }
-    if resume:
-        old = _read_json(run_dir / "config.json")
-        for key in ("avatar", "split", "viseme_map"):
-            if old.get(key) != json.loads(json.dumps(resolved[key])):
-                raise AvalipsError(
-                    f"{run_dir}: cannot resume: the run was started with another "
-                    f"{key.replace('_', ' ')}"
-                )
-        diff = [
-            k
-            for k in resolved["train"]
-            if k not in RESUMABLE
-            and old.get("train", {}).get(k, getattr(TrainConfig(), k)) != resolved["train"][k]
-        ]
-        if diff:
-            raise AvalipsError(f"{run_dir}: cannot resume with other options ({', '.join(diff)})")
-        if not (run_dir / "last.pt").exists():
-            raise AvalipsError(f"{run_dir}: nothing to resume (no last.pt)")
-    elif (run_dir / "last.pt").exists():
-        raise AvalipsError(f"{run_dir}: already holds a run; use --resume or another folder")
 
-    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    if world > 1:
-        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    torch.manual_seed(cfg.seed)
-    model_cfg = cfg.model_config(vmap.n_classes)
-    net = AvalipsNet(model_cfg).to(device)
-    model = net
-    if world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(
-            net, device_ids=[local_rank] if device.type == "cuda" else None
+
+def check_run_folder(run_dir: Path, resolved: dict, resume: bool) -> None:
+    """A new run needs a folder without one; a resumed one, its ``last.pt`` and the same
+    avatar, split, map and options (but the RESUMABLE ones)."""
+    if not resume:
+        if (run_dir / "last.pt").exists():
+            raise AvalipsError(f"{run_dir}: already holds a run; use --resume or another folder")
+        return
+    old = _read_json(run_dir / "config.json")
+    for key in ("avatar", "split", "viseme_map"):
+        if old.get(key) != json.loads(json.dumps(resolved[key])):
+            raise AvalipsError(
+                f"{run_dir}: cannot resume: the run was started with another "
+                f"{key.replace('_', ' ')}"
+            )
+    diff = [
+        k
+        for k in resolved["train"]
+        if k not in RESUMABLE
+        and old.get("train", {}).get(k, getattr(TrainConfig(), k)) != resolved["train"][k]
+    ]
+    if diff:
+        raise AvalipsError(f"{run_dir}: cannot resume with other options ({', '.join(diff)})")
+    if not (run_dir / "last.pt").exists():
+        raise AvalipsError(f"{run_dir}: nothing to resume (no last.pt)")
+
+
+@dataclass
+class Learner:
+    """One process's model, optimiser and loss constants (DESIGN steps 7-8)."""
+
+    net: object  # the AvalipsNet: its parameters and its checkpoint
+    model: object  # net, or its DistributedDataParallel wrapper: what the forward runs
+    model_cfg: ModelConfig
+    optimizer: object  # Adam
+    scheduler: object  # ReduceLROnPlateau on the validation L_land
+    device: object
+    Pt: object  # [C, 68, 2] float32 tensor of TrainData.P
+    iod: float
+    lam: tuple[float, float]  # (lambda1, lambda2); zeros without the phoneme head
+
+    @classmethod
+    def build(cls, cfg: TrainConfig, data: TrainData, world: int, local_rank: int):
+        """Device (a process group under torchrun), seeded network, Adam and its schedule."""
+        torch = require("torch", "train")
+        from avalips.network.model import AvalipsNet
+
+        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+        if world > 1:
+            torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        torch.manual_seed(cfg.seed)
+        model_cfg = cfg.model_config(data.vmap.n_classes)
+        net = AvalipsNet(model_cfg).to(device)
+        model = net
+        if world > 1:
+            model = torch.nn.parallel.DistributedDataParallel(
+                net, device_ids=[local_rank] if device.type == "cuda" else None
+            )
+        opt = torch.optim.Adam(
+            net.parameters(),
+            lr=cfg.lr,
+            betas=(cfg.beta1, cfg.beta2),
+            eps=cfg.eps,
+            weight_decay=cfg.weight_decay,
         )
-    opt = torch.optim.Adam(
-        net.parameters(),
-        lr=cfg.lr,
-        betas=(cfg.beta1, cfg.beta2),
-        eps=cfg.eps,
-        weight_decay=cfg.weight_decay,
-    )
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience
-    )
-    Pt = torch.tensor(P, dtype=torch.float32, device=device)
-    iod = float(np.linalg.norm(P[0, EYE_OUTER[0]] - P[0, EYE_OUTER[1]]))
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt, mode="min", factor=cfg.lr_factor, patience=cfg.lr_patience
+        )
+        Pt = torch.tensor(data.P, dtype=torch.float32, device=device)
+        lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
+        return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam)
 
-    augmenter = None
+    def restore(self, path: Path) -> tuple[int, float, int]:
+        """Load ``last.pt`` into the model, optimiser, schedule and torch's RNG; returns
+        ``(first epoch to run, best validation L_land, its epoch)``."""
+        torch = require("torch", "train")
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        self.net.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        return state["epoch"] + 1, state["best"], state["best_epoch"]
+
+    def save(self, path: Path, epoch: int, best: float, best_epoch: int) -> None:
+        """``last.pt``, written whole or not at all: what :meth:`restore` reads."""
+        torch = require("torch", "train")
+        state = {
+            "model": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "epoch": epoch,
+            "best": best,
+            "best_epoch": best_epoch,
+            "torch_rng": torch.get_rng_state(),
+        }
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        write_atomic(path, buf.getvalue())
+
+    def losses(self, items: list[Utterance], data: TrainData, reg_form: str):
+        """The training forward pass on a batch: ``(loss, its parts, real frames)``."""
+        from avalips.training.losses import total_loss
+
+        x, tgt, valid, cls, mask = (
+            a.to(self.device) for a in pad_batch(items, data.mean, data.std)
+        )
+        if self.model_cfg.stream_norm is not None:
+            x = stream_norm_torch(self.model_cfg.stream_norm, x)
+        alpha, logp = self.model(x)
+        loss, parts = total_loss(
+            alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
+            lambda2=self.lam[1], iod=self.iod, reg_form=reg_form,
+        )  # fmt: skip
+        return loss, parts, int(mask.sum())
+
+    def step(self, loss, grad_clip: float) -> None:
+        """Back-propagate ``loss`` and take one optimiser step (gradients clipped if > 0)."""
+        torch = require("torch", "train")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip)
+        self.optimizer.step()
+
+    def validate(self, data: TrainData, batch_size: int) -> dict:
+        return evaluate_split(
+            self.net, data.val_u, data.mean, data.std, self.Pt, self.lam, batch_size,
+            self.device, self.iod,
+        )  # fmt: skip
+
+
+def build_augmenter(cfg: TrainConfig, data: TrainData, run_dir: Path, progress: bool):
+    """The Augmenter of the switched-on kinds with its copies made (None when none is on).
+
+    Copies of the utterances with video only: they carry what the augmentation is for
+    (landmark targets under another voice and channel); audio-only corpora bring voices."""
     singles = (cfg.aug_speed, cfg.aug_noise, cfg.aug_silence, cfg.aug_pitch, cfg.aug_formant)
-    if any(singles) or cfg.augment_kinds:
-        # Copies of the utterances with video only: they carry what the augmentation is for
-        # (landmark targets under another voice and channel); audio-only corpora bring voices.
-        video_u = [u for u in train_u if u.video]
-        rest = [u.targets[rest_mask_of(u) & u.valid] for u in video_u]
-        rest_target = np.concatenate(rest).mean(axis=0) if sum(map(len, rest)) else P[0]
-        cache = Path(cfg.augment_cache) if cfg.augment_cache else run_dir / "augment_cache"
-        augmenter = Augmenter(cfg, cache, rest_target=rest_target)
-        augmenter.prepare(
-            video_u, progress=progress and rank == 0, workers=max(1, cfg.augment_workers)
-        )
-        train_u = train_u + augmenter.extra
+    if not (any(singles) or cfg.augment_kinds):
+        return None
+    video_u = [u for u in data.train_u if u.video]
+    rest = [u.targets[rest_mask_of(u) & u.valid] for u in video_u]
+    rest_target = np.concatenate(rest).mean(axis=0) if sum(map(len, rest)) else data.P[0]
+    cache = Path(cfg.augment_cache) if cfg.augment_cache else run_dir / "augment_cache"
+    augmenter = Augmenter(cfg, cache, rest_target=rest_target)
+    augmenter.prepare(video_u, progress=progress, workers=max(1, cfg.augment_workers))
+    return augmenter
+
+
+def epoch_batches(
+    n_train: int, cfg: TrainConfig, draws, order_rng, rank: int = 0, world: int = 1
+) -> list[np.ndarray]:
+    """This rank's batches of training indices for one epoch: a permutation of every
+    utterance, or ``epoch_utterances`` draws with the probabilities ``draws``."""
+    if draws is None:
+        order = order_rng.permutation(n_train)
+    else:
+        order = order_rng.choice(n_train, size=cfg.epoch_utterances or n_train, p=draws)
+    batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
+    if world > 1:
+        # DDP all-reduces every backward pass: ranks must run equally many batches, so the
+        # shards are padded with the epoch's first batches (as DistributedSampler pads).
+        batches += batches[: -len(batches) % world]
+        batches = batches[rank::world]
+    return batches
+
+
+def train_epoch(
+    learner: Learner, data: TrainData, train_u, batches, cfg: TrainConfig, *, augmenter, rng,
+    epoch: int, run_dir: Path,
+) -> tuple[dict, int]:  # fmt: skip
+    """One pass over ``batches`` (indices into ``train_u``, an iterable such as a progress
+    bar): the item-weighted sums of the loss and its parts, and the real frames seen. A
+    non-finite loss stops the run (NonFiniteLoss) before its step."""
+    learner.model.train()
+    sums = {"loss": 0.0, "land": 0.0, "phone": 0.0, "reg": 0.0}
+    frames = 0
+    for b, idx in enumerate(batches):
+        items = [train_u[i] for i in idx]
+        if augmenter is not None:
+            items = [augmenter.pick(u, rng) for u in items]
+        loss, parts, n_frames = learner.losses(items, data, cfg.reg_form)
+        if not math.isfinite(float(loss.detach())):
+            raise NonFiniteLoss(
+                f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, "
+                f"batch {b}; the last good checkpoint is {run_dir / 'last.pt'}"
+            )
+        learner.step(loss, cfg.grad_clip)
+        sums["loss"] += float(loss.detach()) * len(items)
+        for k in ("land", "phone", "reg"):
+            if k in parts:
+                sums[k] += float(parts[k]) * len(items)
+        frames += n_frames
+        if hasattr(batches, "set_postfix"):
+            batches.set_postfix(land=f"{float(parts.get('land', loss)):.4f}")
+    return sums, frames
+
+
+def log_row(epoch, sums, n_train, val, lr, seconds, frames_per_s) -> dict:
+    """One ``log.csv`` row: the epoch's mean training losses and its validation."""
+    return {
+        "epoch": epoch,
+        "train_loss": sums["loss"] / n_train,
+        "train_land": sums["land"] / n_train,
+        "train_phone": sums["phone"] / n_train,
+        "train_reg": sums["reg"] / n_train,
+        "val_loss": val["loss"],
+        "val_land": val["land"],
+        "val_lip_error_pct": val["lip_error_pct"],
+        "val_class_acc": val["class_acc"],
+        "val_agreement": val["agreement"],
+        **{f"val_agreement_{c}": a for c, a in val["agreement_by_corpus"].items()},
+        "lr": lr,
+        "seconds": seconds,
+        "frames_per_s": frames_per_s,
+    }
+
+
+def training_summary(data: TrainData, cfg: TrainConfig) -> dict:
+    """The ``training`` record a best checkpoint carries (with its epoch and validation)."""
+    return {
+        "prepared": str(data.prepared),
+        "utterances": {k: len(v) for k, v in data.split.items()},
+        "corpora": _corpus_counts(data.utts, data.split),
+        "split_seed": cfg.seed,
+        "test_ids": data.split["test"],
+        "val_ids": data.split["val"],
+        "normalisation": cfg.normalisation,
+        "align": cfg.align,
+        "speakers": sorted(data.norms),
+        "speaker_norms": {s: n.to_dict() for s, n in data.norms.items()},
+        "config": cfg.to_dict(),
+        "viseme_shapes": data.shapes,
+    }
+
+
+def train(
+    prepared,
+    run_dir,
+    *,
+    config: TrainConfig | None = None,
+    avatar="default",
+    viseme_set=DEFAULT_MAP,
+    resume: bool = False,
+    progress: bool = True,
+    store=None,
+    bar: bool | None = None,
+) -> Path:
+    """Train a model; returns the path of the best checkpoint folder (``run_dir/best``)."""
+    torch = require("torch", "train")
+    run_dir = Path(run_dir)
+    cfg = config or TrainConfig()
+    _check_config(cfg)
+    rank, world, local_rank = _dist()
+    torch.set_num_threads(max(1, cfg.threads))
+
+    # --- everything that can refuse happens before the first step
+    data = load_train_data(prepared, cfg, avatar, viseme_set, store)
+    resolved = run_config(data, cfg)
+    check_run_folder(run_dir, resolved, resume)
+
+    learner = Learner.build(cfg, data, world, local_rank)
+    augmenter = build_augmenter(cfg, data, run_dir, progress and rank == 0)
+    train_u = data.train_u + (augmenter.extra if augmenter is not None else [])
     # Several corpora (or set weights): draws by source weight and speaker, with replacement;
     # one corpus keeps the plain permutation of every utterance once an epoch.
     several = len({u.corpus for u in train_u}) > 1
@@ -655,15 +860,9 @@ def train(
         if several or cfg.source_weights or cfg.epoch_utterances
         else None
     )
-
     start_epoch, best, best_epoch = 0, math.inf, -1
     if resume:
-        state = torch.load(run_dir / "last.pt", map_location=device, weights_only=False)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start_epoch, best, best_epoch = state["epoch"] + 1, state["best"], state["best_epoch"]
-        torch.set_rng_state(state["torch_rng"])
+        start_epoch, best, best_epoch = learner.restore(run_dir / "last.pt")
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", resolved)
@@ -674,131 +873,37 @@ def train(
     rng = np.random.default_rng(cfg.seed + 1000 * start_epoch + rank)  # augmentation draws
     # Every rank must see the same permutation, or their shards overlap and miss utterances.
     order_rng = np.random.default_rng(cfg.seed + 1000 * start_epoch)
-    lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
-    training_summary = {
-        "prepared": str(prepared),
-        "utterances": {k: len(v) for k, v in split.items()},
-        "corpora": _corpus_counts(utts, split),
-        "split_seed": cfg.seed,
-        "test_ids": split["test"],
-        "val_ids": split["val"],
-        "normalisation": cfg.normalisation,
-        "align": cfg.align,
-        "speakers": sorted(norms),
-        "speaker_norms": {s: n.to_dict() for s, n in norms.items()},
-        "config": cfg.to_dict(),
-        "viseme_shapes": shapes,
-    }
+    summary = training_summary(data, cfg)
+    show_bar = (progress if bar is None else bar) and rank == 0
 
     t_start = time.perf_counter()
     epoch = start_epoch - 1
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
-        model.train()
-        if draws is None:
-            order = order_rng.permutation(len(train_u))
-        else:
-            n_draws = cfg.epoch_utterances or len(train_u)
-            order = order_rng.choice(len(train_u), size=n_draws, p=draws)
-        batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
-        if world > 1:
-            # DDP all-reduces every backward pass: ranks must run equally many batches, so the
-            # shards are padded with the epoch's first batches (as DistributedSampler pads).
-            batches += batches[: -len(batches) % world]
-            batches = batches[rank::world]
-        sums = {"loss": 0.0, "land": 0.0, "phone": 0.0, "reg": 0.0}
-        frames = 0
-        pbar = tqdm(
-            batches,
-            desc=f"epoch {epoch}",
-            leave=False,
-            disable=not ((progress if bar is None else bar) and rank == 0),
-        )
-        for b, idx in enumerate(pbar):
-            items = [train_u[i] for i in idx]
-            if augmenter is not None:
-                items = [augmenter.pick(u, rng) for u in items]
-            x, tgt, valid, cls, mask = (a.to(device) for a in pad_batch(items, mean, std))
-            if model_cfg.stream_norm is not None:
-                x = stream_norm_torch(model_cfg.stream_norm, x)
-            alpha, logp = model(x)
-            loss, parts = total_loss(
-                alpha, logp, tgt, valid, cls, mask, Pt, lambda1=lam[0], lambda2=lam[1], iod=iod,
-                reg_form=cfg.reg_form,
-            )
-            if not torch.isfinite(loss):
-                raise NonFiniteLoss(
-                    f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, "
-                    f"batch {b}; "
-                    f"the last good checkpoint is {run_dir / 'last.pt'}"
-                )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-            opt.step()
-            sums["loss"] += float(loss.detach()) * len(items)
-            for k in ("land", "phone", "reg"):
-                if k in parts:
-                    sums[k] += float(parts[k]) * len(items)
-            frames += int(mask.sum())
-            pbar.set_postfix(land=f"{float(parts.get('land', loss)):.4f}")
-        n_train = sum(len(batches[i]) for i in range(len(batches)))
-        val = evaluate_split(net, val_u, mean, std, Pt, lam, cfg.batch_size, device, iod)
-        sched.step(val["land"])
+        batches = epoch_batches(len(train_u), cfg, draws, order_rng, rank, world)
+        pbar = tqdm(batches, desc=f"epoch {epoch}", leave=False, disable=not show_bar)
+        sums, frames = train_epoch(
+            learner, data, train_u, pbar, cfg, augmenter=augmenter, rng=rng, epoch=epoch,
+            run_dir=run_dir,
+        )  # fmt: skip
+        val = learner.validate(data, cfg.batch_size)
+        learner.scheduler.step(val["land"])
         seconds = time.perf_counter() - t0
-        row = {
-            "epoch": epoch,
-            "train_loss": sums["loss"] / n_train,
-            "train_land": sums["land"] / n_train,
-            "train_phone": sums["phone"] / n_train,
-            "train_reg": sums["reg"] / n_train,
-            "val_loss": val["loss"],
-            "val_land": val["land"],
-            "val_lip_error_pct": val["lip_error_pct"],
-            "val_class_acc": val["class_acc"],
-            "val_agreement": val["agreement"],
-            **{f"val_agreement_{c}": a for c, a in val["agreement_by_corpus"].items()},
-            "lr": opt.param_groups[0]["lr"],
-            "seconds": seconds,
-            "frames_per_s": frames * world / seconds,
-        }
+        n_train = sum(len(b) for b in batches)
+        lr = learner.optimizer.param_groups[0]["lr"]
+        row = log_row(epoch, sums, n_train, val, lr, seconds, frames * world / seconds)
         improved = val["land"] < best
         if improved:
             best, best_epoch = val["land"], epoch
         if rank == 0:
             if improved:
-                _save_best(
-                    run_dir / "best",
-                    net,
-                    model_cfg,
-                    vmap,
-                    mean,
-                    std,
-                    av,
-                    training_summary,
-                    epoch,
-                    val,
-                )
+                _save_best(run_dir / "best", learner, data, summary, epoch, val)
             _append_log(run_dir / "log.csv", row)
             if writer is not None:
                 for k, v in row.items():
                     if k != "epoch":
                         writer.add_scalar(k, v, epoch)
-            tmp = run_dir / "last.pt.tmp"
-            torch.save(
-                {
-                    "model": net.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(),
-                    "epoch": epoch,
-                    "best": best,
-                    "best_epoch": best_epoch,
-                    "torch_rng": torch.get_rng_state(),
-                },
-                tmp,
-            )
-            os.replace(tmp, run_dir / "last.pt")
+            learner.save(run_dir / "last.pt", epoch, best, best_epoch)
             if progress:
                 print(
                     f"epoch {epoch}: train land {row['train_land']:.4f}  "
@@ -825,7 +930,7 @@ def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device, iod: float
     per corpus."""
     import torch
 
-    from avalips.training.losses import total_loss
+    from avalips.training.losses import g, total_loss
 
     net.eval()
     sums = {"loss": 0.0, "land": 0.0}
@@ -858,7 +963,7 @@ def evaluate_split(net, utts, mean, std, Pt, lam, batch_size, device, iod: float
                 sums["loss"] += float(loss.detach()) * k
                 sums["land"] += float(parts.get("land", loss)) * k
                 n_video += k
-                e, n = lip_error_parts(blend_project(alpha, Pt), tgt, valid)
+                e, n = lip_error_parts(g(alpha, Pt), tgt, valid)
                 err, nerr = err + e, nerr + n
             if logp is not None:
                 correct += int(((logp.argmax(-1) == cls) & mask).sum())
@@ -910,17 +1015,16 @@ def _viseme_map(name_or_path):
     return load_viseme_map(str(name_or_path))
 
 
-def _save_best(path: Path, net, model_cfg, vmap, mean, std, avatar, summary, epoch, val) -> None:
-    training = dict(summary, best_epoch=epoch, val=val)
+def _save_best(path: Path, learner: Learner, data: TrainData, summary, epoch, val) -> None:
     save_checkpoint(
         path,
-        model_cfg,
-        net.state_tensors(),
-        viseme_map=vmap,
-        feature_mean=mean,
-        feature_std=std,
-        avatar={"name": avatar.name, "sha256": avatar.sha256},
-        training=training,
+        learner.model_cfg,
+        learner.net.state_tensors(),
+        viseme_map=data.vmap,
+        feature_mean=data.mean,
+        feature_std=data.std,
+        avatar={"name": data.avatar.name, "sha256": data.avatar.sha256},
+        training=dict(summary, best_epoch=epoch, val=val),
     )
 
 
@@ -961,27 +1065,31 @@ def _tensorboard(run_dir: Path):
         return None
 
 
+def _csv_rows(f, rows: list[dict], header: bool) -> None:
+    w = csv.DictWriter(f, fieldnames=list(rows[0]))
+    if header:
+        w.writeheader()
+    for row in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
 def _append_log(path: Path, row: dict) -> None:
     new = not path.exists()
     with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            w.writeheader()
-        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        _csv_rows(f, [row], header=new)
 
 
 def _truncate_log(path: Path, start_epoch: int) -> None:
     """On resume, drop log rows of epochs after the checkpoint (a run killed mid-epoch)."""
     if not path.exists():
         return
-    if start_epoch == 0:
+    keep = [r for r in read_log(path) if int(r["epoch"]) < start_epoch]
+    if not keep:
         path.unlink()
         return
-    rows = read_log(path)
-    keep = [r for r in rows if int(r["epoch"]) < start_epoch]
-    path.unlink()
-    for r in keep:
-        _append_log(path, r)
+    text = io.StringIO(newline="")
+    _csv_rows(text, keep, header=True)
+    write_atomic(path, text.getvalue().encode())
 
 
 def read_log(path) -> list[dict]:
@@ -1002,9 +1110,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(obj, indent=1, default=_json_default).encode())
 
 
 def _json_default(o):
