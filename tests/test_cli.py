@@ -196,3 +196,16 @@ def test_help_states_units_and_defaults(command, option, says):
     (action,) = [a for p, a in _arguments(build_parser()) if p == (command,)
                  and option in a.option_strings]  # fmt: skip
     assert all(s in action.help for s in says), action.help
+
+
+def test_the_parser_imports_no_numpy():
+    """`avalips --help` stays light: the --format help comes from runtime.export_formats (the
+    registry, standard library only), not from the writers."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from avalips.cli import build_parser; build_parser()\n"
+        "assert 'numpy' not in sys.modules, sorted(m for m in sys.modules if 'avalips' in m)"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -329,6 +329,31 @@ def test_rhubarb_files_match_rhubarbs_own(tmp_path, speech_dir, clip):
     )
 
 
+def test_every_format_has_one_entry_and_one_writer(tmp_path, anim):
+    """The registry and the writers match one to one; each suffix names one format; a file
+    named by a format's first suffix is written in that format (its writer, not another)."""
+    from avalips.runtime import export_formats
+
+    names = [f.name for f in export_formats.REGISTRY]
+    assert len(set(names)) == len(names) and set(export._WRITERS) == set(names)
+    suffixes = [s for f in export_formats.REGISTRY for s in f.suffixes]
+    assert len(set(suffixes)) == len(suffixes)
+    with pytest.raises(ValueError, match="second writer"):
+        export._writes("json")(lambda anim, job: None)
+    with pytest.raises(ValueError, match="no export_formats entry"):
+        export._writes("mp4")(lambda anim, job: None)
+    firsts = {}
+    for fmt in export_formats.REGISTRY:
+        path = anim.save(tmp_path / f"a{fmt.suffixes[0]}")
+        firsts[fmt.name] = path.read_bytes()[:16]
+        assert path.with_name(path.name + ".wav").exists() == fmt.writes_audio  # glb's only
+    assert firsts["json"].startswith(b'{"format"') and firsts["csv"].startswith(b"time_s,")
+    assert firsts["arkit-csv"].startswith(b"Timecode,") and firsts["glb"].startswith(b"glTF")
+    assert firsts["rhubarb-json"].startswith(b'{\n  "metadata"')
+    help_text = export_formats.format_help() + export_formats.formats_table()
+    assert all(f.name in help_text and f.suffixes[0] in help_text for f in export_formats.REGISTRY)
+
+
 def test_formats_by_suffix_and_bad_outputs(tmp_path, anim, monkeypatch):
     for name, fmt in [
         ("a.json", "json"),

@@ -14,6 +14,7 @@ import sys
 
 from avalips import __version__
 from avalips.core.errors import AvalipsError
+from avalips.runtime import export_formats
 
 # checkpoint.MODEL_NAMES, spelt out so that --help imports nothing heavy (tests/test_cli.py
 # checks the two agree)
@@ -26,6 +27,8 @@ AVATAR_HELP = "avatar .glb/.gltf/OBJ folder, or a packaged name (default: defaul
 
 
 def _add_animate(p: argparse.ArgumentParser) -> None:
+    p.epilog = export_formats.formats_table()
+    p.formatter_class = argparse.RawDescriptionHelpFormatter  # the table as it is laid out
     p.add_argument("audio", nargs="?", help="audio or video file (default: the packaged sample)")
     p.add_argument(
         "-o",
@@ -33,7 +36,7 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
         help="output file; format from the suffix or --format (default: AUDIO's name with"
         " .json, in the current folder)",
     )
-    p.add_argument("--format", help="json, csv, arkit-csv, glb, rhubarb-tsv, rhubarb-json")
+    p.add_argument("--format", help=export_formats.format_help())
     p.add_argument(
         "--audio-out", metavar="WAV", help="the audio of a .glb export (default: OUT.wav)"
     )
@@ -251,14 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     module_name, function = _handler(args)
     previous = _exit_on_terminate()
     try:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            print(f"avalips {args.command}: not built yet in this version", file=sys.stderr)
-            return 2
-        handler = getattr(module, function)
+        handler = getattr(importlib.import_module(module_name), function)
         return int(handler(args) or 0)
     except AvalipsError as exc:
         print(f"avalips {args.command}: error: {exc}", file=sys.stderr)

@@ -1,24 +1,12 @@
 """Write an :class:`~avalips.runtime.animation.Animation` in the formats engines and tools
 import.
 
-=============  ==================  ==========================================================
-format         suffix              what
-=============  ==================  ==========================================================
-json           ``.json``           DESIGN's animation contract (``format: avalips.animation``)
-csv            ``.csv``            ``time_s`` then one column per shape, one row per frame
-arkit-csv      ``.arkit.csv``      Live Link Face recording layout: ``Timecode``
-                                   (frame field at 60 fps, a row per 60 fps frame),
-                                   ``BlendShapeCount`` (61), ARKit's 52 shapes, 9 head/eye
-                                   rotations (0); visemes expanded through the ARKit recipe
-glb            ``.glb``            the avatar with a morph-weight animation (channel path
-                                   ``weights``, LINEAR sampler, 25 fps, ending at the audio's
-                                   end); the audio is written beside it as
-                                   ``<name>.glb.wav`` (or as named)
-rhubarb-tsv    ``.tsv``            Rhubarb Lip Sync's TSV: ``start<TAB>shape`` per mouth cue,
-                                   then ``<duration><TAB>X`` at the recording's end
-rhubarb-json   ``.rhubarb.json``   Rhubarb's JSON: ``metadata`` and ``mouthCues``; duration
-                                   truncated to 0.01 s, the last cue ending there
-=============  ==================  ==========================================================
+The formats, their suffixes and a line on each are the entries of
+:mod:`avalips.runtime.export_formats`; each has one writer here, registered under its name
+(``@_writes``), whose docstring gives the layout: :func:`to_json`, :func:`to_csv`,
+:func:`to_arkit_csv` (Live Link Face), :func:`animated_glb` (the avatar with a morph-weight
+animation, the audio beside it as ``<name>.glb.wav`` or as named), :func:`to_rhubarb_tsv`
+and :func:`to_rhubarb_json` (Rhubarb Lip Sync's cues).
 
 Rhubarb's mouth shapes (A–F basic, G, H, X extended) per Oculus viseme, following Rhubarb's
 own description of each shape: ``sil→X`` (rest), ``PP→A`` (closed: P B M), ``FF→G`` (F V),
@@ -42,7 +30,8 @@ import csv
 import io
 import json
 import math
-import os
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,8 +42,9 @@ from avalips.core import audio, errors
 from avalips.core.errors import AvalipsError
 from avalips.core.phonemes import DEFAULT_MAP, load_viseme_map
 from avalips.core.timebase import SAMPLE_RATE
+from avalips.runtime import export_formats
+from avalips.runtime.export_formats import resolve_format
 
-FORMATS = ("json", "csv", "arkit-csv", "glb", "rhubarb-tsv", "rhubarb-json")
 JSON_FORMAT = "avalips.animation"
 JSON_VERSION = 1
 
@@ -81,30 +71,6 @@ RHUBARB_PHONES = {
 }  # every other phone (consonants, IY, IH) is B
 
 # --------------------------------------------------------------------------- entry point
-
-
-def resolve_format(path, format: str | None = None) -> str:
-    """The format named, or the one ``path``'s suffix implies; AvalipsError if neither."""
-    if format is not None:
-        if format not in FORMATS:
-            raise AvalipsError(f"format '{format}': expected one of {', '.join(FORMATS)}")
-        return format
-    name = Path(path).name.lower()
-    for suffix, fmt in (
-        (".arkit.csv", "arkit-csv"),
-        (".rhubarb.json", "rhubarb-json"),
-        (".rhubarb.tsv", "rhubarb-tsv"),
-        (".tsv", "rhubarb-tsv"),
-        (".json", "json"),
-        (".csv", "csv"),
-        (".glb", "glb"),
-    ):
-        if name.endswith(suffix):
-            return fmt
-    raise AvalipsError(
-        f"{path}: cannot tell the format from the suffix (use .json .csv .arkit.csv .glb "
-        f".tsv .rhubarb.json, or --format)"
-    )
 
 
 def check_output(path, *, inputs=()) -> Path:
@@ -137,40 +103,64 @@ def save(
     ``glb`` also writes the audio to ``audio_out`` (default :func:`audio_beside`). No output
     may be an input (the audio, the avatar).
     """
-    fmt = resolve_format(path, format)
+    fmt = export_formats.get(resolve_format(path, format))
     sound = audio_path or anim.source.get("audio")
     inputs = (sound, _input_of(avatar if avatar is not None else anim.avatar))
     shown = Path(path)
     path = check_output(path, inputs=inputs)
     wav = None
-    if fmt == "glb" and sound:
+    if fmt.writes_audio and sound:
         wav = check_output(audio_beside(shown, audio_out), inputs=(*inputs, path))
     try:
-        _save(anim, path, fmt, avatar, sound, wav)
+        _WRITERS[fmt.name](anim, _Job(path, avatar, sound, wav))
     except OSError as exc:
         raise errors.write_error(shown, exc) from None
     return path
 
 
-def _save(anim, path: Path, fmt: str, avatar, audio_path, wav=None) -> None:
-    if fmt == "json":
-        errors.write_atomic(path, to_json(anim).encode())
-    elif fmt == "csv":
-        errors.write_atomic(path, to_csv(anim).encode())
-    elif fmt == "arkit-csv":
-        errors.write_atomic(path, to_arkit_csv(anim).encode())
-    elif fmt == "rhubarb-tsv":
-        errors.write_atomic(path, to_rhubarb_tsv(anim).encode())
-    elif fmt == "rhubarb-json":
-        sound = audio_path or anim.source.get("audio")
-        errors.write_atomic(path, to_rhubarb_json(anim, sound).encode())
-    else:
-        _save_glb(anim, path, avatar, audio_path, wav)
+@dataclass(frozen=True)
+class _Job:
+    """Where a writer writes and what it may read besides the animation: the output
+    (checked), the avatar (None: the animation's), the source audio and, for a format that
+    writes the audio beside its output, where that goes (checked; None: no audio)."""
+
+    path: Path
+    avatar: object
+    audio: str | None
+    wav: Path | None
+
+
+_WRITERS: dict[str, Callable[[object, _Job], None]] = {}
+
+
+def _writes(name: str):
+    """Register the decorated ``writer(anim, job)`` as the one writer of format ``name`` (an
+    entry of :mod:`export_formats`)."""
+
+    def register(writer):
+        if name not in export_formats.NAMES or name in _WRITERS:
+            raise ValueError(f"format {name!r}: no export_formats entry, or a second writer")
+        _WRITERS[name] = writer
+        return writer
+
+    return register
+
+
+def _writes_text(name: str):
+    """Register the decorated ``text(anim) -> str`` as format ``name``'s writer: the string
+    written atomically."""
+
+    def register(text):
+        _writes(name)(lambda anim, job: errors.write_atomic(job.path, text(anim).encode()))
+        return text
+
+    return register
 
 
 # --------------------------------------------------------------------------- json / csv
 
 
+@_writes_text("json")
 def to_json(anim) -> str:
     """DESIGN's animation JSON (values rounded to 1e-6)."""
     doc = {
@@ -190,6 +180,7 @@ def to_json(anim) -> str:
     return json.dumps(doc, separators=(",", ":")) + "\n"
 
 
+@_writes_text("csv")
 def to_csv(anim) -> str:
     """``time_s`` and one column per shape; one row per frame."""
     buf = io.StringIO()
@@ -240,6 +231,7 @@ def arkit_rows(anim) -> tuple[list[str], np.ndarray, np.ndarray]:
     return names, frames, rows
 
 
+@_writes_text("arkit-csv")
 def to_arkit_csv(anim) -> str:
     """Live Link Face's CSV: Timecode ``HH:MM:SS:FF.mmm`` with FF at 60 fps (one row per
     60 fps frame, :func:`arkit_rows`), BlendShapeCount 61, the 52 ARKit shapes, then the 9
@@ -305,6 +297,7 @@ def rhubarb_cues(anim) -> list[tuple[float, float, str]]:
     return cues
 
 
+@_writes_text("rhubarb-tsv")
 def to_rhubarb_tsv(anim) -> str:
     """Rhubarb's TSV: one ``start<TAB>shape`` line per cue, then always the closing line
     ``<duration><TAB>X`` at the recording's end (truncated to 0.01 s), as Rhubarb writes it
@@ -313,6 +306,11 @@ def to_rhubarb_tsv(anim) -> str:
     lines = [f"{s:.2f}\t{v}" for s, _, v in cues]
     lines.append(f"{rhubarb_duration(anim):.2f}\tX")
     return "\n".join(lines) + "\n"
+
+
+@_writes("rhubarb-json")
+def _write_rhubarb_json(anim, job: _Job) -> None:
+    errors.write_atomic(job.path, to_rhubarb_json(anim, job.audio).encode())
 
 
 def to_rhubarb_json(anim, sound_file=None) -> str:
@@ -491,38 +489,29 @@ def _set_buffer_view_targets(doc: dict) -> None:
             view["target"] = next(iter(kinds))
 
 
-def _save_glb(anim, path: Path, avatar, audio_path, wav: Path | None) -> None:
-    if avatar is None:
-        avatar = anim.avatar
+@_writes("glb")
+def _write_glb(anim, job: _Job) -> None:
+    """:func:`animated_glb` to ``job.path`` and the source audio (25 kHz mono PCM WAV) to
+    ``job.wav``: both written before either is renamed into place, so a failure leaves
+    neither (the .glb is renamed first, the audio last)."""
+    avatar = job.avatar if job.avatar is not None else anim.avatar
     if avatar is None or isinstance(avatar, (str, Path)):
         avatar = load_avatar(avatar or "default")
     data = animated_glb(anim, avatar)
-    tmp_wav = None
-    try:
-        if audio_path and wav is not None:
-            tmp_wav = _write_wav_tmp(Path(audio_path), wav)
-        errors.write_atomic(path, data)
-        if tmp_wav is not None:
-            os.replace(tmp_wav, wav)
-            tmp_wav = None
-    finally:
-        if tmp_wav is not None:
-            Path(tmp_wav).unlink(missing_ok=True)
+    if not (job.audio and job.wav is not None):
+        errors.write_atomic(job.path, data)
+        return
+    with errors.atomic_output(job.wav) as tmp:
+        _write_wav(Path(job.audio), tmp)
+        errors.write_atomic(job.path, data)
 
 
-def _write_wav_tmp(audio_path: Path, wav: Path) -> str:
-    """The source audio (25 kHz mono, streamed chunk by chunk) in a temp file beside ``wav``."""
+def _write_wav(audio_path: Path, out: str) -> None:
+    """The source audio as 25 kHz mono PCM WAV in ``out``, streamed chunk by chunk."""
     import soundfile
 
-    tmp = errors.temp_beside(wav)
-    try:
-        with soundfile.SoundFile(
-            tmp, "w", samplerate=SAMPLE_RATE, channels=1, subtype="PCM_16", format="WAV"
-        ) as f:
-            for chunk in audio.iter_audio(audio_path):
-                f.write(chunk)
-        os.chmod(tmp, errors.output_mode())
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return tmp
+    with soundfile.SoundFile(
+        out, "w", samplerate=SAMPLE_RATE, channels=1, subtype="PCM_16", format="WAV"
+    ) as f:
+        for chunk in audio.iter_audio(audio_path):
+            f.write(chunk)
