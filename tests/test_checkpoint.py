@@ -92,6 +92,52 @@ def test_save_refuses_bad_tensors_and_leaves_nothing(tmp_path):
         _save(tmp_path / "no" / "m")
 
 
+def test_failed_save_keeps_the_old_checkpoint(tmp_path, monkeypatch):
+    """The rename of the new folder into place fails (a full disk, say): the old checkpoint
+    is there as it was, no temporary folder is left, and the error is one line naming it."""
+    from avalips.core import errors
+
+    first = _save(tmp_path / "m")
+    real, failed = errors.os.replace, []
+
+    def fail_into_place(src, dst):  # the first rename onto "m": the new folder's
+        if str(dst) == str(tmp_path / "m") and not failed:
+            failed.append(src)
+            raise OSError(28, "No space left on device")
+        return real(src, dst)
+
+    monkeypatch.setattr(errors.os, "replace", fail_into_place)
+    with pytest.raises(AvalipsError, match=r"m: cannot write \(No space left on device\)$"):
+        _save(tmp_path / "m", tensors=_tensors(seed=1))
+    monkeypatch.undo()
+    assert failed and load_checkpoint(tmp_path / "m").sha256 == first.sha256
+    assert [p.name for p in tmp_path.iterdir()] == ["m"]
+
+
+def test_architecture_is_the_default_unless_named(tmp_path):
+    """A checkpoint names its architecture only when it is not DESIGN's (config.json as it
+    was before the field, so older checkpoints and readers agree); an unknown name is refused
+    in one line naming the file, before the tensors."""
+    from avalips.network import architectures, causal_conv_lstm
+
+    assert CFG.architecture == architectures.DEFAULT == causal_conv_lstm.NAME
+    assert "architecture" not in CFG.to_dict()
+    assert architectures.get(CFG.architecture) is causal_conv_lstm
+    assert expected_tensors(CFG) == causal_conv_lstm.tensor_layout(CFG)
+    _save(tmp_path / "m")
+    cfg_json = json.loads((tmp_path / "m" / CONFIG_FILE).read_text())
+    assert "architecture" not in cfg_json["model"]
+    cfg_json["model"]["architecture"] = "causal_conv_lstm"
+    assert ModelConfig.from_dict(cfg_json["model"]) == CFG
+    cfg_json["model"]["architecture"] = "transformer9"
+    (tmp_path / "m" / CONFIG_FILE).write_text(json.dumps(cfg_json))
+    with pytest.raises(AvalipsError) as err:
+        load_checkpoint(tmp_path / "m")
+    msg = str(err.value)
+    assert CONFIG_FILE in msg and "architecture 'transformer9' unknown" in msg, msg
+    assert "causal_conv_lstm" in msg and "\n" not in msg
+
+
 def _corrupt(tmp_path, *, config=None, tensors=None):
     """A saved checkpoint with its config.json edited by ``config`` and/or its tensors by
     ``tensors`` (functions that change the dict in place)."""

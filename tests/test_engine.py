@@ -104,23 +104,23 @@ def test_long_offline_run_convolves_ahead_with_the_same_numbers(design, speech_d
     OpenBLAS's Haswell kernels, which is why the one-thread path blocks too)."""
     import threading
 
-    from avalips.network import engine as engine_mod
+    from avalips.network import causal_conv_lstm
 
     if (os.cpu_count() or 1) < 2:
         pytest.skip("one core: the engine keeps to one thread")
     net, ckpt = design
     raw = features(load_audio(speech_dir / "jfk.wav"))
     raw = np.concatenate([raw, raw[::-1]])  # 550 frames: three blocks
-    assert len(raw) > 2 * engine_mod._AHEAD_FRAMES
+    assert len(raw) > 2 * causal_conv_lstm._AHEAD_FRAMES
     engine = Engine(ckpt)
     calls = []
-    block = engine._conv_block
+    block = engine.net._conv_block
 
     def spy(r, b):
         calls.append((len(r), threading.current_thread().name.startswith("avalips-conv")))
         return block(r, b)
 
-    monkeypatch.setattr(engine, "_conv_block", spy)
+    monkeypatch.setattr(engine.net, "_conv_block", spy)
     two = engine.run(raw)
     assert calls == [(250, True), (250, True), (50, True)]  # blocks, in order, in the thread
     monkeypatch.setenv("AVALIPS_ENGINE_THREADS", "1")

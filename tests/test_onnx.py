@@ -53,7 +53,7 @@ def exported(tmp_path_factory):
 def test_onnxruntime_matches_torch_step(exported):
     net, ckpt, path = exported
     sess = _session(path)
-    names = state_names(net.cfg.conv_layers)
+    names = state_names(net.cfg)
     batch, frames = 2, 40
     rng = np.random.default_rng(1)
     raw = (ckpt.feature_mean + ckpt.feature_std * rng.normal(0, 1.5, (frames, batch, 65))).astype(
@@ -80,7 +80,8 @@ def test_onnxruntime_matches_torch_step(exported):
 def test_graph_names_and_metadata(exported):
     net, ckpt, path = exported
     sess = _session(path)
-    names = state_names(4)
+    names = ["conv_0", "conv_1", "conv_2", "conv_3", "h", "c"]  # DESIGN's 4 layers
+    assert state_names(net.cfg) == names
     assert [i.name for i in sess.get_inputs()] == ["features", *names]
     assert [o.name for o in sess.get_outputs()] == ["alpha", *[n + "_out" for n in names]]
     assert sess.get_inputs()[0].shape[0] == "batch"  # dynamic batch
@@ -105,7 +106,7 @@ def test_cli_export_onnx(tmp_path, capsys):
 
 
 def test_cli_export_onnx_bad_outputs_are_one_line(tmp_path, capsys, monkeypatch):
-    from avalips.network import onnx_export
+    from avalips.core import errors
 
     (tmp_path / "dir.onnx").mkdir()
     assert cli.main(["export-onnx", "tiny-random", "-o", str(tmp_path / "dir.onnx")]) == 1
@@ -115,7 +116,7 @@ def test_cli_export_onnx_bad_outputs_are_one_line(tmp_path, capsys, monkeypatch)
     def refuse(*a, **k):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(onnx_export.tempfile, "mkstemp", refuse)
+    monkeypatch.setattr(errors.tempfile, "mkstemp", refuse)
     out = tmp_path / "m.onnx"
     assert cli.main(["export-onnx", "tiny-random", "-o", str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
@@ -140,7 +141,7 @@ def test_delayed_model_runs_with_its_lead_in(tmp_path, speech_dir):
     raw = features(load_audio(speech_dir / "arctic_a0009.wav"))[:60]
     expected = Engine(ckpt).run(raw)
     sess = _session(path)
-    names = state_names(ckpt.config.conv_layers)
+    names = state_names(ckpt.config)
     state = [np.zeros([1 if s == "batch" else s for s in i.shape], np.float32)
              for i in sess.get_inputs()[1:]]  # fmt: skip
     mean = ckpt.feature_mean.astype(np.float32)[None]

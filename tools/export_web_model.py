@@ -30,7 +30,8 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from avalips.core import audio, timebase  # noqa: E402
 from avalips.core.errors import AvalipsError  # noqa: E402
-from avalips.network.checkpoint import BN_EPS, load_checkpoint  # noqa: E402
+from avalips.network.causal_conv_lstm import BN_EPS  # noqa: E402
+from avalips.network.checkpoint import load_checkpoint  # noqa: E402
 
 MAGIC = b"AVLW"
 FORMAT = "avalips.web-model"

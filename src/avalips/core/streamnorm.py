@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from avalips.core.errors import AvalipsError
+from avalips.core.errors import AvalipsError, from_json_object
 from avalips.core.timebase import FPS
 
 KINDS = ("ema",)
@@ -83,13 +83,7 @@ class StreamNorm:
     @classmethod
     def from_dict(cls, d: Any) -> StreamNorm:
         """From a checkpoint's or a training config's dict; refuses unknown keys."""
-        if not isinstance(d, dict):
-            raise AvalipsError(f"stream_norm must be a JSON object, not {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise AvalipsError(f"stream_norm: unknown key(s) {', '.join(unknown)}")
-        return cls(**d)
+        return from_json_object(cls, d, "stream_norm")
 
 
 def parse(value: Any) -> StreamNorm | None:

@@ -24,20 +24,19 @@ import hashlib
 import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from avalips.core.errors import AvalipsError
+from avalips.core.errors import AvalipsError, from_json_object, write_folder_atomic
 from avalips.core.phonemes import DEFAULT_MAP, VisemeMap, load_viseme_map
 from avalips.core.streamnorm import StreamNorm
 from avalips.core.streamnorm import parse as parse_stream_norm
 from avalips.core.timebase import HOP_MS, LOOKAHEAD_MS
+from avalips.network import architectures
 
 FORMAT = "avalips.model"
 VERSION = 1
@@ -47,14 +46,15 @@ CONFIG_FILE = "config.json"
 DATA_MODELS = Path(__file__).resolve().parents[1] / "data" / "models"
 DEFAULT_MODEL_DIR = DATA_MODELS / "default"
 
-BN_EPS = 1e-5  # the network's batch norm epsilon (torch's default), used again when folding it
-
 TINY_SEED = 20240611  # fixed: "tiny-random" is the same model on every machine
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Shape of the network of DESIGN step 7 (the defaults are the DESIGN's)."""
+    """Shape of the network of DESIGN step 7 (the defaults are the DESIGN's).
+
+    ``architecture`` names the module that computes it (``architectures.py``); absent from
+    config.json where it is the default, so that such a checkpoint reads as before it."""
 
     n_features: int = 65  # audio features per frame (DESIGN step 1)
     conv_layers: int = 4
@@ -69,6 +69,7 @@ class ModelConfig:
     # DESIGN step 1's causal per-stream normalisation (streamnorm.py) on the normalised
     # features before the network; None (absent from config.json): off, as before it.
     stream_norm: StreamNorm | None = None
+    architecture: str = architectures.DEFAULT
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -81,6 +82,11 @@ class ModelConfig:
                         object.__setattr__(self, f.name, parse_stream_norm(value))
                     except AvalipsError as exc:
                         raise AvalipsError(f"model config: {exc}") from None
+            elif f.name == "architecture":
+                try:
+                    architectures.get(value)
+                except AvalipsError as exc:
+                    raise AvalipsError(f"model config: {exc}") from None
             elif f.name == "phoneme_head":
                 if not isinstance(value, bool):
                     raise AvalipsError(
@@ -124,45 +130,20 @@ class ModelConfig:
             # absent, not null: a checkpoint without the stage reads as before it, and an
             # avalips that predates the stage refuses one with it (an unknown key)
             del d["stream_norm"]
+        if self.architecture == architectures.DEFAULT:
+            del d["architecture"]
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         """Build from a dict, refusing keys this version does not know."""
-        if not isinstance(d, dict):
-            raise AvalipsError(f"model config must be a JSON object, not {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise AvalipsError(f"model config: unknown key(s) {', '.join(unknown)}")
-        return cls(**d)
+        return from_json_object(cls, d, "model config")
 
 
 def expected_tensors(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
-    """Name → shape of every tensor a checkpoint of ``cfg`` holds (torch's layouts).
-
-    ``conv.l.weight [channels, in_l, kernel]`` (no bias: batch norm follows),
-    ``bn.l.{weight,bias,running_mean,running_var} [channels]``, the LSTM's
-    ``lstm.{weight_ih_l0 [4H, channels], weight_hh_l0 [4H, H], bias_ih_l0, bias_hh_l0 [4H]}``
-    (gates i, f, g, o), ``alpha_head.{weight [C, H], bias [C]}`` and, with the phoneme head,
-    ``phone_head.{weight, bias}``.
-    """
-    shapes: dict[str, tuple[int, ...]] = {}
-    c, h, n = cfg.channels, cfg.lstm_hidden, cfg.n_classes
-    for layer in range(cfg.conv_layers):
-        n_in = cfg.n_features if layer == 0 else c
-        shapes[f"conv.{layer}.weight"] = (c, n_in, cfg.kernel_size)
-        for stat in ("weight", "bias", "running_mean", "running_var"):
-            shapes[f"bn.{layer}.{stat}"] = (c,)
-    shapes["lstm.weight_ih_l0"] = (4 * h, c)
-    shapes["lstm.weight_hh_l0"] = (4 * h, h)
-    shapes["lstm.bias_ih_l0"] = (4 * h,)
-    shapes["lstm.bias_hh_l0"] = (4 * h,)
-    heads = ("alpha_head", "phone_head") if cfg.phoneme_head else ("alpha_head",)
-    for head in heads:
-        shapes[f"{head}.weight"] = (n, h)
-        shapes[f"{head}.bias"] = (n,)
-    return shapes
+    """Name → shape of every tensor a checkpoint of ``cfg`` holds: its architecture's
+    ``tensor_layout`` (e.g. ``causal_conv_lstm.tensor_layout``)."""
+    return architectures.get(cfg.architecture).tensor_layout(cfg)
 
 
 @dataclass
@@ -350,25 +331,8 @@ def save_checkpoint(
     blob = _weights_bytes(tensors)
     # Validate before writing, so that nothing unloadable is ever saved.
     ckpt = _build(path, path.name, cfg_json, blob, str(path), str(path))
-    if not path.parent.is_dir():
-        raise AvalipsError(f"{path}: folder {path.parent} does not exist")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        (tmp / WEIGHTS_FILE).write_bytes(blob)
-        (tmp / CONFIG_FILE).write_text(json.dumps(cfg_json, indent=1) + "\n")
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{os.getpid()}"
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise AvalipsError(f"{path}: cannot write checkpoint ({exc.strerror or exc})") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    config_bytes = (json.dumps(cfg_json, indent=1) + "\n").encode()
+    write_folder_atomic(path, {WEIGHTS_FILE: blob, CONFIG_FILE: config_bytes})
     return ckpt
 
 

@@ -1,10 +1,11 @@
 """Export the streaming step to ONNX (``avalips export-onnx MODEL -o model.onnx``).
 
-The graph is one frame of ``AvalipsNet.step`` with the checkpoint's normalisation inside:
+The graph is one frame of the network's ``step`` with the checkpoint's normalisation inside:
 
-    inputs   features [B, 65] (raw, as audio.features gives them),
-             conv_0 … conv_{L-1} [B, k-1, in_l], h [B, H], c [B, H]
-    outputs  alpha [B, C], conv_0_out … conv_{L-1}_out, h_out, c_out
+    inputs   features [B, 65] (raw, as audio.features gives them), then the architecture's
+             state (``state_names``; DESIGN's network: conv_0 … conv_{L-1} [B, k-1, in_l],
+             h [B, H], c [B, H])
+    outputs  alpha [B, C], then each state's ``*_out`` (conv_0_out … conv_{L-1}_out, h_out, c_out)
 
 ``B`` is dynamic. Feed zeros as the first state, then each step's ``*_out`` back in. The
 model's name, sha256, viseme classes and the timing (fps, lookahead) are in the ONNX metadata.
@@ -20,36 +21,33 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 
-from avalips.core.errors import check_output, require, write_error
+from avalips.core.errors import atomic_output, check_output, require
 from avalips.core.streamnorm import step_torch
 from avalips.core.timebase import FPS
-from avalips.network.checkpoint import Checkpoint, load_checkpoint
+from avalips.network import architectures
+from avalips.network.checkpoint import Checkpoint, ModelConfig, load_checkpoint
 
 OPSET = 17
 
 
-def state_names(n_conv_layers: int) -> list[str]:
-    """Names of the state inputs, in order (outputs add ``_out``)."""
-    return [f"conv_{i}" for i in range(n_conv_layers)] + ["h", "c"]
-
-
-def _classes(viseme_map) -> list[str]:
-    return list(viseme_map.classes if hasattr(viseme_map, "classes") else viseme_map["classes"])
+def state_names(cfg: ModelConfig) -> list[str]:
+    """Names of the network's state inputs, in order (outputs add ``_out``): its
+    architecture's ``state_names``."""
+    return architectures.get(cfg.architecture).state_names(cfg)
 
 
 def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike) -> Path:
     """Write the streaming step of ``model`` (a Checkpoint, folder or name) to ``output``."""
     torch = require("torch", "train")
     onnx = require("onnx", "onnx")
-    from avalips.network.model import AvalipsNet
+    from avalips.network.model import from_checkpoint
 
     output = check_output(output)
     ckpt = load_checkpoint(model)
-    net = AvalipsNet.from_checkpoint(ckpt)
+    net = from_checkpoint(ckpt)
 
     sn = ckpt.config.stream_norm
     n_f = ckpt.config.n_features
@@ -77,7 +75,7 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
             return (alpha, *new_state, k, stats - self.prior)
 
     step = _Step().eval()
-    names = state_names(ckpt.config.conv_layers)
+    names = state_names(ckpt.config)
     sn_state = ()
     if sn is not None:
         names += ["sn_count", "sn_stats"]
@@ -85,12 +83,7 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
     inputs = ["features", *names]
     outputs = ["alpha", *[n + "_out" for n in names]]
     args = (torch.zeros(1, n_f), *net.init_state(1), *sn_state)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
-    except OSError as exc:
-        raise write_error(output, exc) from None
-    os.close(fd)
-    try:
+    with atomic_output(output) as tmp:
         with warnings.catch_warnings(), torch.no_grad():
             # The TorchScript exporter: the torch.export one needs onnxscript, which the
             # 'onnx' extra does not pull in, and gives the same graph for this network.
@@ -110,7 +103,7 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
             "avalips.format": "avalips.step",
             "avalips.model": ckpt.name,
             "avalips.sha256": ckpt.sha256,
-            "avalips.classes": json.dumps(_classes(ckpt.viseme_map)),
+            "avalips.classes": json.dumps(list(ckpt.viseme_map.classes)),
             "avalips.fps": str(FPS),
             "avalips.lookahead_ms": str(ckpt.config.lookahead_ms),
             # A model with delay d emits frame j + d for feature frame j: its first d frames
@@ -124,12 +117,6 @@ def export_onnx(model: Checkpoint | str | os.PathLike, output: str | os.PathLike
             prop = proto.metadata_props.add()
             prop.key, prop.value = key, value
         onnx.save(proto, tmp)
-        os.replace(tmp, output)
-    except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise write_error(output, exc) from None
-        raise
     return output
 
 
