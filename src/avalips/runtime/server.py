@@ -328,13 +328,7 @@ class _Lane:
                 continue
             if kind == "close" and feed is not None and feed.flushing is not None:
                 results.append((_settle, (feed.flushing, None, [])))
-            try:
-                value = getattr(self, "_" + kind)(key, arg)
-            except Exception as exc:
-                self._drop(key)
-                results.append((_settle, (future, exc, None)))
-            else:
-                results.append((_settle, (future, None, value)))
+            results.append(self._answer(future, key, getattr(self, "_" + kind), arg))
         with self._wake:
             plan = self._plan(time.monotonic())
         frames: dict[int, list] = {}
@@ -370,17 +364,20 @@ class _Lane:
             if key in self._feeds:
                 results.append((self._feeds[key].deliver, (frames.get(key, []), None)))
         for key in [k for k, f in self._feeds.items() if f.flushing is not None and not f.queued]:
-            future = self._feeds[key].flushing
-            try:
-                value = self._flush(key)
-            except Exception as exc:
-                self._drop(key)
-                results.append((_settle, (future, exc, None)))
-            else:
-                results.append((_settle, (future, None, value)))
+            results.append(self._answer(self._feeds[key].flushing, key, self._flush))
         with self._wake:
             more = any(f.queued for f in self._feeds.values()) or bool(self._jobs)
         return results, more
+
+    def _answer(self, future, key: int, job, *args) -> tuple:
+        """The callback that settles ``future`` with ``job(key, *args)``'s value, or with its
+        exception (the stream is dropped then)."""
+        try:
+            value = job(key, *args)
+        except Exception as exc:
+            self._drop(key)
+            return _settle, (future, exc, None)
+        return _settle, (future, None, value)
 
     def _plan(self, now: float) -> list[tuple[int, np.ndarray]]:
         """What each stream is served this tick (with self._wake held): see the class doc."""
@@ -475,20 +472,6 @@ def _load_batched(model: str, avatar: str, n: int):
     """``n`` BatchedStreamers and a probe Streamer of one model and avatar (loaded once)."""
     probe = inference.Streamer(sample_rate=16_000, model=model, avatar=avatar)
     return [inference.BatchedStreamer(model=model, avatar=avatar) for _ in range(n)], probe
-
-
-def default_streamer_factory(model: str = "default", avatar: str = "default") -> StreamerFactory:
-    """A factory of Streamers for one model and avatar, loaded now (errors surface at start).
-
-    inference caches the loaded runtime per configuration, so each session's Streamer
-    costs only its own stream state.
-    """
-    inference.Streamer(sample_rate=16_000, model=model, avatar=avatar)
-    return functools.partial(_make_streamer, model, avatar)
-
-
-def _make_streamer(model: str, avatar: str, sample_rate: int):
-    return inference.Streamer(sample_rate=sample_rate, model=model, avatar=avatar)
 
 
 def shape_names(streamer) -> list[str]:
@@ -1324,22 +1307,20 @@ async def _serve_until_signal(config: ServerConfig) -> None:
         )
 
 
+# ServerConfig's fields that `avalips serve` options of the same name set (when given)
+_SERVE_OPTIONS = (
+    "host", "port", "token", "model", "avatar", "max_sessions", "idle_timeout", "workers",
+    "max_message_bytes", "max_connections",
+)  # fmt: skip
+
+
 def cli_serve(args) -> int:
     """``avalips serve``: run until SIGINT or SIGTERM, then close every session cleanly."""
     require("websockets", "serve")
     logging.basicConfig(level=logging.INFO, format="avalips serve: %(message)s", stream=sys.stderr)
     logging.getLogger("avalips.server.websockets").setLevel(logging.WARNING)
-    config = ServerConfig(
-        host=args.host,
-        port=args.port,
-        token=args.token,
-        model=args.model,
-        avatar=args.avatar,
-        max_sessions=args.max_sessions,
-    )
-    for name in ("idle_timeout", "workers", "max_message_bytes", "max_connections"):
-        if getattr(args, name, None) is not None:
-            setattr(config, name, getattr(args, name))
+    given = {name: getattr(args, name, None) for name in _SERVE_OPTIONS}
+    config = ServerConfig(**{name: v for name, v in given.items() if v is not None})
     config.allowed_origins = list(getattr(args, "allow_origin", None) or [])
     config.allowed_hosts = list(getattr(args, "allow_host", None) or [])
     asyncio.run(_serve_until_signal(config))
