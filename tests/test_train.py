@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -31,16 +34,80 @@ def _run(tmp_path, name="run", resume=False, store=None, **kw):
 def test_overrides_parse_types_and_refuse_unknown():
     cfg = T.parse_overrides(["--lr=3e-4", "--channels=128", "--aug-speed", "--no-phoneme-reg"])
     assert cfg.lr == 3e-4 and cfg.channels == 128 and cfg.aug_speed and not cfg.phoneme_reg
-    with pytest.raises(AvalipsError, match="unknown training option"):
+    # every spelling: --key value, snake_case, --flag=value, --no_flag; the rest default
+    cfg = T.parse_overrides(
+        ["--lstm_hidden", "8", "--reg-form", "mixed", "--aug_noise=yes", "--no_balance_speakers",
+         "--aug-speed=false", "--phoneme-reg=0"]
+    )  # fmt: skip
+    assert (cfg.lstm_hidden, cfg.reg_form, cfg.aug_noise) == (8, "mixed", True)
+    assert not (cfg.balance_speakers or cfg.aug_speed or cfg.phoneme_reg)
+    back = dict(lstm_hidden=256, reg_form="full", aug_noise=False, balance_speakers=True)
+    assert dataclasses.replace(cfg, **back, phoneme_reg=True) == T.TrainConfig()
+    base = T.TrainConfig(epochs=3)
+    assert T.parse_overrides(["--lr=0.5"], base) == dataclasses.replace(base, lr=0.5)
+    with pytest.raises(AvalipsError, match="unknown training option '--learning_rate'"):
         T.parse_overrides(["--learning-rate=1"])
+    with pytest.raises(AvalipsError, match="unknown training option '--chan'"):
+        T.parse_overrides(["--chan=8"])  # no abbreviations
     with pytest.raises(AvalipsError, match="'--channels': 'many' is not an integer"):
         T.parse_overrides(["--channels=many"])
     with pytest.raises(AvalipsError, match="'--lr': 'fast' is not a number"):
-        T.parse_overrides(["--lr=fast"])
+        T.parse_overrides(["--lr", "fast"])
     with pytest.raises(AvalipsError, match="'--aug_speed': 'maybe' is not true or false"):
         T.parse_overrides(["--aug_speed=maybe"])
+    with pytest.raises(AvalipsError, match=r"'--channels' needs a value \(--channels=...\)"):
+        T.parse_overrides(["--channels"])
     with pytest.raises(AvalipsError, match="--epochs=-1: must be positive"):
         T.parse_overrides(["--epochs=-1"])
+    with pytest.raises(AvalipsError, match="--reg-form must be one of full, shape, mixed"):
+        T.parse_overrides(["--reg-form=both"])
+
+
+def test_train_help_lists_every_option_with_its_type_default_and_comment(capsys):
+    """The options are built from TrainConfig's fields: each one is in `avalips train --help`
+    with its type, its default and its source comment; `avalips --help` does not load them."""
+    from avalips.cli import build_parser, main
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for f in dataclasses.fields(T.TrainConfig):
+        kind = type(f.default).__name__
+        flag = "--" + f.name.replace("_", "-")
+        assert flag in text, flag
+        assert f"({kind}, default: " in text
+    assert "--reg-form STR L_reg's form (REG_FORMS)" in text
+    assert "(str, default: 'full')" in text and "--no-phoneme-reg" in text
+    assert "--batch-size INT whole utterances per batch (int, default: 16)" in text
+
+    def train_dests(parser):
+        (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        return {a.dest for a in sub.choices["train"]._actions}
+
+    assert "lr" in train_dests(build_parser("train")) and "lr" not in train_dests(build_parser())
+
+
+def test_cli_train_reads_every_spelling_and_refuses_with_one_line(tmp_path, capsys, monkeypatch):
+    from avalips.cli import main
+
+    seen = {}
+    monkeypatch.setattr(T, "train", lambda prepared, out, **kw: seen.update(kw) or tmp_path)
+    out = str(tmp_path / "r")
+    argv = ["train", "--lr", "0.01", "st", "-o", out, "--aug-speed", "--no_phoneme_reg",
+            "--lstm_hidden=8", "--balance-speakers=false", "--resume"]  # fmt: skip
+    assert main(argv) == 0
+    cfg = seen["config"]
+    assert (cfg.lr, cfg.aug_speed, cfg.phoneme_reg, cfg.lstm_hidden) == (0.01, True, False, 8)
+    assert not cfg.balance_speakers and seen["resume"] and cfg.epochs == 400
+    refusals = {
+        "--lr=fast": "'--lr': 'fast' is not a number",
+        "--learning-rate=1": "unknown training option '--learning_rate'",
+        "--aug-speed=maybe": "'--aug_speed': 'maybe' is not true or false",
+    }
+    for bad, says in refusals.items():
+        assert main(["train", "st", "-o", out, bad]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], err
 
 
 def test_split_is_seeded_and_disjoint():

@@ -131,9 +131,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", required=True, help="run folder")
     p.add_argument("--avatar", default="default", help=AVATAR_HELP)
     p.add_argument("--viseme-set", help=VISEME_SET_HELP)
-    p.add_argument("--no-phoneme-reg", action="store_true", help="the seed's baseline (no head)")
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
-    p.add_argument("overrides", nargs="*", metavar="--key=value", help="config overrides")
+    # every training option (--lr, --no-phoneme-reg, ...) is added by LATE_OPTIONS
 
 
 def _add_eval(p: argparse.ArgumentParser) -> None:
@@ -218,6 +217,13 @@ COMMANDS = {
 }
 
 
+# commands whose module adds options of its own, built from its code (train: one option per
+# TrainConfig field), only when that command runs: importing the module costs numpy, which
+# the other commands' start and --help do without. The function returns a list of tokens
+# in the spellings the options read.
+LATE_OPTIONS = {"train": ("add_options", "normalise_options")}
+
+
 class _Parser(argparse.ArgumentParser):
     """An argument parser whose usage errors are one line (no usage block), exit status 2."""
 
@@ -225,13 +231,24 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command; ``command``'s LATE_OPTIONS too (its module imported)."""
     parser = _Parser(prog="avalips", description="Animate any blendshape avatar from speech.")
     parser.add_argument("--version", action="version", version=f"avalips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (_, help_text, add) in COMMANDS.items():
-        add(sub.add_parser(name, help=help_text, description=help_text))
+    for name, (module, help_text, add) in COMMANDS.items():
+        late = name == command and name in LATE_OPTIONS
+        p = sub.add_parser(name, help=help_text, description=help_text, allow_abbrev=not late)
+        add(p)
+        if late:
+            getattr(importlib.import_module(module), LATE_OPTIONS[name][0])(p)
     return parser
+
+
+def _normalised(command: str | None, argv: list[str]) -> list[str]:
+    if command not in LATE_OPTIONS:
+        return argv
+    return getattr(importlib.import_module(COMMANDS[command][0]), LATE_OPTIONS[command][1])(argv)
 
 
 def _handler(args: argparse.Namespace) -> tuple[str, str]:
@@ -242,15 +259,22 @@ def _handler(args: argparse.Namespace) -> tuple[str, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # the top level's options take no value: the first other word names the command
+    command = next((a for a in argv if not a.startswith("-")), None)
+    try:
+        parser = build_parser(command if command in COMMANDS else None)
+        args, extra = parser.parse_known_args(_normalised(command, argv))
+    except AvalipsError as exc:  # a late option's value, refused by its own parser
+        print(f"avalips {command}: error: {exc}", file=sys.stderr)
+        return 1
     if args.command is None:
         parser.print_help()
         return 2
     if extra and args.command != "train":
         parser.error(f"unrecognised arguments: {' '.join(extra)}")
     if args.command == "train":
-        args.overrides = list(args.overrides) + extra
+        args.overrides = extra  # cli_train refuses them with the option names it knows
     module_name, function = _handler(args)
     previous = _exit_on_terminate()
     try:

@@ -16,12 +16,15 @@ NCCL on GPUs, gloo on CPUs; rank 0 writes the run folder.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
+import inspect
 import io
 import json
 import math
 import os
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -49,61 +52,62 @@ REG_FORMS = ("full", "shape", "mixed")
 
 @dataclass
 class TrainConfig:
-    """Every training number; each can be overridden with ``--key=value``."""
+    """Every training number; each is an option of ``avalips train`` (add_options). A
+    ``# ---`` comment opens a group of options; a field's comment is its help."""
 
-    # optimiser (DESIGN step 8)
-    lr: float = 1e-3
-    beta1: float = 0.9
-    beta2: float = 0.999
-    eps: float = 1e-8
-    weight_decay: float = 1e-7
-    lr_factor: float = 0.5
-    lr_patience: int = 5
-    epochs: int = 400
+    # --- optimiser (DESIGN step 8): Adam, its rate halved on validation plateaus
+    lr: float = 1e-3  # Adam's learning rate
+    beta1: float = 0.9  # Adam's beta1
+    beta2: float = 0.999  # Adam's beta2
+    eps: float = 1e-8  # Adam's epsilon
+    weight_decay: float = 1e-7  # Adam's weight decay
+    lr_factor: float = 0.5  # the rate's factor when validation L_land stops improving
+    lr_patience: int = 5  # epochs without validation improvement before the rate drops
+    epochs: int = 400  # epochs at most
     early_stop: int = 20  # epochs without validation improvement before stopping
     batch_size: int = 16  # whole utterances per batch
-    grad_clip: float = 0.0  # 0: off
-    # losses
-    phoneme_reg: bool = True
-    # DESIGN step 8: L_land is in units of the avatar's inter-ocular distance (a lip error of
-    # 2 % IOD is ~0.2 of L_land: the 136-value norm sums 68 points), L_ph and L_reg in nats.
-    # On GRID s1 validation (val lip error % IOD / viseme agreement, 2-core runs of 10-16
-    # epochs): lambda2 = 0.1 pins alpha to the phoneme head (1.95 / 0.60, L_land stalls);
-    # 0.02 keeps the landmarks (1.80 / 0.52). The old default, 0.001 in metres, is ~0.011 here
-    # (1.72 / 0.33 on test). The multivoice model's recipe (its MODEL_CARD.md) uses these.
-    lambda1: float = 0.1
-    lambda2: float = 0.02
+    grad_clip: float = 0.0  # largest gradient norm (0: off)
+    # --- losses (DESIGN step 8): L_land + lambda1 L_ph + lambda2 L_reg
+    phoneme_reg: bool = True  # the phoneme head and its losses (off: the seed's baseline)
+    # L_land is in units of the avatar's inter-ocular distance (a lip error of 2 % IOD is ~0.2
+    # of L_land: the 136-value norm sums 68 points), L_ph and L_reg in nats. On GRID s1
+    # validation (val lip error % IOD / viseme agreement, 2-core runs of 10-16 epochs):
+    # lambda2 = 0.1 pins alpha to the phoneme head (1.95 / 0.60, L_land stalls); 0.02 keeps
+    # the landmarks (1.80 / 0.52). The old default, 0.001 in metres, is ~0.011 here (1.72 /
+    # 0.33 on test). The multivoice model's recipe (its MODEL_CARD.md) uses these.
+    lambda1: float = 0.1  # the weight of L_ph
+    lambda2: float = 0.02  # the weight of L_reg
     # L_reg's form (REG_FORMS): "full" is DESIGN's; "shape" leaves the mouth's opening
     # to L_land and regularises only which visemes carry it (losses.reg_shape_loss); "mixed"
     # is "full" on frames with landmarks and "shape" on the others (losses.reg_mixed_loss)
     reg_form: str = "full"
-    # network (DESIGN step 7)
-    conv_layers: int = 4
-    kernel_size: int = 3
-    channels: int = 256
-    lstm_hidden: int = 256
+    # --- network (DESIGN step 7)
+    conv_layers: int = 4  # causal convolution layers
+    kernel_size: int = 3  # their kernel, in frames
+    channels: int = 256  # their channels
+    lstm_hidden: int = 256  # the LSTM's hidden size
     delay_frames: int = 0  # predict frame t from feature frames <= t - d: lookahead 130 - 40 d ms
-    # targets (DESIGN step 6)
-    normalisation: str = "rest"
-    align: str = "rigid"
-    # data
-    seed: int = 0
+    # --- targets (DESIGN step 6)
+    normalisation: str = "rest"  # per-speaker normalisation: rest, mean or none
+    align: str = "rigid"  # the landmarks the alignment fits: rigid or all
+    # --- data
+    seed: int = 0  # the split's, the initialisation's and the draws' seed
     val_fraction: float = 0.1  # of utterances, when there is one speaker
-    test_fraction: float = 0.1
+    test_fraction: float = 0.1  # of utterances, when there is one speaker
     limit: int = 0  # use only the first N utterances (0: all)
     # several stores: "grid=1,speechocean762=0.5" weighs each source's share of an epoch's
     # draws (a source not named weighs 1); speakers are drawn uniformly within a source
     source_weights: str = ""
-    balance_speakers: bool = True
+    balance_speakers: bool = True  # a source's draws shared by its speakers (off: utterances)
     epoch_utterances: int = 0  # draws per epoch (0: the number of training utterances)
     val_speakers: float = 0.1  # share of a corpus's own train speakers kept for validation
-    threads: int = 2
-    # augmentation (augment.py): each switchable
-    aug_speed: bool = False
-    aug_noise: bool = False
-    aug_silence: bool = False
-    aug_pitch: bool = False
-    aug_formant: bool = False
+    threads: int = 2  # torch's CPU threads
+    # --- augmentation (augment.py): each switchable
+    aug_speed: bool = False  # speed-perturbed copies
+    aug_noise: bool = False  # copies with added noise
+    aug_silence: bool = False  # near-silent clips (faint noise) trained to the face at rest
+    aug_pitch: bool = False  # pitch-shifted copies
+    aug_formant: bool = False  # formant-shifted copies
     aug_copies: int = 2  # precomputed augmented copies per utterance and kind
     aug_prob: float = 0.5  # chance that an utterance is replaced by an augmented copy
     # random chains of voice/room/channel steps (augment.CHAIN_KINDS), comma-separated, e.g.
@@ -112,6 +116,7 @@ class TrainConfig:
     augment_copies: int = 4  # chain copies per utterance of a corpus with video
     augment_cache: str = ""  # folder shared by runs (default: the run's augment_cache)
     augment_workers: int = 2  # processes computing the copies
+    # --- features and audio-only frames
     # DESIGN step 1's causal per-stream normalisation (streamnorm.parse), e.g. "ema:tau_s=3"
     stream_norm: str = ""
     # landmark targets for audio-only frames: "none" (DESIGN step 8: L_ph and L_reg only) or
@@ -134,42 +139,156 @@ class TrainConfig:
         )
 
 
-_KINDS = {int: "an integer", float: "a number", bool: "true or false"}
+# ---------------------------------------------------------------- options (from TrainConfig)
+
+_KINDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+_TRUE, _FALSE = ("1", "true", "yes"), ("0", "false", "no")
+
+
+def _fields() -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def _kind(name: str) -> type:
+    return type(getattr(TrainConfig(), name))
+
+
+def _field_comments() -> list[tuple[str, dict[str, str]]]:
+    """TrainConfig's ``# ---`` groups in order, each ``(title, {field: its comment})``: the
+    comment on the field's line, else the comment lines right above it (``--help``'s text)."""
+    groups: list[tuple[str, dict[str, str]]] = [("training options", {})]
+    block: list[str] = []
+    for line in inspect.getsource(TrainConfig).splitlines():
+        text = line.strip()
+        if text.startswith("# ---"):
+            groups.append((text[5:].strip(), {}))
+        elif text.startswith("#"):
+            block.append(text.lstrip("# "))
+            continue
+        m = re.match(r"(\w+): [^=]+=[^#]*(?:#\s*(.*))?$", text)
+        if m:
+            groups[-1][1][m.group(1)] = m.group(2) or " ".join(block)
+        block = []
+    return [g for g in groups if g[1]]
+
+
+def _converter(name: str, kind: type):
+    """``--name``'s value parser: the one-line AvalipsError of a bad value (argparse lets
+    anything but ValueError/TypeError through, so it reaches the user as it is)."""
+
+    def convert(value: str):
+        try:
+            return kind(value)
+        except ValueError:
+            raise AvalipsError(f"option '--{name}': '{value}' is not {_KINDS[kind]}") from None
+
+    convert.__name__ = kind.__name__
+    return convert
+
+
+def _bool_value(name: str, value: str) -> bool:
+    if value.lower() not in _TRUE + _FALSE:
+        raise AvalipsError(f"option '--{name}': '{value}' is not true or false")
+    return value.lower() in _TRUE
+
+
+class _Flag(argparse.Action):
+    """``--flag`` sets a boolean option, ``--no-flag`` clears it."""
+
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, not option_string.startswith("--no-"))
+
+
+def add_options(parser: argparse.ArgumentParser) -> None:
+    """Every TrainConfig field as an option of ``parser`` (``--kebab-name``; a boolean as
+    ``--flag`` / ``--no-flag``), its help the field's comment with its type and default. An
+    option not given is absent from the namespace. Other spellings (``--snake_name``,
+    ``--flag=false``) are read by :func:`normalise_options` first."""
+    groups = _field_comments()
+    missing = set(_fields()) - {name for _, fields in groups for name in fields}
+    assert not missing, f"TrainConfig fields the source reading missed: {missing}"
+    for title, fields in groups:
+        group = parser.add_argument_group(f"training: {title}")
+        for name, comment in fields.items():
+            _add_option(group, name, comment)
+
+
+def _add_option(group, name: str, comment: str) -> None:
+    kind, default = _kind(name), getattr(TrainConfig(), name)
+    kebab = name.replace("_", "-")
+    shown = f"'{default}'" if kind is str else default
+    help_ = f"{comment.replace('%', '%%')} ({kind.__name__}, default: {shown})"
+    if kind is bool:
+        group.add_argument(f"--{kebab}", f"--no-{kebab}", dest=name, action=_Flag,
+                           default=argparse.SUPPRESS, help=help_)  # fmt: skip
+    else:
+        group.add_argument(f"--{kebab}", dest=name, type=_converter(name, kind),
+                           metavar=kind.__name__.upper(), default=argparse.SUPPRESS,
+                           help=help_)  # fmt: skip
+
+
+def normalise_options(tokens: list[str]) -> list[str]:
+    """The spellings :func:`add_options` leaves out, in its own: ``--lstm_hidden=8`` →
+    ``--lstm-hidden=8``, ``--no_aug_speed`` → ``--no-aug-speed``, ``--aug-speed=false`` →
+    ``--no-aug-speed`` (a bad truth value is refused here). Other tokens pass unchanged."""
+    fields = _fields()
+    out = []
+    for token in tokens:
+        key, sep, value = token[2:].partition("=")
+        name = key.replace("-", "_")
+        negated = not sep and name.startswith("no_") and _kind_or_none(name[3:]) is bool
+        if negated:
+            name = name[3:]
+        if not token.startswith("--") or name not in fields:
+            out.append(token)
+        elif _kind(name) is bool and (sep or negated):
+            on = not negated and _bool_value(name, value)
+            out.append(("--" if on else "--no-") + name.replace("_", "-"))
+        else:
+            out.append("--" + name.replace("_", "-") + sep + value)
+    return out
+
+
+def _kind_or_none(name: str) -> type | None:
+    return _kind(name) if name in _fields() else None
+
+
+class _OptionsParser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise AvalipsError(f"training options: {message}")
 
 
 def parse_overrides(overrides: list[str], base: TrainConfig | None = None) -> TrainConfig:
-    """``["--lr=3e-4", "--aug-speed", "--channels=128"]`` → a TrainConfig.
-
-    A bare ``--flag`` sets a boolean to True; ``--no-flag`` to False.
-    """
-    cfg = dataclasses.replace(base) if base else TrainConfig()
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    for item in overrides:
-        if not item.startswith("--"):
-            raise AvalipsError(f"override '{item}' is not of the form --key=value")
-        key, sep, value = item[2:].partition("=")
-        key = key.replace("-", "_")
-        if not sep and key.startswith("no_") and key[3:] in fields:
-            key, value, sep = key[3:], "false", "="
-        if key not in fields:
-            raise AvalipsError(f"unknown training option '--{key}' (known: {', '.join(fields)})")
-        kind = type(getattr(TrainConfig(), key))
-        if not sep:
-            if kind is not bool:
-                raise AvalipsError(f"option '--{key}' needs a value (--{key}=...)")
-            value = "true"
-        try:
-            if kind is bool:
-                if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
-                    raise ValueError(value)
-                parsed = value.lower() in ("1", "true", "yes")
-            else:
-                parsed = kind(value)
-        except ValueError:
-            raise AvalipsError(f"option '--{key}': '{value}' is not {_KINDS[kind]}") from None
-        setattr(cfg, key, parsed)
+    """``["--lr=3e-4", "--aug-speed", "--channels", "128"]`` → a TrainConfig (``base`` or the
+    defaults, with these set), checked; the parser is :func:`add_options`'."""
+    parser = _OptionsParser(prog="avalips train", add_help=False, allow_abbrev=False,
+                            exit_on_error=False)  # fmt: skip
+    add_options(parser)
+    try:
+        given, unknown = parser.parse_known_args(normalise_options(list(overrides)))
+    except argparse.ArgumentError as exc:
+        name = (exc.argument_name or "").split("/")[0][2:].replace("-", "_")
+        if exc.message.startswith("expected one argument"):
+            raise AvalipsError(f"option '--{name}' needs a value (--{name}=...)") from None
+        raise AvalipsError(f"training options: {exc}") from None
+    cfg = config_with(base or TrainConfig(), given, unknown)
     _check_config(cfg)
     return cfg
+
+
+def config_with(base: TrainConfig, given, unknown: list[str] = ()) -> TrainConfig:
+    """``base`` with the options an :func:`add_options` parser found in ``given`` (a
+    namespace); the first of ``unknown`` (tokens no option took) is refused."""
+    fields = _fields()
+    for item in unknown:
+        if not item.startswith("--"):
+            raise AvalipsError(f"override '{item}' is not of the form --key=value")
+        key = item[2:].partition("=")[0].replace("-", "_")
+        raise AvalipsError(f"unknown training option '--{key}' (known: {', '.join(fields)})")
+    return dataclasses.replace(base, **{k: v for k, v in vars(given).items() if k in fields})
 
 
 def _check_config(cfg: TrainConfig) -> None:
@@ -1122,8 +1241,10 @@ def _json_default(o):
 
 
 def cli_train(args) -> int:
-    base = TrainConfig(phoneme_reg=not args.no_phoneme_reg)
-    cfg = parse_overrides(list(getattr(args, "overrides", []) or []), base)
+    """``avalips train``: ``args`` holds the options :func:`add_options` declared (those
+    given) and ``overrides``, the tokens no option took."""
+    cfg = config_with(TrainConfig(), args, list(getattr(args, "overrides", []) or []))
+    _check_config(cfg)
     prepared = args.prepared
     if isinstance(prepared, list) and len(prepared) == 1:
         prepared = prepared[0]
@@ -1142,4 +1263,13 @@ def cli_train(args) -> int:
     return 0
 
 
-__all__ = ["TrainConfig", "parse_overrides", "split_ids", "train", "cli_train", "FPS"]
+__all__ = [
+    "TrainConfig",
+    "add_options",
+    "normalise_options",
+    "parse_overrides",
+    "split_ids",
+    "train",
+    "cli_train",
+    "FPS",
+]
