@@ -1,6 +1,6 @@
 """avalips beside the lip-sync tools users would pick instead (issue 7), on the same audio.
 
-    .venv/bin/python bench/compare.py [--prepared prepared] [--model default] [--fit 120]
+    .venv/bin/python bench/compare.py [--prepared prepared/grid] [--model default] [--fit 120]
         [--test 0] [--rhubarb phonetic,pocketSphinx] [--skip ...] [--json out.json]
 
 Systems: avalips (``animate()`` with its defaults, the numpy engine), our text-driven
@@ -661,7 +661,7 @@ HOW = (
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--prepared", default=str(ROOT / "prepared"), help="records store")
+    ap.add_argument("--prepared", default=str(ROOT / "prepared" / "grid"), help="records store")
     ap.add_argument("--model", default="default", help="checkpoint name or folder")
     ap.add_argument("--avatar", default="default")
     ap.add_argument("--fit", type=int, default=120, help="training utterances for the maps")
