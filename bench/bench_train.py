@@ -3,7 +3,7 @@ the time it took to train the shipped default model.
 
     .venv/bin/python bench/bench_train.py [PREPARED] [--epochs 2] [--threads 2] [--key=value ...]
 
-Trains a few epochs of the default model's configuration on PREPARED (default: prepared/) in a
+Trains a few epochs of the default model's configuration on PREPARED (default: prepared/grid) in a
 temporary run folder; extra --key=value options go to the trainer. An epoch over fewer
 utterances is scaled to 790.
 """
@@ -24,7 +24,7 @@ GRID_UTTERANCES = 790
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("prepared", nargs="?", default="prepared")
+    ap.add_argument("prepared", nargs="?", default="prepared/grid")
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     args, extra = ap.parse_known_args()
