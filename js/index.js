@@ -6,6 +6,7 @@
 //   for (const f of lips.push(pcm, 48000)) f.time, f.weights   // 25 frames a second
 //   lips.flush();
 
+import { compileKernels, kernels } from "./lib/kernels.js";
 import { LipSync } from "./lib/lipsync.js";
 import { parseModel } from "./lib/model.js";
 
@@ -51,20 +52,23 @@ export async function createLipSync(options = {}) {
  */
 export async function createLipSyncNode(context, options = {}) {
   const { model, onframe = null, ...rest } = options;
-  // parsed here, not on the audio thread: the worklet gets the tensors ready to use, so that
-  // creating the node does not hold up the context's rendering (the float16 decode of the
-  // weights is ~0.1 s of cold code)
+  // everything that building the stream computes is computed here, on the main thread, and
+  // handed over: the model parsed, the WebAssembly kernels compiled, the FFT tables, the
+  // resampler's filter for the context's rate and the network's memory laid out. The
+  // processor's constructor, on the audio thread, then only copies (it was ~25 ms of work
+  // there, enough to glitch the context's output)
   const parsed = await loadModel(model);
+  if (rest.wasm !== false) await compileKernels();
+  const probe = new LipSync(parsed, rest); // the stream's names and its handover
+  const { model: handed, prepared } = probe.handover(context.sampleRate);
   await context.audioWorklet.addModule(WORKLET_URL);
   const node = new AudioWorkletNode(context, "avalips-lipsync", {
     numberOfInputs: 1,
     numberOfOutputs: 1,
     outputChannelCount: [1],
-    processorOptions: { model: parsed, options: rest },
   });
   node.connect(context.destination);
   node.onprocessorerror = (e) => console.error(`avalips-web worklet failed: ${e.message || e.type}`);
-  const probe = new LipSync(parsed, rest); // the stream's names, without running it
   const handle = {
     node,
     shapes: probe.shapes,
@@ -82,10 +86,10 @@ export async function createLipSyncNode(context, options = {}) {
     getStats() {
       return this._ask("stats");
     },
-    _ask(type) {
+    _ask(type, data = {}, transfer = []) {
       return new Promise((resolve) => {
         this._waiters.push({ type, resolve });
-        node.port.postMessage({ type });
+        node.port.postMessage({ ...data, type }, transfer);
       });
     },
     disconnect() {
@@ -105,6 +109,14 @@ export async function createLipSyncNode(context, options = {}) {
       if (i >= 0) handle._waiters.splice(i, 1)[0].resolve(m);
     }
   };
+  // the stream, built here, to the processor; its big arrays (fresh copies) transferred
+  const { net, fx } = prepared;
+  const transfer = net ? [net.buffer] : [];
+  // (the WebAssembly FFT's tables are copies; the plain-JS FFT's, the probe's own)
+  if (fx.fft.tw) transfer.push(fx.fft.rev.buffer, fx.fft.tw.buffer, fx.fft.ws.buffer);
+  const kernelModule = rest.wasm === false ? undefined : kernels();
+  const built = await handle._ask("build", { model: handed, options: rest, prepared, kernels: kernelModule }, transfer);
+  if (built.type === "error") throw new Error(`avalips-web worklet: ${built.message}`);
   return handle;
 }
 

@@ -11,8 +11,12 @@ const EPS = 2.220446049250313e-16; // numpy's float eps: what psf puts in place 
 
 /** The analysis constants of a model header's "features" (tools/export_web_model.py). */
 export class FeatureExtractor {
-  /** `wasm`: the FFT in WebAssembly SIMD where it runs (the same arithmetic, ~1e-16 apart). */
-  constructor(f, { wasm = true } = {}) {
+  /**
+   * `wasm`: the FFT in WebAssembly SIMD where it runs (the same arithmetic, ~1e-16 apart).
+   * `tables`: another extractor's tables() for the same header (computed on another thread:
+   * this one only copies them).
+   */
+  constructor(f, { wasm = true, tables = null } = {}) {
     this.rate = f.sample_rate;
     this.hop = f.hop;
     this.window = f.window;
@@ -23,6 +27,27 @@ export class FeatureExtractor {
     this.nFilt = f.n_filt;
     this.preemph = f.preemph;
     this.dim = this.nMfcc + 2 * this.nFilt;
+    if (tables) {
+      this.filters = tables.filters;
+      this.binHz = tables.binHz;
+      this.dct = tables.dct;
+    } else this._tables(f);
+    const inst = wasm ? instantiate() : null;
+    const fft = tables && tables.fft;
+    this.fft = inst ? new WasmRealFFTPower(this.nfft, inst, fft && fft.tw ? fft : null)
+      : new RealFFTPower(this.nfft, fft && fft.twr ? fft : null);
+    // the FFT's input (zero padding past the window stays zero) and output
+    this.frame = this.fft.input || new Float64Array(this.nfft);
+    this.power = this.fft.output || new Float64Array(this.nfft / 2 + 1);
+    this.mel = new Float64Array(this.nFilt);
+  }
+
+  /** The filters, frequency axis, DCT and FFT tables (copies travel to another thread). */
+  tables() {
+    return { filters: this.filters, binHz: this.binHz, dct: this.dct, fft: this.fft.tables() };
+  }
+
+  _tables(f) {
     const nBins = this.nfft / 2 + 1;
     // psf's triangles: filter j rises over bins [e_j, e_j+1) and falls over [e_j+1, e_j+2)
     const e = f.mel_edges;
@@ -50,12 +75,6 @@ export class FeatureExtractor {
         this.dct[n * this.nMfcc + c] = d * lift;
       }
     }
-    const inst = wasm ? instantiate() : null;
-    this.fft = inst ? new WasmRealFFTPower(this.nfft, inst) : new RealFFTPower(this.nfft);
-    // the FFT's input (zero padding past the window stays zero) and output
-    this.frame = this.fft.input || new Float64Array(this.nfft);
-    this.power = this.fft.output || new Float64Array(nBins);
-    this.mel = new Float64Array(this.nFilt);
   }
 
   /**
@@ -126,12 +145,17 @@ export class FeatureExtractor {
  * points: z[m] = x[2m] + i x[2m+1], then the split into the real spectrum's n / 2 + 1 bins.
  */
 export class RealFFTPower {
-  constructor(n) {
+  /** `tables`: another RealFFTPower's tables() for the same n (only kept, not recomputed). */
+  constructor(n, tables = null) {
     const m = n / 2;
     this.n = n;
     this.m = m;
     this.re = new Float64Array(m);
     this.im = new Float64Array(m);
+    if (tables) {
+      Object.assign(this, tables);
+      return;
+    }
     let bits = 0;
     while (1 << bits < m) bits++;
     this.rev = new Uint32Array(m);
@@ -154,6 +178,11 @@ export class RealFFTPower {
       this.wr[k] = Math.cos((2 * Math.PI * k) / n);
       this.wi[k] = -Math.sin((2 * Math.PI * k) / n);
     }
+  }
+
+  tables() {
+    const { rev, twr, twi, wr, wi } = this;
+    return { rev, twr, twi, wr, wi };
   }
 
   power(x, out) {
@@ -207,8 +236,8 @@ export class RealFFTPower {
 /** RealFFTPower's arithmetic in WebAssembly SIMD (kernels.wat's fftpow), on its own memory:
  * `input` and `output` are views of it, so power() copies nothing. */
 export class WasmRealFFTPower {
-  constructor(n, instance) {
-    const ref = new RealFFTPower(n); // the tables
+  /** `tables`: another WasmRealFFTPower's tables() for the same n (copied in as they are). */
+  constructor(n, instance, tables = null) {
     const m = n / 2;
     this.n = n;
     this.m = m;
@@ -224,14 +253,26 @@ export class WasmRealFFTPower {
     if (end > mem.buffer.byteLength) mem.grow(Math.ceil((end - mem.buffer.byteLength) / 65536));
     this.at = at;
     const buf = mem.buffer;
-    new Int32Array(buf, at.rev, m).set(ref.rev);
-    const pair = (dst, wr, wi) => dst.set([wr, wr, -wi, wi]); // (wr, wr), (-wi, wi)
-    const tw = new Float64Array(buf, at.tw, m * 4);
-    for (let k = 1; k < m; k++) pair(tw.subarray(4 * k, 4 * k + 4), ref.twr[k], ref.twi[k]);
-    const ws = new Float64Array(buf, at.ws, (m + 1) * 4);
-    for (let k = 0; k <= m; k++) pair(ws.subarray(4 * k, 4 * k + 4), ref.wr[k], ref.wi[k]);
+    this.rev = new Int32Array(buf, at.rev, m);
+    this.tw = new Float64Array(buf, at.tw, m * 4);
+    this.ws = new Float64Array(buf, at.ws, (m + 1) * 4);
+    if (tables) {
+      this.rev.set(tables.rev);
+      this.tw.set(tables.tw);
+      this.ws.set(tables.ws);
+    } else {
+      const ref = new RealFFTPower(n); // the tables
+      this.rev.set(ref.rev);
+      const pair = (dst, wr, wi) => dst.set([wr, wr, -wi, wi]); // (wr, wr), (-wi, wi)
+      for (let k = 1; k < m; k++) pair(this.tw.subarray(4 * k, 4 * k + 4), ref.twr[k], ref.twi[k]);
+      for (let k = 0; k <= m; k++) pair(this.ws.subarray(4 * k, 4 * k + 4), ref.wr[k], ref.wi[k]);
+    }
     this.input = new Float64Array(buf, at.x, n);
     this.output = new Float64Array(buf, at.out, m + 1);
+  }
+
+  tables() {
+    return { rev: this.rev.slice(), tw: this.tw.slice(), ws: this.ws.slice() };
   }
 
   power() {

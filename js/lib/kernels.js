@@ -1,5 +1,7 @@
 // The WebAssembly SIMD kernels (kernels.wat, built into kernels.wasm.js), compiled once per
-// thread; null where the browser lacks WebAssembly SIMD (the plain-JS paths run instead).
+// thread, or compiled on another thread and handed over (useKernels: a WebAssembly.Module
+// structured-clones into an AudioWorklet); null where the browser lacks WebAssembly SIMD (the
+// plain-JS paths run instead).
 import { KERNELS_BASE64 } from "./kernels.wasm.js";
 
 let MODULE;
@@ -23,12 +25,34 @@ function decodeBase64(s) {
   return out;
 }
 
+function kernelBytes() {
+  const bytes = decodeBase64(KERNELS_BASE64);
+  return typeof WebAssembly === "object" && WebAssembly.validate(bytes) ? bytes : null;
+}
+
+/** The compiled kernels (compiled now, on this thread, if nothing compiled them yet), or null. */
 export function kernels() {
   if (MODULE === undefined) {
-    const bytes = decodeBase64(KERNELS_BASE64);
-    MODULE = typeof WebAssembly === "object" && WebAssembly.validate(bytes) ? new WebAssembly.Module(bytes) : null;
+    const bytes = kernelBytes();
+    MODULE = bytes ? new WebAssembly.Module(bytes) : null;
   }
   return MODULE;
+}
+
+/** kernels(), compiled off this thread where the browser does (WebAssembly.compile). */
+export async function compileKernels() {
+  if (MODULE === undefined) {
+    const bytes = kernelBytes();
+    const mod = bytes ? await WebAssembly.compile(bytes) : null;
+    if (MODULE === undefined) MODULE = mod;
+  }
+  return MODULE;
+}
+
+/** Use `module` (kernels() of another thread, or null) as this thread's kernels. */
+export function useKernels(module) {
+  if (MODULE === undefined)
+    MODULE = typeof WebAssembly === "object" && module instanceof WebAssembly.Module ? module : null;
 }
 
 /** A fresh instance (its own memory) of the kernels, or null. */

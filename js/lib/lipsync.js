@@ -12,7 +12,9 @@ const RUN_FRAMES = 4; // frames at once: from here the blocked run() beats step(
 export class LipSync {
   /**
    * @param model a parsed model (parseModel)
-   * @param options {visemeSet, sampleRate, silenceGateDb, smoothingMs, gains, silenceTarget}
+   * @param options {visemeSet, sampleRate, silenceGateDb, smoothingMs, gains, silenceTarget,
+   *   wasm, prepared (another thread's handover(): its tables, filter and laid-out weights;
+   *   with lazy: true the weights are copied in by load() calls)}
    */
   constructor(model, options = {}) {
     const {
@@ -23,6 +25,7 @@ export class LipSync {
       gains = null,
       silenceTarget = true,
       wasm = true,
+      prepared = null,
     } = options;
     if (visemeSet && visemeSet !== model.visemeSet)
       throw new Error(
@@ -38,9 +41,10 @@ export class LipSync {
     this.lookahead = model.features.window - model.features.history;
     this.first = silenceTarget ? 0 : 1; // viseme_sil receives alpha_0 when kept
     this.shapes = this.classes.slice(this.first).map((c) => `viseme_${c}`);
-    this.fx = new FeatureExtractor(model.features, { wasm });
+    this.fx = new FeatureExtractor(model.features, { wasm, tables: prepared && prepared.fx });
     this.features = new FeatureStream(this.fx);
-    this.net = createNetwork(model, { wasm });
+    this.net = createNetwork(model, { wasm, image: prepared && prepared.net, lazy: !!(prepared && prepared.lazy) });
+    this.fir = prepared && prepared.fir; // the resampler's filter, when computed elsewhere
     this.useWasm = wasm;
     this.post = new PostProcess({ silenceGateDb, smoothingMs, gains: this._gains(gains) });
     this.sampleRate = sampleRate;
@@ -62,7 +66,30 @@ export class LipSync {
   /** Make the resampler for input at sampleRate now (else the first push makes it). */
   prepare(sampleRate) {
     if (!this.resampler && !(this.spare && this.spare.srIn === sampleRate))
-      this.spare = new StreamResampler(sampleRate, this.rate, { wasm: this.useWasm });
+      this.spare = this._resampler(sampleRate);
+  }
+
+  _resampler(sampleRate) {
+    return new StreamResampler(sampleRate, this.rate, { wasm: this.useWasm, fir: this.fir });
+  }
+
+  /**
+   * What building this stream for input at `sampleRate` computes, computed here, for another
+   * thread (an AudioWorklet) to build it with copies only: {model, prepared} for
+   * `new LipSync(model, {...options, prepared})`. Where the network runs in WebAssembly its
+   * weights travel laid out in its memory's image, and the model without those matrices.
+   */
+  handover(sampleRate) {
+    const fir = new StreamResampler(sampleRate, this.rate, { wasm: false }).fir;
+    const net = this.net.kind === "wasm-simd" ? this.net.memoryImage() : null;
+    let model = this.model;
+    if (net) {
+      const tensors = {};
+      for (const [name, t] of Object.entries(model.tensors))
+        if (!/^(conv|lstm)\./.test(name)) tensors[name] = t;
+      model = { ...model, tensors };
+    }
+    return { model, prepared: { fx: this.fx.tables(), fir, net } };
   }
 
   /** Forget everything: the next push starts a new stream at frame 0. */
@@ -85,6 +112,12 @@ export class LipSync {
     this.flushed = false;
   }
 
+  /** Copy up to `floats` more of a lazily handed-over network in (prepared.lazy); true once
+   * it is all in (the first frame copies what is left). */
+  load(floats) {
+    return this.net.load ? this.net.load(floats) : true;
+  }
+
   /** "wasm-simd" or "js": which network runs the matrix products. */
   get backend() {
     return this.net.kind;
@@ -104,8 +137,7 @@ export class LipSync {
       this.sampleRate = sampleRate;
       const spare = this.spare;
       if (spare && spare.srIn === sampleRate) spare.reset();
-      this.resampler = spare && spare.srIn === sampleRate ? spare
-        : new StreamResampler(sampleRate, this.rate, { wasm: this.useWasm });
+      this.resampler = spare && spare.srIn === sampleRate ? spare : this._resampler(sampleRate);
     } else if (sampleRate !== this.resampler.srIn) {
       throw new Error(`sample rate ${sampleRate}: this stream started at ${this.resampler.srIn} Hz (reset() first)`);
     }

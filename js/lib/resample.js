@@ -71,7 +71,7 @@ function polyphase(srIn, srOut) {
     }
     for (let m = 0; m < nTaps; m++) taps[p * nTaps + m] /= sum; // every phase passes DC
   }
-  const fir = { up, down, k0, nTaps, base, taps };
+  const fir = { srIn, srOut, up, down, k0, nTaps, base, taps };
   cache.set(key, fir);
   return fir;
 }
@@ -79,13 +79,17 @@ function polyphase(srIn, srOut) {
 const OUT_BATCH = 4096; // outputs per kernel call (WebAssembly path)
 
 export class StreamResampler {
-  /** `wasm`: the weighted sums in WebAssembly SIMD (float64, the same sums) where it runs. */
-  constructor(srIn, srOut = 25000, { wasm = true } = {}) {
+  /**
+   * `wasm`: the weighted sums in WebAssembly SIMD (float64, the same sums) where it runs.
+   * `fir`: another resampler's .fir for the same rates (computed on another thread: kept).
+   */
+  constructor(srIn, srOut = 25000, { wasm = true, fir = null } = {}) {
     if (!Number.isInteger(srIn) || srIn <= 0 || !Number.isInteger(srOut) || srOut <= 0)
       throw new Error(`sample rate ${srIn}: must be a positive whole number of Hz`);
     this.srIn = srIn;
     this.srOut = srOut;
-    this.fir = srIn === srOut ? null : polyphase(srIn, srOut);
+    const given = fir && fir.srIn === srIn && fir.srOut === srOut ? fir : null;
+    this.fir = srIn === srOut ? null : given || polyphase(srIn, srOut);
     this.delayMs = this.fir ? (1000 * this.fir.k0) / srIn : 0;
     this.wasm = this.fir && wasm ? instantiate() : null;
     if (this.wasm) this._wasmInit();

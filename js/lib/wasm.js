@@ -8,17 +8,23 @@ import { Network } from "./network.js";
 
 const BLOCK = 4; // frames per mm4 pass
 
-/** A WasmNetwork where WebAssembly SIMD runs, else the plain-JS Network. */
-export function createNetwork(model, { wasm = true } = {}) {
+/**
+ * A WasmNetwork where WebAssembly SIMD runs, else the plain-JS Network. `image`: another
+ * WasmNetwork's memoryImage() for the same model (its weights laid out: copied in as it is;
+ * the model then needs only the small tensors); `lazy`: copied in by load() calls, a piece
+ * at a time (the first frame loads what is left).
+ */
+export function createNetwork(model, { wasm = true, image = null, lazy = false } = {}) {
   const { channels, lstm_hidden: hidden } = model.config;
-  if (wasm && channels % 4 === 0 && hidden % 4 === 0 && kernels()) return new WasmNetwork(model);
+  if (wasm && channels % 4 === 0 && hidden % 4 === 0 && kernels()) return new WasmNetwork(model, image, lazy);
+  if (image) throw new Error(`model '${model.name}': its weights came laid out for WebAssembly SIMD, which does not run here`);
   return new Network(model);
 }
 
 const ceil4 = (n) => (n + 3) & ~3;
 
 export class WasmNetwork {
-  constructor(model) {
+  constructor(model, image = null, lazy = false) {
     const cfg = model.config, t = model.tensors;
     this.kind = "wasm-simd";
     this.nFeatures = cfg.n_features;
@@ -52,6 +58,7 @@ export class WasmNetwork {
     this.gx = alloc(BLOCK * 4 * H); // b + W_ih y of each frame of a block
     this.h = alloc(H);
     this.gatesAt = alloc(4 * H);
+    this.top = top;
     const instance = instantiate();
     const mem = instance.exports.memory;
     const pages = Math.ceil(top / 65536);
@@ -60,6 +67,24 @@ export class WasmNetwork {
     this.mm4 = instance.exports.mm4;
     this.f32 = new Float32Array(mem.buffer);
     const f = this.f32;
+    this.pending = null;
+    if (image) {
+      if (image.length !== top / 4) throw new Error(`model '${model.name}': its laid-out weights do not fit this network`);
+      this.pending = image;
+      this.loaded = 0;
+      if (!lazy) this.load();
+    } else this._layout(t);
+    this.wAlpha = t["alpha.w"];
+    this.bAlpha = t["alpha.b"];
+    this.gates = f.subarray(this.gatesAt / 4, this.gatesAt / 4 + 4 * H);
+    this.logits = new Float64Array(this.nClasses);
+    this.c = new Float64Array(H);
+    this.reset();
+  }
+
+  // the weights into their places
+  _layout(t) {
+    const f = this.f32, C = this.channels, H = this.hidden;
     const putRows = (at, src, rows, len, stride) => {
       for (let r = 0; r < rows; r++) f.set(src.subarray(r * len, (r + 1) * len), at / 4 + r * stride);
     };
@@ -73,26 +98,44 @@ export class WasmNetwork {
       f.set(wl.subarray(r * (C + H) + C, (r + 1) * (C + H)), this.wHh / 4 + r * H);
     }
     f.set(t["lstm.b"], this.bLstm / 4);
-    this.wAlpha = t["alpha.w"];
-    this.bAlpha = t["alpha.b"];
-    this.gates = f.subarray(this.gatesAt / 4, this.gatesAt / 4 + 4 * H);
-    this.logits = new Float64Array(this.nClasses);
-    this.c = new Float64Array(H);
-    this.reset();
+  }
+
+  /** A copy of the memory, the weights in place and the state zero: `image` for another
+   * WasmNetwork of the same model. */
+  memoryImage() {
+    const image = this.f32.slice(0, this.top / 4);
+    this._zeroState(image);
+    return image;
+  }
+
+  /** Copy up to `floats` more of the handed-over image in; true once all of it is in. */
+  load(floats = Infinity) {
+    const image = this.pending;
+    if (!image) return true;
+    const end = Math.min(image.length, this.loaded + floats);
+    this.f32.set(image.subarray(this.loaded, end), this.loaded);
+    this.loaded = end;
+    if (end === image.length) this.pending = null;
+    return this.pending === null;
+  }
+
+  _zeroState(f) {
+    for (const L of this.layers) f.fill(0, L.x / 4, L.x / 4 + (this.k - 1 + BLOCK) * L.nIn + 4);
+    f.fill(0, this.h / 4, this.h / 4 + this.hidden);
   }
 
   reset() {
-    const f = this.f32;
-    for (const L of this.layers) f.fill(0, L.x / 4, L.x / 4 + (this.k - 1 + BLOCK) * L.nIn + 4);
-    f.fill(0, this.h / 4, this.h / 4 + this.hidden);
+    this._zeroState(this.f32); // (the image's state is zero too: a load after this keeps it)
     this.c.fill(0);
   }
 
   step(raw, rawOffset, out, outOffset = 0) {
+    if (this.pending) this.load();
     this._frames(raw, rawOffset, 1, out, outOffset);
   }
 
   run(raw, n, out) {
+    if (this.pending) this.load();
     for (let t0 = 0; t0 < n; t0 += BLOCK) {
       const m = Math.min(BLOCK, n - t0);
       this._frames(raw, t0 * this.nFeatures, m, out, t0 * this.nClasses);
