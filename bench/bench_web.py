@@ -1,6 +1,7 @@
 """avalips-web in headless Chromium (issue 18): speed, streaming, glitches, size, cold start.
 
     .venv/bin/python bench/bench_web.py
+    .venv/bin/python bench/bench_web.py --realtime [RUNS]   # only the glitch runs, RUNS times
 
 Serves js/ and the shared speech clips from a temporary folder (``python -m http.server``)
 and runs bench/web_bench.mjs's ``bench`` task in Debian's chromium. Prints one line
@@ -137,8 +138,9 @@ def _python_reference(seconds: float = 11.0) -> float:
     return float(np.median(per)) * 1000
 
 
-def main() -> int:
-    _sizes()
+def _browser(task: str, peers: dict[str, Path | None], extra_env: dict) -> tuple[dict, str]:
+    """Run web_bench.mjs's `task` over a temporary static folder (js/, the clips, the peers);
+    returns its result.json and its stderr."""
     with tempfile.TemporaryDirectory() as tmp:
         www = Path(tmp) / "www"
         (www / "clips").mkdir(parents=True)
@@ -157,35 +159,102 @@ def main() -> int:
         live = soxr.resample(x_first(SPEECH / f"{CLIPS[0]}.wav"), 16000, LIVE_RATE)
         live.astype("<f4").tofile(www / "clips" / f"{CLIPS[0]}@48k.f32")
         (www / "clips" / f"{CLIPS[0]}@48k.json").write_text(json.dumps({"sr": LIVE_RATE}))
-        peers = _peers()
         (www / "peers").mkdir()
         for name, pkg in peers.items():
             if pkg is not None:
                 (www / "peers" / name).symlink_to(pkg, target_is_directory=True)
         server, url = _serve(www)
         try:
-            load = os.getloadavg()[0]
             run = subprocess.run(
-                ["node", str(ROOT / "bench" / "web_bench.mjs"), url, "bench", tmp],
+                ["node", str(ROOT / "bench" / "web_bench.mjs"), url, task, tmp],
                 cwd=ROOT,
                 capture_output=True,
                 text=True,
-                timeout=900,
+                timeout=1800,
                 env={
                     **os.environ,
                     "CLIPS": json.dumps([*CLIPS, f"{CLIPS[0]}@48k"]),
                     "LIVE_CLIP": f"{CLIPS[0]}@48k",
                     "LIVE_S": str(LIVE_S),
-                    "HEADAUDIO": "1" if peers["headaudio"] else "",
-                    "WLIPSYNC": "1" if peers["wlipsync"] else "",
+                    "HEADAUDIO": "1" if peers.get("headaudio") else "",
+                    "WLIPSYNC": "1" if peers.get("wlipsync") else "",
+                    **extra_env,
                 },
             )
             result = json.loads((Path(tmp) / "result.json").read_text())
         finally:
             server.terminate()
             server.wait(timeout=10)
-    if run.returncode or result["errors"]:
-        print(f"bench_web: browser run failed: {result['errors']} {run.stderr[-2000:]}")
+    if run.returncode and not result["errors"]:
+        result["errors"].append(f"exit {run.returncode}")
+    return result, run.stderr
+
+
+def _realtime_line(kind: str, r: dict) -> str:
+    label = {
+        "avalips": "avalips-web",
+        "empty": "an empty AudioWorklet (the floor)",
+        "headaudio": "peer @met4citizen/headaudio",
+        "wlipsync": "peer wlipsync",
+    }[kind]
+    line = (
+        f"real time, {label} (AudioContext {r['sampleRate']} Hz, {r['clip']} looping, "
+        f"{r['seconds']} s, load {r['load']:.1f}): {r['underrunEvents']} underruns "
+        f"(Chromium's playbackStats: {r['underrunS'] * 1000:.0f} ms of "
+        f"{r['totalS']:.1f} s played; by second {r['underrunsBySecond']}, seen at (s, n) "
+        f"{r['underrunsSeenAt']}); node created in {r['createMs']:.0f} ms; audio clock "
+        f"{r['audioS']:.2f} s in {r['wallS']:.2f} s wall; latency base "
+        f"{r['baseLatency'] * 1000:.1f} ms, output {r['outputLatency'] * 1000:.1f} ms"
+    )
+    q = r.get("worklet")
+    if q:
+        over3 = sum(q["hist"][3:])
+        first = q["firstMs"]
+        line += (
+            f"; process() calls: {q['quanta']}, {q['over']} over the "
+            f"{128 / r['sampleRate'] * 1000:.2f} ms quantum ({over3} took >= 3 ms), "
+            f"longest {q['maxMs']:.1f} ms, {q['totalMs'] / max(q['quanta'], 1) * 1000:.0f} us "
+            f"mean; ms histogram {q['hist']}; build {q['buildMs']:.1f} ms, the "
+            f"first {len(first)} calls {sum(first):.1f} ms (longest {max(first, default=0):.1f})"
+        )
+    return line
+
+
+def realtime(reps: int) -> int:
+    """Only the real-time runs, `reps` times over (avalips-web and the empty worklet by turns,
+    each in a fresh AudioContext: a cold worklet every time); the median underruns of each."""
+    load0 = os.getloadavg()
+    result, stderr = _browser("realtime", {}, {"REPS": str(reps)})
+    if result["errors"]:
+        print(f"bench_web: browser run failed: {result['errors']} {stderr[-2000:]}")
+        return 1
+    runs = result["realtimeRuns"]
+    for i, run in enumerate(runs):
+        for kind, r in run.items():
+            print(f"run {i + 1}: {_realtime_line(kind, r)}")
+    for kind in runs[0]:
+        n = [run[kind]["underrunEvents"] for run in runs]
+        loads = [run[kind]["load"] for run in runs]
+        print(
+            f"{kind}: underruns in {reps} runs {n}, median {float(np.median(n)):g} "
+            f"(load {min(loads):.1f}-{max(loads):.1f})"
+        )
+    print(f"load average at the start {load0[0]:.1f} (5 min {load0[1]:.1f}), {os.cpu_count()} CPUs")
+    return 0
+
+
+def main() -> int:
+    if len(sys.argv) > 1:
+        if sys.argv[1] != "--realtime" or len(sys.argv) > 3:
+            print("usage: bench_web.py [--realtime [RUNS]]", file=sys.stderr)
+            return 2
+        return realtime(int(sys.argv[2]) if len(sys.argv) == 3 else 5)
+    _sizes()
+    peers = _peers()
+    load = os.getloadavg()[0]
+    result, stderr = _browser("bench", peers, {})
+    if result["errors"]:
+        print(f"bench_web: browser run failed: {result['errors']} {stderr[-2000:]}")
         return 1
     for key, r in result["clips"].items():
         name, kind = key.split(":")
@@ -249,30 +318,7 @@ def main() -> int:
             f"wlipsync-single.js {size / 1e3:.1f} KB (worklet and WebAssembly inlined) + a profile"
         )
     for kind, r in result["realtime"].items():
-        label = {
-            "avalips": "avalips-web",
-            "empty": "an empty AudioWorklet (the floor)",
-            "headaudio": "peer @met4citizen/headaudio",
-            "wlipsync": "peer wlipsync",
-        }[kind]
-        line = (
-            f"real time, {label} (AudioContext {r['sampleRate']} Hz, {r['clip']} looping, "
-            f"{r['seconds']} s, load {r['load']:.1f}): {r['underrunEvents']} underruns "
-            f"(Chromium's playbackStats: {r['underrunS'] * 1000:.0f} ms of "
-            f"{r['totalS']:.1f} s played; by second {r['underrunsBySecond']}); audio clock "
-            f"{r['audioS']:.2f} s in {r['wallS']:.2f} s wall; latency base "
-            f"{r['baseLatency'] * 1000:.1f} ms, output {r['outputLatency'] * 1000:.1f} ms"
-        )
-        q = r.get("worklet")
-        if q:
-            over3 = sum(q["hist"][3:])
-            line += (
-                f"; process() calls: {q['quanta']}, {q['over']} over the "
-                f"{128 / r['sampleRate'] * 1000:.2f} ms quantum (Date.now: {over3} took >= 3 ms), "
-                f"longest {q['maxMs']:.0f} ms, {q['totalMs'] / max(q['quanta'], 1) * 1000:.0f} us "
-                f"mean; ms histogram {q['hist']}"
-            )
-        print(line)
+        print(_realtime_line(kind, r))
     c = result["cold"]
     print(
         f"cold start: import + fetch + parse model {c['loadMs']:.0f} ms, first frame "

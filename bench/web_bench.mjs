@@ -31,6 +31,7 @@ try {
   page.on("requestfailed", (r) => result.errors.push(`request failed: ${r.url()}`));
   await page.goto(url + "page.html");
   if (task === "peers") await peersDriver(page);
+  else if (task === "realtime") await realtimeDriver(page);
   else await benchDriver(page);
 } catch (e) {
   result.errors.push(`driver: ${e.message}`);
@@ -254,11 +255,13 @@ async function benchDriver(page) {
 // in the worklet: 1 ms steps) against the quantum's 2.67 ms, and Chromium's own account of the
 // output (AudioContext.playbackStats: underruns, i.e. audible glitches), sampled every
 // second. The same for an empty worklet (the machine's floor) and for the peers' worklets.
-async function realtime(page) {
+async function realtime(page, kinds = null) {
   const seconds = Number(process.env.LIVE_S || 20);
-  const kinds = ["avalips", "empty"];
-  if (process.env.HEADAUDIO) kinds.push("headaudio");
-  if (process.env.WLIPSYNC) kinds.push("wlipsync");
+  if (!kinds) {
+    kinds = ["avalips", "empty"];
+    if (process.env.HEADAUDIO) kinds.push("headaudio");
+    if (process.env.WLIPSYNC) kinds.push("wlipsync");
+  }
   const out = {};
   for (const kind of kinds) {
     const load = readFileSync("/proc/loadavg", "latin1").split(" ")[0];
@@ -270,9 +273,30 @@ async function realtime(page) {
   return out;
 }
 
+// The "realtime" task: only those runs, $REPS times over, avalips-web and the empty worklet
+// by turns (in a fresh AudioContext each, so a fresh worklet scope: every run is a cold start)
+async function realtimeDriver(page) {
+  await page.evaluate(async (name) => {
+    window.mod = await import("/js/index.js");
+    const meta = await (await fetch(`/clips/${name}.json`)).json();
+    const pcm = new Float32Array(await (await fetch(`/clips/${name}.f32`)).arrayBuffer());
+    window.clips = { [name]: { sr: meta.sr, pcm } };
+  }, process.env.LIVE_CLIP);
+  result.realtimeRuns = [];
+  for (let r = 0; r < Number(process.env.REPS || 5); r++)
+    result.realtimeRuns.push(await realtime(page, ["avalips", "empty"]));
+}
+
 async function liveRun({ kind, name, seconds }) {
   const { sr, pcm } = window.clips[name];
   const ctx = new AudioContext({ sampleRate: sr, latencyHint: "interactive" });
+  await ctx.resume();
+  const ps = () => ctx.playbackStats.toJSON();
+  // the context plays silence for a second first: its own start-up is not the node's
+  await new Promise((r) => setTimeout(r, 1000));
+  const startup = ps().underrunEvents;
+  const s0 = ps(), t0 = ctx.currentTime, w0 = performance.now();
+  // from here on the count is the node's: its creation (module, processor) and its running
   let node, stats = async () => null, frames = 0;
   if (kind === "avalips") {
     const h = await window.mod.createLipSyncNode(ctx, { onframe: () => frames++ });
@@ -296,29 +320,34 @@ async function liveRun({ kind, name, seconds }) {
     node = await createWLipSyncNode(ctx, window.wlipsyncProfile());
     node.port.addEventListener("message", () => frames++);
   }
+  const createMs = performance.now() - w0;
   const buf = ctx.createBuffer(1, pcm.length, sr);
   buf.copyToChannel(pcm, 0);
   const src = new AudioBufferSourceNode(ctx, { buffer: buf, loop: true });
   src.connect(node);
-  await ctx.resume();
-  const ps = () => ctx.playbackStats.toJSON();
-  const s0 = ps(), t0 = ctx.currentTime, w0 = performance.now();
   src.start();
-  const underruns = [];
-  for (let k = 0; k < seconds; k++) {
-    await new Promise((r) => setTimeout(r, 1000));
-    underruns.push(ps().underrunEvents - s0.underrunEvents);
+  // the count every 100 ms (playbackStats refreshes about once a second: the times are
+  // when the count was seen to grow, not when the glitch happened)
+  const underruns = [], seen = [];
+  let last = 0;
+  for (let k = 1; k <= seconds * 10; k++) {
+    await new Promise((r) => setTimeout(r, Math.max(0, w0 + k * 100 - performance.now())));
+    const n = ps().underrunEvents - s0.underrunEvents;
+    if (n !== last) seen.push([+(k / 10).toFixed(1), n - last]);
+    last = n;
+    if (k % 10 === 0) underruns.push(n);
   }
   const s1 = ps();
   const audioS = ctx.currentTime - t0, wallS = (performance.now() - w0) / 1000;
   const worklet = await stats();
   await ctx.close();
   return {
-    kind, clip: name, sampleRate: sr, seconds, audioS, wallS, frames, worklet,
+    kind, clip: name, sampleRate: sr, seconds, audioS, wallS, frames, worklet, createMs,
+    startupUnderruns: startup,
     underrunEvents: s1.underrunEvents - s0.underrunEvents,
     underrunS: s1.underrunDuration - s0.underrunDuration,
     totalS: s1.totalDuration - s0.totalDuration,
-    underrunsBySecond: underruns,
+    underrunsBySecond: underruns, underrunsSeenAt: seen,
     baseLatency: ctx.baseLatency, outputLatency: ctx.outputLatency,
     averageLatency: s1.averageLatency, maximumLatency: s1.maximumLatency,
   };
