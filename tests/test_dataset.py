@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from avalips.core.errors import AvalipsError
-from avalips.training.dataset import MANIFEST, open_store, record_path
-from avalips.training.prepare import _atomic_savez, store_config
+from avalips.training.dataset import MANIFEST, open_store, record_path, save_npz
+from avalips.training.prepare import store_config
 
 
 def _store(root, speakers):
@@ -18,7 +18,7 @@ def _store(root, speakers):
         for i in range(n):
             uid, t = f"u{i:03d}", 10 + i
             meta = {"id": uid, "speaker": spk}
-            _atomic_savez(
+            save_npz(
                 record_path(root, spk, uid),
                 features=rng.normal(size=(t, 65)).astype(np.float32),
                 landmarks=rng.normal(size=(t, 68, 2)).astype(np.float32),
@@ -124,7 +124,7 @@ def test_records_name_their_corpus_and_old_records_are_video(tmp_path):
     assert (old.corpus, old.video) == ("grid", True)
     t = 7
     meta = {"id": "a1", "speaker": "0001", "corpus": "speechocean762", "video": False}
-    _atomic_savez(
+    save_npz(
         record_path(tmp_path, "0001", "a1"),
         features=np.zeros((t, 65), np.float32),
         landmarks=np.full((t, 68, 2), np.nan, np.float32),
@@ -137,3 +137,16 @@ def test_records_name_their_corpus_and_old_records_are_video(tmp_path):
     store = open_store(tmp_path)  # an audio-only record opens with the video layout
     new = next(r for r in store.records if r.id == "a1")
     assert (new.corpus, new.video, new.landmarks.shape) == ("speechocean762", False, (t, 68, 2))
+
+
+def test_save_npz_writes_whole_files_only(tmp_path):
+    """save_npz goes through errors.write_atomic: the arrays read back, no temporary file is
+    left beside them, and an unwritable target is one error naming it."""
+    path = tmp_path / "records" / "s1" / "u.npz"
+    save_npz(path, features=np.arange(6.0).reshape(2, 3))
+    with np.load(path) as z:
+        np.testing.assert_array_equal(z["features"], np.arange(6.0).reshape(2, 3))
+    assert sorted(p.name for p in path.parent.iterdir()) == ["u.npz"]
+    (tmp_path / "dir.npz").mkdir()
+    with pytest.raises(AvalipsError, match="dir.npz: is a folder"):
+        save_npz(tmp_path / "dir.npz", x=np.zeros(1))

@@ -28,6 +28,7 @@ import numpy as np
 from avalips.core.audio import features, load_audio
 from avalips.core.errors import AvalipsError, install_hint
 from avalips.core.timebase import SAMPLE_RATE, n_frames
+from avalips.training.dataset import save_npz
 
 N_FFT = 1024
 STFT_HOP = 256
@@ -763,14 +764,11 @@ class Augmenter:
         path = self._key(uid)
         if path is None or not copies:
             return
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {}
         for i, c in enumerate(copies):
             arrays[f"f{i}"], arrays[f"t{i}"] = c.features, c.targets
             arrays[f"v{i}"], arrays[f"c{i}"] = c.valid, c.classes
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, **arrays)
-        tmp.replace(path)
+        save_npz(path, **arrays)
 
     def _load(self, uid: str):
         path = self._key(uid)

@@ -7,6 +7,7 @@ splits by speaker.
 
 from __future__ import annotations
 
+import io
 import json
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ import numpy as np
 
 from avalips.core import timebase
 from avalips.core.audio import FEATURE_DIM
-from avalips.core.errors import AvalipsError
+from avalips.core.errors import AvalipsError, write_atomic
 from avalips.core.phonemes import PHONES
 
 STORE_FORMAT = "avalips.prepared"
@@ -27,6 +28,16 @@ _ARRAYS = ("features", "landmarks", "valid", "phones")
 
 def record_path(out: str | Path, speaker: str, uid: str) -> Path:
     return Path(out) / "records" / speaker / f"{uid}.npz"
+
+
+def save_npz(path: str | Path, **arrays) -> None:
+    """``np.savez`` of ``arrays`` into ``path`` (its folder made), whole or not at all
+    (``errors.write_atomic``): records, augmentation copies, landmark caches."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_atomic(path, buf.getvalue())
 
 
 @dataclass

@@ -24,7 +24,7 @@ import numpy as np
 
 from avalips.avatar import as_avatar
 from avalips.core.audio import features, load_audio
-from avalips.core.errors import AvalipsError, require, write_atomic, write_error
+from avalips.core.errors import AvalipsError, atomic_output, require, write_atomic, write_error
 from avalips.core.face68 import MOUTH, g, lip_error_frames, seed_lip_error_frames
 from avalips.core.phonemes import VisemeMap
 from avalips.core.streamnorm import network_inputs
@@ -650,7 +650,8 @@ def _plot_curves(result: EvalResult, path: Path) -> bool:
     ax.set_title("Landmark loss per epoch")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     return True
 
@@ -670,7 +671,8 @@ def _plot_per_utterance(result: EvalResult, path: Path) -> None:
     ax.set_ylabel("lip error (% IOD)")
     ax.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
 

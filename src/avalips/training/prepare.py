@@ -37,7 +37,6 @@ import os
 import platform
 import re
 import sys
-import tempfile
 import time
 from collections import Counter
 from dataclasses import asdict
@@ -48,7 +47,7 @@ import numpy as np
 
 from avalips import __version__
 from avalips.core.audio import FEATURE_DIM, features, load_audio
-from avalips.core.errors import AvalipsError, require
+from avalips.core.errors import AvalipsError, atomic_output, require, write_atomic
 from avalips.core.face68 import MOUTH
 from avalips.core.phonemes import PHONES, SILENCE
 from avalips.core.timebase import FPS, HOP, LOOKAHEAD_MS, SAMPLE_RATE, WINDOW
@@ -61,7 +60,14 @@ from avalips.training.align import (
     phones_per_frame,
 )
 from avalips.training.corpus import Utterance, Word, load_corpus
-from avalips.training.dataset import MANIFEST, STORE_FORMAT, STORE_VERSION, load_record, record_path
+from avalips.training.dataset import (
+    MANIFEST,
+    STORE_FORMAT,
+    STORE_VERSION,
+    load_record,
+    record_path,
+    save_npz,
+)
 from avalips.training.landmarks import MIN_VALID_FRACTION, iter_gray_frames, track_video, video_fps
 
 MAX_FRAME_MISMATCH = 2  # audio vs video frames; more means the two do not belong together
@@ -104,30 +110,6 @@ def _phones() -> list[str]:
 
 
 # ---------------------------------------------------------------- one utterance
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _atomic_savez(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _row(utt: Utterance, status: str, reason: str = "", **extra) -> dict:
@@ -203,7 +185,7 @@ def _prepare(utt: Utterance, out: Path, aligner_name: str) -> dict:
     row.update(_quality(utt, alignment))
     phones = phones_per_frame(alignment.phones, t)
     meta = _meta(utt, alignment, track, t_audio, t_video, t)
-    _atomic_savez(
+    save_npz(
         record_path(out, utt.speaker, utt.id),
         features=feats[:t].astype(np.float32),
         landmarks=track.landmarks[:t].astype(np.float32),
@@ -232,7 +214,7 @@ def _prepare_audio_only(utt: Utterance, out: Path, aligner_name: str) -> dict:
     row["align_method"] = alignment.method
     row.update(_quality(utt, alignment))
     meta = _meta(utt, alignment, None, t, None, t)
-    _atomic_savez(
+    save_npz(
         record_path(out, utt.speaker, utt.id),
         features=feats.astype(np.float32),
         landmarks=np.full((t, 68, 2), np.nan, np.float32),
@@ -335,7 +317,7 @@ def _open_store(out: Path, aligner: str) -> None:
         if mine != theirs:
             raise AvalipsError(f"{out}: prepared with other settings; use a new output folder")
         return
-    _atomic_write_bytes(path, (json.dumps(cfg, indent=1, sort_keys=True) + "\n").encode())
+    write_atomic(path, (json.dumps(cfg, indent=1, sort_keys=True) + "\n").encode())
 
 
 def _run_pool(todo, out, aligner, workers, bar, on_row):
@@ -431,7 +413,7 @@ def prepare_corpus(
         journal.close()
     ordered = [rows[u.key] for u in utts]
     text = "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered)
-    _atomic_write_bytes(out / MANIFEST, text.encode())
+    write_atomic(out / MANIFEST, text.encode())
     (out / JOURNAL).unlink(missing_ok=True)
     return ordered
 
@@ -594,7 +576,8 @@ def write_report(
         tl.set_xlabel("s   (phones: blue; corpus word starts: orange dashes)")
         tl.legend(fontsize=7, loc="upper right")
         path = report_dir / f"{r['speaker']}_{r['id']}.png"
-        fig.savefig(path, dpi=100)
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
         plt.close(fig)
         written.append(path)
     return written
@@ -627,7 +610,8 @@ def _audio_only_page(rec, path: Path) -> Path:
     tl.set_xlabel("s   (phones: blue; audio only: no landmarks)")
     tl.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
     return path
 

@@ -41,7 +41,7 @@ import numpy as np
 from avalips.avatar import load_avatar
 from avalips.core import face68
 from avalips.core.audio import features, frame_rms, load_audio
-from avalips.core.errors import AvalipsError, write_error
+from avalips.core.errors import AvalipsError, atomic_output, write_atomic, write_error
 from avalips.core.face68 import INNER_LIP_PAIRS, lip_error
 from avalips.core.phonemes import PHONES, normalize_phone
 from avalips.core.timebase import HOP, HOP_MS, SAMPLE_RATE
@@ -57,7 +57,7 @@ from avalips.runtime.render import (
 )
 from avalips.training import evaluate as ev
 from avalips.training import landmarks as lm
-from avalips.training.dataset import MANIFEST, load_record, record_path, record_source
+from avalips.training.dataset import MANIFEST, load_record, record_path, record_source, save_npz
 from avalips.training.evaluate import loudness, pyplot, viseme_floor
 from avalips.training.targets import align_to_avatar
 
@@ -366,10 +366,7 @@ def wild_landmarks(path: Path, cache_dir: Path | None) -> tuple[np.ndarray, np.n
             return z["landmarks"], z["valid"]
     track = lm.track_video(path)
     if cached is not None:
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cached.with_name(f".{cached.stem}.{os.getpid()}.npz")
-        np.savez(tmp, landmarks=track.landmarks, valid=track.valid)
-        tmp.replace(cached)
+        save_npz(cached, landmarks=track.landmarks, valid=track.valid)
     return track.landmarks, track.valid
 
 
@@ -1281,27 +1278,19 @@ def write_voices_report(res: VoicesResult, folder, command: str = "") -> Path:
     try:
         folder.mkdir(parents=True, exist_ok=True)
         if res.agreement:
-            _atomic(folder / "voices_confusion.png", lambda p: _plot_confusion(res, p))
+            with atomic_output(folder / "voices_confusion.png") as tmp:
+                _plot_confusion(res, tmp)
         if res.wild_traces:
-            _atomic(folder / "voices_wild.png", lambda p: _plot_wild(res, p))
+            with atomic_output(folder / "voices_wild.png") as tmp:
+                _plot_wild(res, tmp)
         if res.sheet_image is not None:
             save_png(folder / "voices_sheet.png", res.sheet_image)
         text = json.dumps(summary(res), indent=1, default=float)
-        _atomic(folder / "voices.json", lambda p: p.write_text(text + "\n"))
-        md = report_markdown(res, command)
-        _atomic(folder / "voices.md", lambda p: p.write_text(md))
+        write_atomic(folder / "voices.json", (text + "\n").encode())
+        write_atomic(folder / "voices.md", report_markdown(res, command).encode())
     except OSError as exc:
         raise write_error(folder, exc) from None
     return folder / "voices.md"
-
-
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def cli_voices(args) -> int:
