@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BROWSER_DIR = ROOT / "tests" / "browser"
 CHROMIUM = os.environ.get("AVALIPS_CHROMIUM", "/usr/bin/chromium")
 MODEL = "default"
-SILENCE_S = 1.5
+SILENCE_S = 3.0  # a quiet window of 2.5 s: >= 2 rendered frames even at 1 fps (under load)
 
 
 def _need_browser() -> None:
