@@ -569,6 +569,21 @@ def read_pocketsphinx_json(path: str | Path) -> Alignment:
     return Alignment(_tidy(phones, 0.0), words, "pocketsphinx-json", {"file": path.name})
 
 
+def timed_labels(path, lines: list[str], what: str) -> list[tuple[int, int, int, str]]:
+    """The ``start end <what>`` lines of a label file (blank ones skipped, integer times) as
+    ``(line number, start, end, label)``; AvalipsError naming the line that is not."""
+    out = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        try:
+            out.append((n, int(parts[0]), int(parts[1]), parts[2]))
+        except (ValueError, IndexError):
+            raise AvalipsError(f"{path}:{n}: expected 'start end {what}', got {line!r}") from None
+    return out
+
+
 def read_lab(path: str | Path) -> Alignment:
     """Phones of an HTS/HTK label file: ``start end label`` in 100 ns units; in a
     full-context label the current phone is between ``-`` and ``+``."""
@@ -578,14 +593,7 @@ def read_lab(path: str | Path) -> Alignment:
     except OSError as exc:
         raise AvalipsError(f"{path}: cannot read ({exc.strerror})") from None
     phones = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        parts = line.split()
-        try:
-            start, end, label = int(parts[0]), int(parts[1]), parts[2]
-        except (ValueError, IndexError):
-            raise AvalipsError(f"{path}:{n}: expected 'start end label'") from None
+    for _, start, end, label in timed_labels(path, lines, "label"):
         m = re.search(r"-([^+]+)\+", label)
         phone = m.group(1) if m else label
         phones.append(

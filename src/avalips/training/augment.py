@@ -368,6 +368,22 @@ def perturb(x: np.ndarray, kind: str, amount: float, rng: np.random.Generator) -
     raise AvalipsError(f"unknown perturbation '{kind}' ({', '.join(KINDS)})")
 
 
+REVERB_RT60_S = 0.5
+# label -> (perturb kind, amount): the playbacks the reports measure a model on (eval's
+# report, evaluate.PERTURBATIONS, takes five; the other-voices report all, in this order)
+PLAYBACKS = {
+    "pitch +4 semitones": ("pitch", 4.0),
+    "pitch −4 semitones": ("pitch", -4.0),
+    "formants ×0.87": ("formant", 0.87),
+    "formants ×1.15": ("formant", 1.15),
+    "band limit: 8 kHz sampling (phone)": ("band", 8000.0),
+    "noise 20 dB SNR": ("noise", 20.0),
+    "noise 10 dB SNR": ("noise", 10.0),
+    "noise 0 dB SNR": ("noise", 0.0),
+    f"reverberation RT60 {REVERB_RT60_S} s (DRR 0 dB)": ("reverb", REVERB_RT60_S),
+}
+
+
 def _fit_length(y: np.ndarray, n: int) -> np.ndarray:
     return y[:n] if len(y) >= n else np.pad(y, (0, n - len(y)))
 
@@ -565,14 +581,8 @@ def _frames_of(u):
     """What a chain job needs of an utterance (picklable without the training module)."""
     from types import SimpleNamespace
 
-    return SimpleNamespace(
-        id=u.id,
-        source=u.source,
-        features=u.features,
-        targets=u.targets,
-        valid=u.valid,
-        classes=u.classes,
-    )
+    fields = ("id", "source", "features", "targets", "valid", "classes")
+    return SimpleNamespace(**{k: getattr(u, k) for k in fields})
 
 
 def _chain_copies(job) -> tuple[list[dict] | None, list[str]]:

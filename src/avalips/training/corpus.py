@@ -29,7 +29,7 @@ from pathlib import Path
 from avalips.core.errors import AvalipsError
 from avalips.core.phonemes import normalize_phone
 from avalips.core.timebase import grid_units_to_seconds
-from avalips.training.align import transcript_words
+from avalips.training.align import timed_labels, transcript_words
 
 VIDEO_SUFFIXES = (".mpg", ".mpeg", ".mkv", ".mp4", ".avi", ".mov", ".webm")
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".opus", ".mp3", ".m4a")
@@ -90,14 +90,7 @@ def read_grid_align(path: Path) -> list[Word]:
     except UnicodeDecodeError:
         raise AvalipsError(f"{path}: alignment is not text") from None
     words = []
-    for n, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        parts = line.split()
-        try:
-            start, end, word = int(parts[0]), int(parts[1]), parts[2]
-        except (ValueError, IndexError):
-            raise AvalipsError(f"{path}:{n}: expected 'start end word', got {line!r}") from None
+    for n, start, end, word in timed_labels(path, text.splitlines(), "word"):
         if end < start:
             raise AvalipsError(f"{path}:{n}: word ends before it starts")
         words.append(Word(word.lower(), grid_units_to_seconds(start), grid_units_to_seconds(end)))

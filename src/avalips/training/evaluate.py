@@ -364,25 +364,9 @@ def evaluate(
     )
     methods.append(floor)
     perturbed = perturbed_errors(nets[0], ckpt, items, ids, P) if perturb else {}
-    return EvalResult(
-        methods=methods,
-        items=items,
-        ids=ids,
-        split=split,
-        P=P,
-        still=still,
-        floor=floor,
-        latency=latency(nets[0], ckpt),
-        ckpt=ckpt,
-        logs=logs,
-        perturbed=perturbed,
-        norms=norms,
-        avatar=av,
-        vmap=vmap,
-        prepared=str(prepared),
-        train_ids=train_ids,
-        store=store,
-    )
+    lat = latency(nets[0], ckpt)
+    return EvalResult(methods, items, ids, split, P, still, floor, lat, ckpt, logs,
+                      perturbed, norms, av, vmap, str(prepared), train_ids, store)  # fmt: skip
 
 
 def _regularisation_lines(methods: list[MethodResult], ids: list[str]) -> list[str]:
@@ -454,13 +438,12 @@ def latency(net, ckpt, frames: int = 200) -> dict:
     }
 
 
+# the playbacks of eval's report (augment.PLAYBACKS has the settings), in its order
 PERTURBATIONS = {
-    "pitch +4 semitones": ("pitch", 4.0),
-    "pitch −4 semitones": ("pitch", -4.0),
-    "formants ×1.15": ("formant", 1.15),
-    "formants ×0.87": ("formant", 0.87),
-    "noise 10 dB SNR": ("noise", 10.0),
-}
+    k: augment.PLAYBACKS[k]
+    for k in ("pitch +4 semitones", "pitch −4 semitones", "formants ×1.15", "formants ×0.87",
+              "noise 10 dB SNR")
+}  # fmt: skip
 
 
 def perturbed_errors(net, ckpt, items, ids, P, perturbations=None) -> dict:
@@ -625,6 +608,13 @@ def _video_note(n: int) -> str:
     )
 
 
+def save_figure(fig, path: Path, dpi: int) -> None:
+    """A matplotlib figure as a PNG at ``path``, whole or not at all; then closed."""
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    pyplot().close(fig)
+
+
 def pyplot():
     import matplotlib
 
@@ -650,9 +640,7 @@ def _plot_curves(result: EvalResult, path: Path) -> bool:
     ax.set_title("Landmark loss per epoch")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return True
 
 
@@ -671,9 +659,7 @@ def _plot_per_utterance(result: EvalResult, path: Path) -> None:
     ax.set_ylabel("lip error (% IOD)")
     ax.legend(fontsize=6)
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def _draw_points(img: np.ndarray, pts: np.ndarray, color=(0, 255, 0)) -> None:

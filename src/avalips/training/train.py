@@ -1161,16 +1161,8 @@ def _finish(run_dir: Path, seconds: float, last_epoch: int, best_epoch: int) -> 
     best = run_dir / "best"
     if (best / "config.json").exists():
         ck = load_checkpoint(best)
-        save_checkpoint(
-            best,
-            ck.config,
-            ck.tensors,
-            viseme_map=ck.viseme_map,
-            feature_mean=ck.feature_mean,
-            feature_std=ck.feature_std,
-            avatar=ck.avatar,
-            training=dict(ck.training, **summary),
-        )
+        same = {k: getattr(ck, k) for k in ("viseme_map", "feature_mean", "feature_std", "avatar")}
+        save_checkpoint(best, ck.config, ck.tensors, training=dict(ck.training, **summary), **same)
 
 
 def _tensorboard(run_dir: Path):

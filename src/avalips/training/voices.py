@@ -55,6 +55,7 @@ from avalips.runtime.render import (
     landmark_mesh_index,
     save_png,
 )
+from avalips.training import augment
 from avalips.training import evaluate as ev
 from avalips.training import landmarks as lm
 from avalips.training.dataset import MANIFEST, load_record, record_path, record_source, save_npz
@@ -71,20 +72,9 @@ VAD_SILENCE_DB = 25.0  # silence more than this below it and within VAD_FLOOR_DB
 VAD_FLOOR_DB = 6.0  # (LibriSpeech's noise floors lie 15-70 dB under its speech)
 SILENCE_MARGIN_FRAMES = 2  # a silent frame lies 80 ms (as DESIGN's rest frames) from speech
 WORD_MARGIN_S = 0.2  # audio kept either side of a word cut out for the contact sheet
-REVERB_RT60_S = 0.5
 
 # label -> (augment.perturb kind, amount); each row is reported beside the clean playback
-PERTURBATIONS = {
-    "pitch +4 semitones": ("pitch", 4.0),
-    "pitch −4 semitones": ("pitch", -4.0),
-    "formants ×0.87": ("formant", 0.87),
-    "formants ×1.15": ("formant", 1.15),
-    "band limit: 8 kHz sampling (phone)": ("band", 8000.0),
-    "noise 20 dB SNR": ("noise", 20.0),
-    "noise 10 dB SNR": ("noise", 10.0),
-    "noise 0 dB SNR": ("noise", 0.0),
-    f"reverberation RT60 {REVERB_RT60_S} s (DRR 0 dB)": ("reverb", REVERB_RT60_S),
-}
+PERTURBATIONS = augment.PLAYBACKS
 PERTURB_EXEMPT = "noise 0 dB SNR"  # the target excepts it: reported, not judged
 
 # word -> the viseme classes it is on the sheet for (oculus15 names); together all 14
@@ -416,13 +406,16 @@ def evaluate_wild_clip(
 # ---------------------------------------------------------------- voices corpora
 
 
-def _read_table(path: Path) -> dict[str, str]:
+def _read_lines(path: Path) -> list[str]:
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        return path.read_text(encoding="utf-8").splitlines()
     except OSError as exc:
         raise AvalipsError(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def _read_table(path: Path) -> dict[str, str]:
     out = {}
-    for line in lines:
+    for line in _read_lines(path):
         parts = line.split(None, 1)
         if len(parts) == 2:
             out[parts[0]] = parts[1].strip()
@@ -445,13 +438,8 @@ def so762_speakers(root: Path) -> dict[str, tuple[str, int | None]]:
 
 def librispeech_speakers(root: Path) -> dict[str, str]:
     """``{speaker id: "F"/"M"}`` from LibriSpeech's SPEAKERS.TXT (``ID | SEX | ...``)."""
-    path = root / "SPEAKERS.TXT"
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise AvalipsError(f"{path}: cannot read ({exc.strerror or exc})") from None
     out = {}
-    for line in lines:
+    for line in _read_lines(root / "SPEAKERS.TXT"):
         if line.startswith(";") or "|" not in line:
             continue
         fields = [f.strip() for f in line.split("|")]
@@ -1304,18 +1292,12 @@ def cli_voices(args) -> int:
         raise AvalipsError(f"--report {args.report}: is a file, expected a folder")
     if args.per_speaker < 0:
         raise AvalipsError(f"--per-speaker {args.per_speaker}: must be 0 (all) or more")
-    res = evaluate_voices(
-        args.model,
-        args.prepared,
-        avatar=args.avatar,
-        wild=args.wild,
-        voices=args.voices_data,
-        so762_store=args.so762_store,
-        sheet_avatar=args.sheet_avatar,
-        cache_dir=args.cache,
-        per_speaker=args.per_speaker,
-        log=lambda m: print(m, file=sys.stderr),
-    )
+    # evaluate_voices' keywords from the options that set them (--voices-data, --cache)
+    options = {"avatar": "avatar", "wild": "wild", "voices": "voices_data", "cache_dir": "cache",
+               "so762_store": "so762_store", "sheet_avatar": "sheet_avatar",
+               "per_speaker": "per_speaker"}  # fmt: skip
+    res = evaluate_voices(args.model, args.prepared, log=lambda m: print(m, file=sys.stderr),
+                          **{k: getattr(args, a) for k, a in options.items()})  # fmt: skip
     for t in res.targets():
         met = "not measured" if t.met is None else ("met" if t.met else "NOT MET")
         print(f"{met:>12}  {t.name}: {t.figure}")
