@@ -320,9 +320,7 @@ def torch_net() -> type:
             self.conv = nn.ModuleList(
                 nn.Conv1d(i, cfg.channels, cfg.kernel_size, bias=False) for i in _inputs(cfg)
             )
-            self.bn = nn.ModuleList(
-                nn.BatchNorm1d(cfg.channels, eps=BN_EPS) for _ in _inputs(cfg)
-            )
+            self.bn = nn.ModuleList(nn.BatchNorm1d(cfg.channels, eps=BN_EPS) for _ in _inputs(cfg))
             self.lstm = nn.LSTM(cfg.channels, cfg.lstm_hidden, batch_first=True)
             self.alpha_head = nn.Linear(cfg.lstm_hidden, cfg.n_classes)
             self.phone_head = (

@@ -252,14 +252,14 @@ def _parse_config(cfg_json: Any, where: str) -> dict[str, Any]:
     training = cfg_json.get("training") or {}
     if not isinstance(avatar, dict) or not isinstance(training, dict):
         raise AvalipsError(f"{where}: 'avatar' and 'training' must be JSON objects")
-    return dict(
-        config=cfg,
-        viseme_map=viseme_map,
-        feature_mean=mean,
-        feature_std=std,
-        avatar=avatar,
-        training=training,
-    )
+    return {
+        "config": cfg,
+        "viseme_map": viseme_map,
+        "feature_mean": mean,
+        "feature_std": std,
+        "avatar": avatar,
+        "training": training,
+    }
 
 
 def _build(
