@@ -22,7 +22,7 @@ import soundfile as sf
 from avalips.cli import main
 from avalips.core import errors
 from avalips.core.errors import AvalipsError
-from avalips.runtime import inference
+from avalips.runtime import chain, inference
 
 FAST = ["--model", "tiny-random", "--no-progress"]
 
@@ -67,7 +67,7 @@ def test_no_output_may_be_an_input(talk, tmp_path, monkeypatch, capsys):
         assert main(["animate", str(talk), *extra, *FAST]) == 1
         assert "never replaces an input" in capsys.readouterr().err
     avatar = tmp_path / "my.glb"
-    shutil.copy(inference._load_avatar("default").source, avatar)
+    shutil.copy(chain._load_avatar("default").source, avatar)
     assert main(["animate", str(talk), "--avatar", str(avatar), "-o", str(avatar), *FAST]) == 1
     assert "never replaces an input" in capsys.readouterr().err
     assert _sha(talk) == before
