@@ -143,7 +143,7 @@ def main() -> None:
         so = ort.SessionOptions()
         so.intra_op_num_threads = so.inter_op_num_threads = 1
         sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        names = state_names(ckpt.config.conv_layers)
+        names = state_names(ckpt.config)
         o_state = [dict(zip(names, engine.init_state(1), strict=True))]
 
         def ort_step(row):

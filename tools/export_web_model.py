@@ -45,7 +45,7 @@ def _fold_conv(t: dict[str, np.ndarray], layer: int) -> tuple[np.ndarray, np.nda
     """Conv weight [C, in, k] and its batch norm → (W [C, k*in] float64, b [C]).
 
     Row ``c`` multiplies the window of the last ``k`` inputs flattened oldest frame first
-    (the engine's state layout); the arithmetic is ``engine._fold_conv``'s."""
+    (the engine's state layout); the arithmetic is ``causal_conv_lstm.fold_conv``'s."""
     w = t[f"conv.{layer}.weight"].astype(np.float64)
     gamma, beta = t[f"bn.{layer}.weight"], t[f"bn.{layer}.bias"]
     mean, var = t[f"bn.{layer}.running_mean"], t[f"bn.{layer}.running_var"]
