@@ -14,12 +14,14 @@ per figure:
   OfflineAudioContext (the worklet's audio thread, one core), render time against audio;
   then 16 times over: the difference is the worklet warm (each OfflineAudioContext gets a
   fresh worklet scope, whose code starts cold);
-- real time: the AudioWorklet in a running AudioContext at 48 kHz, fed by a looping
+- real time: the AudioWorklet created in a running AudioContext at 48 kHz (it has played a
+  second first: the count is the node's, its creation and its running), fed by a looping
   AudioBufferSource (128-sample render quanta) for LIVE_S seconds: Chromium's own underrun
   count (``AudioContext.playbackStats``: the audible glitches; headless Chromium plays into
   a null sink that keeps real time and counts them) by second, and each process() call's
   time (Date.now in the worklet: 1 ms steps) against the 2.67 ms quantum; the same for an
-  empty worklet (the machine's floor) and the peers' worklets;
+  empty worklet (the machine's floor) and the peers' worklets; ``--realtime RUNS`` runs only
+  these, RUNS times (avalips-web and the empty worklet by turns), and prints the medians;
 - streaming: the clip pushed in 128-sample render quanta at its own rate (and jfk at 48 kHz,
   a browser's usual rate); CPU ms per 40 ms frame over all pushes, the wall time of the push
   that completes a frame (features, network, post-processing), and quanta whose push took

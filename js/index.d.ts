@@ -46,6 +46,17 @@ export interface LipSyncOptions {
   silenceTarget?: boolean;
   /** Run the matrix products in WebAssembly SIMD where available. Default true. */
   wasm?: boolean;
+  /** Another LipSync's handover(sampleRate).prepared (tables, filter, laid-out weights:
+   * copied, not computed); `lazy: true` copies the weights in by load() calls. */
+  prepared?: Prepared & { lazy?: boolean };
+}
+
+/** What building a stream computes (LipSync.handover): structured-cloneable. */
+export interface Prepared {
+  fx: object;
+  fir: object | null;
+  /** The WebAssembly network's memory image, or null for the plain-JS network. */
+  net: Float32Array | null;
 }
 
 export class LipSync {
@@ -67,6 +78,11 @@ export class LipSync {
   reset(): void;
   /** Build the resampler for input at `sampleRate` now instead of in the first push. */
   prepare(sampleRate: number): void;
+  /** The stream for input at `sampleRate`, computed here, for another thread to build with
+   * copies only: `new LipSync(model, {...options, prepared})`. */
+  handover(sampleRate: number): { model: Model; prepared: Prepared };
+  /** Copy up to `floats` more of lazily handed-over weights in; true once all are in. */
+  load(floats?: number): boolean;
 }
 
 export function parseModel(buffer: ArrayBuffer | ArrayBufferView, where?: string): Model;
