@@ -285,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         print(f"avalips {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return 128 + signal.SIGINT  # the shell's code for a process ended by Ctrl-C
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -22,10 +22,10 @@ def exact_div(a: int, b: int) -> int:
 
 HOP = exact_div(SAMPLE_RATE, FPS)  # 1000 samples between frames
 HOP_MS = exact_div(1000, FPS)  # 40 ms
-WINDOW = exact_div(SAMPLE_RATE * 250, 1000)  # 6250 samples = 250 ms analysis window
-WINDOW_MS = 250
-LOOKAHEAD = exact_div(SAMPLE_RATE * 130, 1000)  # 3250 samples = 130 ms after the frame time
-LOOKAHEAD_MS = 130
+WINDOW_MS = 250  # the analysis window
+WINDOW = exact_div(SAMPLE_RATE * WINDOW_MS, 1000)  # 6250 samples
+LOOKAHEAD_MS = 130  # audio after the frame time that its window covers
+LOOKAHEAD = exact_div(SAMPLE_RATE * LOOKAHEAD_MS, 1000)  # 3250 samples
 HISTORY = WINDOW - LOOKAHEAD  # 3000 samples of the window lie before the frame time
 
 
