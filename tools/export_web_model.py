@@ -140,8 +140,8 @@ def write_site(out: Path, model_bytes: bytes) -> None:
     out.mkdir(parents=True, exist_ok=True)
     shutil.copytree(web / "vendor", out / "vendor")
     shutil.copy(web / "standalone.html", out / "index.html")
-    shutil.copy(web / "standalone.js", out / "standalone.js")
-    shutil.copy(web / "stage.js", out / "stage.js")
+    for name in ("standalone.js", "stage.js", "ui.js"):
+        shutil.copy(web / name, out / name)
     pkg = out / "avalips-web"
     pkg.mkdir()
     for name in ("index.js", "worklet.js", "package.json", "LICENSE"):

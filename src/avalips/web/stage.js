@@ -1,7 +1,8 @@
 // The 3-D stage both viewers share (viewer.js with the server, standalone.js without one): the
-// renderer, lights, camera and orbit controls in a page element, and framing the face. three
-// comes through the page's import map.
+// renderer, lights, camera and orbit controls in a page element, the avatar shown with its
+// face framed, and the render loop. three comes through the page's import map.
 import * as THREE from "three";
+import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 
 export function createStage(stage) {
@@ -27,8 +28,32 @@ export function createStage(stage) {
   return { renderer, scene, camera, controls };
 }
 
+// A glTF (its URL, or a .glb's bytes) on the stage in place of `previous`, the camera on its
+// face; its scene and the meshes that carry morph targets.
+export async function showAvatar({ scene, camera, controls }, source, previous) {
+  const loader = new GLTFLoader();
+  const gltf = await (source instanceof ArrayBuffer ? loader.parseAsync(source, "") : loader.loadAsync(source));
+  if (previous) scene.remove(previous);
+  scene.add(gltf.scene);
+  const morphed = [];
+  gltf.scene.traverse((o) => o.isMesh && o.morphTargetDictionary && morphed.push(o));
+  lookAt(camera, controls, morphed.length ? morphed : [gltf.scene]);
+  return { root: gltf.scene, morphed };
+}
+
+// Paint every animation frame, `step()` first (the weights and the panel for this paint).
+export function renderLoop({ renderer, scene, camera, controls }, step) {
+  const tick = () => {
+    step();
+    controls.update();
+    renderer.render(scene, camera);
+    requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
+}
+
 // Look at the face: the box of the meshes that carry morph targets, from the front (+z).
-export function lookAt(camera, controls, objects) {
+function lookAt(camera, controls, objects) {
   const box = new THREE.Box3();
   for (const o of objects) box.expandByObject(o);
   const size = box.getSize(new THREE.Vector3());
