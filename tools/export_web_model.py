@@ -140,7 +140,7 @@ def write_site(out: Path, model_bytes: bytes) -> None:
     out.mkdir(parents=True, exist_ok=True)
     shutil.copytree(web / "vendor", out / "vendor")
     shutil.copy(web / "standalone.html", out / "index.html")
-    for name in ("standalone.js", "stage.js", "ui.js"):
+    for name in ("standalone.js", "stage.js", "ui.js", "viewer.css"):
         shutil.copy(web / name, out / name)
     pkg = out / "avalips-web"
     pkg.mkdir()
