@@ -280,9 +280,17 @@ def test_http_serves_the_viewer_its_scripts_and_the_avatar(tmp_path):
         base = f"http://127.0.0.1:{srv.port}"
         status, ctype, body = get(base + "/")
         assert status == 200 and ctype.startswith("text/html") and b"importmap" in body
-        for path in ("/viewer.js", "/stage.js", "/avalips-client.js", "/capture-worklet.js"):
+        for path in (
+            "/viewer.js",
+            "/stage.js",
+            "/ui.js",
+            "/avalips-client.js",
+            "/capture-worklet.js",
+        ):
             status, ctype, _ = get(base + path)
             assert (status, ctype.split(";")[0]) == (200, "text/javascript"), path
+        status, ctype, body = get(base + "/viewer.css")
+        assert (status, ctype.split(";")[0]) == (200, "text/css") and b"{" in body
         status, _, body = get(base + "/vendor/three/three.module.js")
         assert status == 200 and b"three.core.js" in body
         assert get(base + "/avatar.glb")[::2] == (200, glb.read_bytes())

@@ -1263,6 +1263,7 @@ def _content_type(file: Path) -> str:
         ".js": "text/javascript; charset=utf-8",
         ".mjs": "text/javascript; charset=utf-8",
         ".html": "text/html; charset=utf-8",
+        ".css": "text/css; charset=utf-8",
         ".glb": "model/gltf-binary",
         ".json": "application/json",
     }
