@@ -168,6 +168,11 @@ def test_reg_mixed_loss_takes_each_frame_s_form():
     got = reg_mixed_loss(alpha, logp, mask, valid).item()
     assert got == pytest.approx((0.64 + 0.38) / 2, abs=1e-12)
     assert reg_loss(alpha[:, :1], logp[:, :1], mask[:, :1]).item() == pytest.approx(0.64)
+    # A share of DESIGN's form on the frame without landmarks: .25·.64 + .75·.38 there.
+    got = reg_mixed_loss(alpha, logp, mask, valid, full_share=0.25).item()
+    assert got == pytest.approx((0.64 + 0.25 * 0.64 + 0.75 * 0.38) / 2, abs=1e-12)
+    one = reg_mixed_loss(alpha, logp, mask, valid, full_share=1.0).item()
+    assert one == pytest.approx(reg_loss(alpha, logp, mask).item(), abs=1e-12)
 
 
 def test_total_loss_weights_the_parts():

@@ -103,11 +103,13 @@ def _shape_frames(alpha, logp):
     return p[..., 0] * (1.0 - alpha[..., 0]) + (1.0 - p[..., 0]) * speech
 
 
-def reg_mixed_loss(alpha, logp, mask, valid):
+def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0):
     """DESIGN's ``L_reg`` on frames with landmarks (``valid``), where ``L_land`` holds the
-    opening to the truth; the amplitude-free form elsewhere (audio-only corpora)."""
-    per = torch.where(valid, _reg_frames(alpha, logp), _shape_frames(alpha, logp))
-    return _utterance_mean(per, mask)
+    opening to the truth; elsewhere (audio-only corpora) ``full_share`` of DESIGN's form plus
+    ``1 − full_share`` of the amplitude-free one (0: amplitude-free alone)."""
+    full = _reg_frames(alpha, logp)
+    elsewhere = full_share * full + (1.0 - full_share) * _shape_frames(alpha, logp)
+    return _utterance_mean(torch.where(valid, full, elsewhere), mask)
 
 
 def total_loss(
@@ -123,11 +125,12 @@ def total_loss(
     lambda2: float = 1.0,
     iod: float = 1.0,
     reg_form: str = "full",
+    reg_full_share: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
-    ``reg_form`` picks ``L_reg``: ``"full"`` (DESIGN's, :func:`reg_loss`) or ``"shape"``
-    (:func:`reg_shape_loss`).
+    ``reg_form`` picks ``L_reg``: ``"full"`` (DESIGN's, :func:`reg_loss`), ``"shape"``
+    (:func:`reg_shape_loss`) or ``"mixed"`` (:func:`reg_mixed_loss`, with ``reg_full_share``).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -139,7 +142,7 @@ def total_loss(
     if logp is not None:
         ph = phone_loss(logp, classes, mask)
         if reg_form == "mixed":
-            reg = reg_mixed_loss(alpha, logp, mask, valid)
+            reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share)
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg

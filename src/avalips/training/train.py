@@ -81,6 +81,9 @@ class TrainConfig:
     # to L_land and regularises only which visemes carry it (losses.reg_shape_loss); "mixed"
     # is "full" on frames with landmarks and "shape" on the others (losses.reg_mixed_loss)
     reg_form: str = "full"
+    # with --reg-form=mixed, the share of DESIGN's form on frames without landmarks (the rest
+    # amplitude-free): 0 lets only L_land set the opening, 1 is "full"
+    reg_full_share: float = 0.0
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -296,6 +299,8 @@ def _check_config(cfg: TrainConfig) -> None:
     parse_source_weights(cfg.source_weights)
     if cfg.reg_form not in REG_FORMS:
         raise AvalipsError(f"--reg-form must be one of {', '.join(REG_FORMS)}")
+    if not 0.0 <= cfg.reg_full_share <= 1.0:
+        raise AvalipsError(f"--reg-full-share={cfg.reg_full_share}: must be between 0 and 1")
     if cfg.audio_targets not in ("none", "class_mean"):
         raise AvalipsError("--audio-targets must be none or class_mean")
     if cfg.normalisation not in NORMALISATIONS:
@@ -807,7 +812,9 @@ class Learner:
         torch.save(state, buf)
         write_atomic(path, buf.getvalue())
 
-    def losses(self, items: list[Utterance], data: TrainData, reg_form: str):
+    def losses(
+        self, items: list[Utterance], data: TrainData, reg_form: str, reg_full_share: float = 0.0
+    ):
         """The training forward pass on a batch: ``(loss, its parts, real frames)``."""
         from avalips.training.losses import total_loss
 
@@ -819,7 +826,7 @@ class Learner:
         alpha, logp = self.model(x)
         loss, parts = total_loss(
             alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
-            lambda2=self.lam[1], iod=self.iod, reg_form=reg_form,
+            lambda2=self.lam[1], iod=self.iod, reg_form=reg_form, reg_full_share=reg_full_share,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
@@ -888,7 +895,7 @@ def train_epoch(
         items = [train_u[i] for i in idx]
         if augmenter is not None:
             items = [augmenter.pick(u, rng) for u in items]
-        loss, parts, n_frames = learner.losses(items, data, cfg.reg_form)
+        loss, parts, n_frames = learner.losses(items, data, cfg.reg_form, cfg.reg_full_share)
         if not math.isfinite(float(loss.detach())):
             raise NonFiniteLoss(
                 f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, "
