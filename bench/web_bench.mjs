@@ -95,6 +95,18 @@ async function benchDriver(page) {
       window.clips[name] = { sr: meta.sr, pcm };
     }
     window.lipsBy = { true: await window.mod.createLipSync(), false: await window.mod.createLipSync({ wasm: false }) };
+    // a clip played reps times through node in the OfflineAudioContext ctx: rendering's ms
+    window.renderRepeated = async (ctx, node, pcm, reps) => {
+      const buf = ctx.createBuffer(1, pcm.length * reps, ctx.sampleRate);
+      for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
+      const src = ctx.createBufferSource();
+      src.buffer = buf;
+      src.connect(node);
+      src.start();
+      const t = performance.now();
+      await ctx.startRendering();
+      return performance.now() - t;
+    };
     // wlipsync's speed does not depend on its templates: uLipSync's default profile settings
     // with made-up ones (bench/web_peers.py calibrates a real profile for its lip error)
     window.wlipsyncProfile = () => {
@@ -160,15 +172,7 @@ async function benchDriver(page) {
     const ctx = new OfflineAudioContext(1, pcm.length * reps, sr);
     let n = 0;
     const node = await window.mod.createLipSyncNode(ctx, { onframe: () => n++ });
-    const buf = ctx.createBuffer(1, pcm.length * reps, sr);
-    for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
-    const src = ctx.createBufferSource();
-    src.buffer = buf;
-    src.connect(node.node);
-    src.start();
-    const t = performance.now();
-    await ctx.startRendering();
-    const renderMs = performance.now() - t;
+    const renderMs = await window.renderRepeated(ctx, node.node, pcm, reps);
     const stats = (await node.getStats()).stats;
     return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, frames: n, ...stats };
   };
@@ -185,15 +189,7 @@ async function benchDriver(page) {
     await ctx.audioWorklet.addModule(URL.createObjectURL(new Blob([code], { type: "text/javascript" })));
     const node = new AudioWorkletNode(ctx, "noop");
     node.connect(ctx.destination);
-    const buf = ctx.createBuffer(1, pcm.length * reps, sr);
-    for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
-    const src = ctx.createBufferSource();
-    src.buffer = buf;
-    src.connect(node);
-    src.start();
-    const t = performance.now();
-    await ctx.startRendering();
-    return { seconds: (pcm.length * reps) / sr, renderMs: performance.now() - t };
+    return { seconds: (pcm.length * reps) / sr, renderMs: await window.renderRepeated(ctx, node, pcm, reps) };
   }, clips[clips.length - 1]);
   // a peer on the same clip the same way: @met4citizen/headaudio (its worklet, its model),
   // served at /peers/headaudio/ when bench/bench_web.py installed it
@@ -209,15 +205,7 @@ async function benchDriver(page) {
       let visemes = 0;
       node.onviseme = () => visemes++;
       await new Promise((r) => setTimeout(r, 300)); // the model message reaches the worklet
-      const buf = ctx.createBuffer(1, pcm.length * reps, sr);
-      for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
-      const src = ctx.createBufferSource();
-      src.buffer = buf;
-      src.connect(node);
-      src.start();
-      const t = performance.now();
-      await ctx.startRendering();
-      const renderMs = performance.now() - t;
+      const renderMs = await window.renderRepeated(ctx, node, pcm, reps);
       await new Promise((r) => setTimeout(r, 300)); // its last events
       return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, visemes };
     }, clips[clips.length - 1]);
@@ -232,15 +220,7 @@ async function benchDriver(page) {
       const node = await createWLipSyncNode(ctx, window.wlipsyncProfile());
       let messages = 0;
       node.port.addEventListener("message", () => messages++);
-      const buf = ctx.createBuffer(1, pcm.length * reps, sr);
-      for (let k = 0; k < reps; k++) buf.copyToChannel(pcm, 0, k * pcm.length);
-      const src = ctx.createBufferSource();
-      src.buffer = buf;
-      src.connect(node);
-      src.start();
-      const t = performance.now();
-      await ctx.startRendering();
-      const renderMs = performance.now() - t;
+      const renderMs = await window.renderRepeated(ctx, node, pcm, reps);
       await new Promise((r) => setTimeout(r, 300));
       return { clip: name, seconds: (pcm.length * reps) / sr, renderMs, messages };
     }, clips[clips.length - 1]);
