@@ -8,6 +8,7 @@ their network steps batched), on the chain of :mod:`avalips.runtime.chain`.
 
 from __future__ import annotations
 
+import abc
 import collections
 import threading
 import time
@@ -52,7 +53,7 @@ class Latency:
 # --------------------------------------------------------------------------- streaming
 
 
-class _Configured:
+class _Configured(abc.ABC):
     """What :class:`Streamer` and :class:`BatchedStreamer` share: their options (those of
     :func:`inference.animate`), checked, and the loaded runtime of that configuration."""
 
@@ -73,8 +74,9 @@ class _Configured:
         self._post = post_args(self._rt, smoothing_ms, silence_gate_db, gains)
         self._start(rate)
 
+    @abc.abstractmethod
     def _start(self, sample_rate: int) -> None:
-        raise NotImplementedError
+        """Set up the subclass's streams at ``sample_rate`` (checked) once the runtime is loaded."""
 
     @property
     def shapes(self) -> list[str]:
