@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from _synthetic import FakeAvatar, FakeMap, make_store
+from _synthetic import FakeAvatar, FakeMap, make_store, train_config
 from avalips.core.face68 import g, lip_error, seed_lip_error_frames
 from avalips.training import evaluate as E
 
@@ -86,17 +86,7 @@ def test_evaluate_on_a_synthetic_store(tmp_path):
     from avalips.training import train as T
 
     store = make_store(n_utt=20)
-    cfg = T.TrainConfig(
-        channels=16,
-        lstm_hidden=16,
-        conv_layers=2,
-        epochs=25,
-        batch_size=4,
-        threads=1,
-        val_fraction=0.2,
-        test_fraction=0.2,
-        lr=1e-2,
-    )
+    cfg = train_config(epochs=25, early_stop=T.TrainConfig().early_stop)
     best = T.train(
         "synthetic",
         tmp_path / "run",
