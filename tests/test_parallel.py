@@ -213,6 +213,57 @@ def test_the_worker_ends_when_its_parent_is_killed(speech_dir):
         raise AssertionError("the feature worker outlived its killed parent")
 
 
+_DEAF_CHILD = """
+import signal, sys, time
+from avalips.runtime import parallel
+
+def deaf(conn, parent_end, *buffers):
+    # the child as a SIGTERM lost between fork() and its first instruction leaves it (CPython
+    # drops signals pending across fork): it never sees the stop, never reads its pipe
+    parent_end.close()
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    conn.send("deaf")
+    time.sleep(90)  # (then gone, should this test fail: no stray process left for ever)
+
+parallel._serve = deaf
+w = parallel.feature_worker()
+assert w._conn.recv() == "deaf"
+print(w._proc.pid, flush=True)
+w.lock.release()
+sys.exit(1)  # as the CLI does after an error line
+"""
+
+
+def test_the_parents_exit_never_waits_for_a_deaf_child():
+    """The CLI's failing run that hung CI for 120 s: the process exited only once its
+    child did, and multiprocessing's exit hook (SIGTERM, then an unbounded join) waited for
+    a child that had missed the signal. The worker's own exit hook asks, waits a second
+    and kills."""
+    start = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-c", _DEAF_CHILD], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 1, proc.stderr
+    assert time.monotonic() - start < 30
+    child = int(proc.stdout)
+    stat = Path(f"/proc/{child}/stat")
+    assert not stat.exists() or stat.read_text().split(") ")[1].startswith("Z")
+
+
+def test_a_file_that_cannot_be_read_starts_no_worker(tmp_path, monkeypatch):
+    """The first piece is decoded before the worker is asked for: an unreadable file of
+    unknown length (which would get one) fails with no child forked for it."""
+    bad = tmp_path / "bad.wav"
+    bad.write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk")
+    asked = []
+    monkeypatch.setattr(
+        "avalips.runtime.pipeline.feature_worker", lambda: asked.append(1) or None
+    )
+    with pytest.raises(AvalipsError, match="bad.wav"):
+        animate(bad, model="tiny-random", avatar=None)
+    assert asked == []
+
+
 def test_a_child_whose_parent_is_gone_ends_quietly(capfd):
     """Its answer cannot be sent (the pipe is broken): it returns, no traceback (the old
     child sent again from its except branch, and printed BrokenPipeError twice)."""
@@ -226,12 +277,13 @@ def test_a_child_whose_parent_is_gone_ends_quietly(capfd):
     x[0, :7250] = np.random.default_rng(0).normal(size=7250) * 0.1
     parent_end.send((0, 7250, 2))  # one job waiting, then the parent dies
     parent_end.close()
-    sigint = signal.getsignal(signal.SIGINT)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         # (its copy of the parent's end, which it closes first, is a spare pipe's here)
         parallel._serve(child_end, multiprocessing.Pipe()[0], samples, out)  # no exception
     finally:
-        signal.signal(signal.SIGINT, sigint)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
     assert "Traceback" not in capfd.readouterr().err
     feats = np.frombuffer(out, np.float32).reshape(parallel.SLOTS, parallel.JOB_FRAMES, -1)
     np.testing.assert_array_equal(feats[0, :2, :-1], frames_features(x[0, :7250], 2)[0])

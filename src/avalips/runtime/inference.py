@@ -21,9 +21,10 @@ file resampled by :func:`audio.iter_audio` meets the same low-delay stream resam
 
 from __future__ import annotations
 
+import itertools
 import sys
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -80,7 +81,7 @@ def animate(
     post = post_args(rt, smoothing_ms, silence_gate_db, gains)
     if isinstance(audio, (str, Path)):
         path = Path(audio)
-        chunks: Iterable[np.ndarray] = iter_audio(path, chunk_seconds=chunk_seconds)
+        chunks: Iterator[np.ndarray] = iter_audio(path, chunk_seconds=chunk_seconds)
         stream = Stream(rt, SAMPLE_RATE, post)  # iter_audio resampled with the same stream
         native = _native_rate(path)
         source = {"audio": str(audio), "sample_rate": native}
@@ -99,6 +100,10 @@ def animate(
         stream = Stream(rt, rate, post)
         source = {"audio": None, "sample_rate": rate}
         total = len(x) / rate
+    # The first piece decoded before any worker starts: a file that cannot be read fails
+    # here, with no child process forked for it.
+    first = next(chunks, None)
+    chunks = itertools.chain([] if first is None else [first], chunks)
     worker = pipeline.worker_for(total)  # before the progress bar's monitor thread starts
     bar = _progress(total, progress)
     finished = False

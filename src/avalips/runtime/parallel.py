@@ -19,6 +19,7 @@ falls back.
 
 from __future__ import annotations
 
+import atexit
 import collections
 import mmap
 import os
@@ -44,6 +45,11 @@ def _serve(conn, parent_end, samples_buf, out_buf) -> None:
     first, or the child would keep its own pipe open and wait for ever)."""
     parent_end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        # the CLI's handlers (SystemExit, to clean up) are the parent's: here the default,
+        # so that terminate() ends the child whatever it is doing
+        if sig is not None:
+            signal.signal(sig, signal.SIG_DFL)
     samples = np.frombuffer(samples_buf, np.float32).reshape(SLOTS, _MAX_SAMPLES)
     out = np.frombuffer(out_buf, np.float32).reshape(SLOTS, JOB_FRAMES, _OUT_COLS)
     work = Workspace()
@@ -143,14 +149,20 @@ class FeatureWorker:
             self.result()
 
     def close(self) -> None:
+        """Stop the child and reap it: asked to stop, then (after a second) killed. SIGKILL,
+        not multiprocessing's SIGTERM at exit: a SIGTERM that lands in the child between
+        fork() and its first Python instruction is dropped (CPython clears signals pending
+        from the parent), and the parent's exit would then wait for the child for ever."""
         self.alive = False
         try:
             self._conn.send(None)
         except OSError:
             pass
+        self._conn.close()  # the child's recv() ends (EOF) even if it missed the None
         self._proc.join(timeout=1.0)
         if self._proc.is_alive():
             self._proc.kill()
+            self._proc.join()
 
 
 _WORKER: FeatureWorker | None = None
@@ -176,10 +188,18 @@ def feature_worker() -> FeatureWorker | None:
                 _WORKER = FeatureWorker()
             except Exception:  # no fork, no memory, no processes left: compute here
                 return None
+            # after multiprocessing's own exit hook (imported by FeatureWorker), so run before
+            # it (atexit is last in, first out): that hook would join the child unbounded
+            atexit.register(_close_at_exit, _WORKER, os.getpid())
         worker = _WORKER
     if not worker.lock.acquire(blocking=False):
         return None
     return worker
+
+
+def _close_at_exit(worker: FeatureWorker, owner: int) -> None:
+    if os.getpid() == owner:  # not in a process forked since: the worker is not its own
+        worker.close()
 
 
 def _forget_in_child() -> None:
