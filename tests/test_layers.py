@@ -65,8 +65,7 @@ def _imports(tree: ast.Module, module: str, is_package: bool, known) -> list[tup
                 base = resolve(child)
                 # `from avalips.core import audio` imports the module avalips.core.audio
                 targets = [
-                    f"{base}.{a.name}" if f"{base}.{a.name}" in known else base
-                    for a in child.names
+                    f"{base}.{a.name}" if f"{base}.{a.name}" in known else base for a in child.names
                 ]
             else:
                 walk(child, inner)

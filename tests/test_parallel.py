@@ -256,9 +256,7 @@ def test_a_file_that_cannot_be_read_starts_no_worker(tmp_path, monkeypatch):
     bad = tmp_path / "bad.wav"
     bad.write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk")
     asked = []
-    monkeypatch.setattr(
-        "avalips.runtime.pipeline.feature_worker", lambda: asked.append(1) or None
-    )
+    monkeypatch.setattr("avalips.runtime.pipeline.feature_worker", lambda: asked.append(1) or None)
     with pytest.raises(AvalipsError, match="bad.wav"):
         animate(bad, model="tiny-random", avatar=None)
     assert asked == []
