@@ -8,12 +8,14 @@ import pytest
 
 torch = pytest.importorskip("torch")
 from avalips.training.losses import (  # noqa: E402
+    OpeningPrior,
     ProjectionLayer,
     g,
     land_loss,
     phone_loss,
     reg_loss,
     reg_mixed_loss,
+    reg_prior_loss,
     reg_shape_loss,
     total_loss,
 )
@@ -173,6 +175,48 @@ def test_reg_mixed_loss_takes_each_frame_s_form():
     assert got == pytest.approx((0.64 + 0.25 * 0.64 + 0.75 * 0.38) / 2, abs=1e-12)
     one = reg_mixed_loss(alpha, logp, mask, valid, full_share=1.0).item()
     assert one == pytest.approx(reg_loss(alpha, logp, mask).item(), abs=1e-12)
+
+
+def test_reg_prior_loss_holds_the_opening_without_landmarks_to_the_prior():
+    # The frames of test_reg_mixed_loss_takes_each_frame_s_form, class 1 aligned on both.
+    alpha = torch.tensor([[[0.5, 0.4, 0.1], [0.5, 0.4, 0.1]]], dtype=torch.float64)
+    logp = torch.tensor([[[0.2, 0.6, 0.2], [0.2, 0.6, 0.2]]], dtype=torch.float64).log()
+    mask = torch.tensor([[True, True]])
+    valid = torch.tensor([[True, False]])
+    classes = torch.tensor([[1, 1]])
+    # Frame 1's opening is .4 + .1 = .5 against the prior's .8 for class 1: |.5 − .8| = .3 on
+    # top of the shape form's .38; frame 0 (landmarks) keeps DESIGN's .64.
+    opening = torch.tensor([0.05, 0.8, 0.3])
+    got = reg_prior_loss(alpha, logp, mask, valid, classes, opening).item()
+    assert got == pytest.approx((0.64 + 0.38 + 0.3) / 2, abs=1e-6)
+    # A class not seen yet (NaN) adds nothing: the mixed loss.
+    unknown = torch.tensor([0.05, NAN, 0.3])
+    got = reg_prior_loss(alpha, logp, mask, valid, classes, unknown).item()
+    assert got == pytest.approx(reg_mixed_loss(alpha, logp, mask, valid).item(), abs=1e-12)
+    # The prior's gradient moves the opening towards .8: α_0 down.
+    a = alpha.clone().requires_grad_(True)
+    reg_prior_loss(a, logp, mask, torch.tensor([[False, False]]), classes, opening).backward()
+    assert a.grad[0, 1, 1] < a.grad[0, 1, 0]
+
+
+def test_opening_prior_is_a_per_class_running_mean_of_the_landmark_frames():
+    prior = OpeningPrior(3, momentum=0.75)
+    # Frames with landmarks: class 1 opens .5 and .7 (mean .6), class 2 opens .2; the frame
+    # without landmarks (opening 1.0, class 1) is not counted.
+    alpha = torch.tensor([[[0.5, 0.5, 0.0], [0.3, 0.3, 0.4], [0.8, 0.1, 0.1], [0.0, 1.0, 0.0]]])
+    classes = torch.tensor([[1, 1, 2, 1]])
+    valid = torch.tensor([[True, True, True, False]])
+    prior.update(alpha, classes, valid)
+    assert torch.isnan(prior.opening[0])  # class 0 never seen
+    assert prior.opening[1:].tolist() == pytest.approx([0.6, 0.2])
+    # Next batch: class 1 opens .2 → .75·.6 + .25·.2 = .5; class 2 absent, unchanged.
+    prior.update(torch.tensor([[[0.8, 0.2, 0.0]]]), torch.tensor([[1]]), torch.tensor([[True]]))
+    assert prior.opening[1:].tolist() == pytest.approx([0.5, 0.2])
+    again = OpeningPrior(3)
+    again.load_state_dict(prior.state_dict())  # what a resumed run restores
+    assert again.momentum == 0.75 and torch.equal(
+        again.opening.nan_to_num(-1), prior.opening.nan_to_num(-1)
+    )
 
 
 def test_total_loss_weights_the_parts():

@@ -166,3 +166,30 @@ def test_class_mean_targets_average_each_class_over_video_frames():
     u = T.with_class_targets(audio[0], tpl)
     assert u.valid.all() and np.allclose(u.targets, av.P[audio[0].classes], atol=1e-4)
     assert T.with_class_targets(grid[0], tpl) is grid[0]
+
+
+def test_the_opening_prior_is_kept_across_a_resume(tmp_path):
+    """--reg-form=prior carries its running openings in last.pt: a run stopped after epoch 1
+    and resumed ends where the run without a stop does (a resumed run that started its prior
+    afresh would hold the audio-only frames to other openings, and its losses would differ)."""
+
+    def run(name, epochs, resume=False):
+        return T.train(
+            ["grid", "audio"],
+            tmp_path / name,
+            config=_cfg(epochs=epochs, reg_form="prior", lambda2=1.0),
+            avatar=FakeAvatar(),
+            viseme_set=FakeMap(),
+            resume=resume,
+            progress=False,
+            store=[make_store(n_utt=10), _audio_store()],
+        )
+
+    whole = run("whole", 3)
+    run("stopped", 2)
+    state = torch.load(tmp_path / "stopped" / "last.pt", weights_only=False)
+    opening = state["opening_prior"]["opening"]
+    assert torch.isfinite(opening).all() and ((opening >= 0) & (opening <= 1)).all()
+    resumed = run("stopped", 3, resume=True)
+    a, b = (T.read_log(p.parent / "log.csv") for p in (whole, resumed))
+    assert [r["train_loss"] for r in a] == [r["train_loss"] for r in b]

@@ -112,6 +112,52 @@ def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0):
     return _utterance_mean(torch.where(valid, full, elsewhere), mask)
 
 
+def reg_prior_loss(alpha, logp, mask, valid, classes, opening):
+    """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
+    ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
+    ``y`` gets where the landmarks set it, ``opening [C]`` (:class:`OpeningPrior`; NaN for a
+    class not seen yet: no term). So a voice without video opens the mouth for each phone as far
+    as the network itself opens it on the speaker with video: neither DESIGN's full-weight
+    caricature nor the rest shape, which the amplitude-free form alone drifts to."""
+    rest = alpha[..., 1:].sum(dim=-1)
+    want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
+    known = torch.isfinite(want)
+    gap = torch.where(known, (rest - torch.nan_to_num(want)).abs(), torch.zeros_like(rest))
+    elsewhere = _shape_frames(alpha, logp) + gap
+    return _utterance_mean(torch.where(valid, _reg_frames(alpha, logp), elsewhere), mask)
+
+
+class OpeningPrior:
+    """The running mean, per viseme class, of the network's opening ``Σ_{k≥1} α_k`` on frames
+    with landmarks (where ``L_land`` sets it to the truth's): :func:`reg_prior_loss`'s targets.
+    An exponential mean over batches (``momentum`` the old value's weight; a class's first
+    batch sets it); detached: the targets follow the network, they send it no gradient."""
+
+    def __init__(self, n_classes: int, momentum: float = 0.99) -> None:
+        self.momentum = momentum
+        self.opening = torch.full((n_classes,), float("nan"))
+
+    def update(self, alpha: torch.Tensor, classes: torch.Tensor, valid: torch.Tensor) -> None:
+        with torch.no_grad():
+            rest = alpha[..., 1:].sum(dim=-1)[valid].double().cpu()
+            y = classes[valid].long().cpu()
+            n = len(self.opening)
+            counts = torch.bincount(y, minlength=n)[:n]
+            sums = torch.bincount(y, weights=rest, minlength=n)[:n]
+            seen = counts > 0
+            mean = (sums[seen] / counts[seen]).float()
+            old = self.opening[seen]
+            m = self.momentum
+            self.opening[seen] = torch.where(torch.isfinite(old), m * old + (1 - m) * mean, mean)
+
+    def state_dict(self) -> dict:
+        return {"momentum": self.momentum, "opening": self.opening.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.momentum = float(state["momentum"])
+        self.opening = state["opening"].clone().float()
+
+
 def total_loss(
     alpha: torch.Tensor,
     logp: torch.Tensor | None,
@@ -126,11 +172,13 @@ def total_loss(
     iod: float = 1.0,
     reg_form: str = "full",
     reg_full_share: float = 0.0,
+    opening: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
     ``reg_form`` picks ``L_reg``: ``"full"`` (DESIGN's, :func:`reg_loss`), ``"shape"``
-    (:func:`reg_shape_loss`) or ``"mixed"`` (:func:`reg_mixed_loss`, with ``reg_full_share``).
+    (:func:`reg_shape_loss`), ``"mixed"`` (:func:`reg_mixed_loss`, with ``reg_full_share``) or
+    ``"prior"`` (:func:`reg_prior_loss`, with ``opening``, an :class:`OpeningPrior`'s).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -143,6 +191,8 @@ def total_loss(
         ph = phone_loss(logp, classes, mask)
         if reg_form == "mixed":
             reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share)
+        elif reg_form == "prior":
+            reg = reg_prior_loss(alpha, logp, mask, valid, classes, opening)
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg

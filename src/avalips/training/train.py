@@ -47,7 +47,7 @@ from avalips.training.derive import recipe_projection
 from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets, rest_mask
 
 # the forms of L_reg that losses.total_loss knows (its reg_form)
-REG_FORMS = ("full", "shape", "mixed")
+REG_FORMS = ("full", "shape", "mixed", "prior")
 
 
 @dataclass
@@ -79,7 +79,9 @@ class TrainConfig:
     lambda2: float = 0.02  # the weight of L_reg
     # L_reg's form (REG_FORMS): "full" is DESIGN's; "shape" leaves the mouth's opening
     # to L_land and regularises only which visemes carry it (losses.reg_shape_loss); "mixed"
-    # is "full" on frames with landmarks and "shape" on the others (losses.reg_mixed_loss)
+    # is "full" on frames with landmarks and "shape" on the others (losses.reg_mixed_loss);
+    # "prior" is "mixed" with the opening on the others held to the one the network gives
+    # each viseme on frames with landmarks (losses.reg_prior_loss)
     reg_form: str = "full"
     # with --reg-form=mixed, the share of DESIGN's form on frames without landmarks (the rest
     # amplitude-free): 0 lets only L_land set the opening, 1 is "full"
@@ -753,6 +755,7 @@ class Learner:
     Pt: object  # [C, 68, 2] float32 tensor of TrainData.P
     iod: float
     lam: tuple[float, float]  # (lambda1, lambda2); zeros without the phoneme head
+    prior: object = None  # losses.OpeningPrior with --reg-form=prior
 
     @classmethod
     def build(cls, cfg: TrainConfig, data: TrainData, world: int, local_rank: int):
@@ -783,7 +786,12 @@ class Learner:
         )
         Pt = torch.tensor(data.P, dtype=torch.float32, device=device)
         lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
-        return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam)
+        prior = None
+        if cfg.reg_form == "prior":
+            from avalips.training.losses import OpeningPrior
+
+            prior = OpeningPrior(data.vmap.n_classes)
+        return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior)
 
     def restore(self, path: Path) -> tuple[int, float, int]:
         """Load ``last.pt`` into the model, optimiser, schedule and torch's RNG; returns
@@ -794,6 +802,8 @@ class Learner:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
+        if self.prior is not None:
+            self.prior.load_state_dict(state["opening_prior"])
         return state["epoch"] + 1, state["best"], state["best_epoch"]
 
     def save(self, path: Path, epoch: int, best: float, best_epoch: int) -> None:
@@ -808,6 +818,8 @@ class Learner:
             "best_epoch": best_epoch,
             "torch_rng": torch.get_rng_state(),
         }
+        if self.prior is not None:
+            state["opening_prior"] = self.prior.state_dict()
         buf = io.BytesIO()
         torch.save(state, buf)
         write_atomic(path, buf.getvalue())
@@ -824,9 +836,14 @@ class Learner:
         if self.model_cfg.stream_norm is not None:
             x = stream_norm_torch(self.model_cfg.stream_norm, x)
         alpha, logp = self.model(x)
+        opening = None
+        if self.prior is not None:
+            self.prior.update(alpha, cls, valid & mask)
+            opening = self.prior.opening.to(alpha.device)
         loss, parts = total_loss(
             alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
             lambda2=self.lam[1], iod=self.iod, reg_form=reg_form, reg_full_share=reg_full_share,
+            opening=opening,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
@@ -996,9 +1013,6 @@ def train(
 
     tqdm = require("tqdm", "train").tqdm
     writer = _tensorboard(run_dir) if rank == 0 else None
-    rng = np.random.default_rng(cfg.seed + 1000 * start_epoch + rank)  # augmentation draws
-    # Every rank must see the same permutation, or their shards overlap and miss utterances.
-    order_rng = np.random.default_rng(cfg.seed + 1000 * start_epoch)
     summary = training_summary(data, cfg)
     show_bar = (progress if bar is None else bar) and rank == 0
 
@@ -1006,6 +1020,11 @@ def train(
     epoch = start_epoch - 1
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
+        # Each epoch's draws are seeded by the epoch, so a resumed run draws what the run
+        # without a stop would have. Every rank must see the same order, or their shards
+        # overlap and miss utterances; the augmentation draws are each rank's own.
+        order_rng = np.random.default_rng((cfg.seed, epoch))
+        rng = np.random.default_rng((cfg.seed, epoch, rank + 1))
         batches = epoch_batches(len(train_u), cfg, draws, order_rng, rank, world)
         pbar = tqdm(batches, desc=f"epoch {epoch}", leave=False, disable=not show_bar)
         sums, frames = train_epoch(
