@@ -77,6 +77,17 @@ def test_no_output_may_be_an_input(talk, tmp_path, monkeypatch, capsys):
     assert "never replaces an input" in capsys.readouterr().err
 
 
+def test_audio_out_with_a_format_that_writes_no_audio_is_refused_first(
+    talk, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(inference, "animate", lambda *a, **k: pytest.fail("computed first"))
+    out, wav = tmp_path / "x.json", tmp_path / "y.wav"
+    assert main(["animate", str(talk), "-o", str(out), "--audio-out", str(wav), *FAST]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"avalips animate: error: --audio-out {wav}: only a glb export writes audio"]
+    assert not out.exists() and not wav.exists()
+
+
 def test_the_api_refuses_an_input_as_output_too(talk, tmp_path):
     anim = inference.animate(talk, model="tiny-random")
     with pytest.raises(AvalipsError, match="never replaces an input"):

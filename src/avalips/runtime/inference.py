@@ -32,7 +32,7 @@ import numpy as np
 from avalips.core.audio import declared_seconds, iter_audio, sample_path
 from avalips.core.errors import AvalipsError
 from avalips.core.timebase import SAMPLE_RATE
-from avalips.runtime import export, pipeline
+from avalips.runtime import export, export_formats, pipeline
 from avalips.runtime.animation import Animation
 from avalips.runtime.chain import Stream, check_chunk, check_number, check_rate, post_args, runtime
 from avalips.runtime.postprocess import SILENCE_GATE_DB
@@ -257,10 +257,11 @@ def cli_animate(args) -> int:
     audio_out = getattr(args, "audio_out", None)
     inputs = (audio, None if args.avatar == "default" else args.avatar)
     target = export.check_output(out, inputs=inputs)
-    if fmt == "glb":
+    if export_formats.get(fmt).writes_audio:
         export.check_output(export.audio_beside(out, audio_out), inputs=(*inputs, target))
     elif audio_out:
-        raise AvalipsError(f"--audio-out {audio_out}: only a .glb export writes audio")
+        writers = ", ".join(f.name for f in export_formats.REGISTRY if f.writes_audio)
+        raise AvalipsError(f"--audio-out {audio_out}: only a {writers} export writes audio")
     anim = animate(
         audio,
         model=args.model,
