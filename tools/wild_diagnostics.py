@@ -10,7 +10,9 @@ truth and prediction referenced to the clip's quiet frames), it prints:
 - the ratio of the prediction's inner-lip opening deviation to the truth's ("std ratio": >1
   opens wider than the speaker, <1 less);
 - the opening correlation with the prediction shifted by −4…+4 frames (is it an audio-video
-  offset?).
+  offset?);
+- how far audio can explain the clip: the correlation of the truth's opening with the log RMS
+  of each frame's own 40 ms of audio, and of the prediction's opening with it.
 
 These figures are picked on the clips themselves, so they explain the report but must never
 choose a model setting: data/wild is for validation only.
@@ -53,14 +55,17 @@ def clip_rows(model: str, wild: Path, cache: Path):
         _, alpha = animator(feats, rms)
         aligned = align_to_avatar(pts[:T], P0, "rigid")
         valid = np.asarray(valid[:T], bool) & np.isfinite(aligned).all(axis=(1, 2))
-        quiet = V.quiet_frames(V.hop_rms(x, T), valid)
+        level = V.hop_rms(x, T)
+        quiet = V.quiet_frames(level, valid)
         truth = V.reference(aligned, quiet, P0)
         pred = V.reference(g(alpha[:T], P), quiet, P0)
         errors = [lip_error(P0 + s * (pred - P0), truth, valid) for s in SCALES]
         o_truth, o_pred = V.mouth_opening(truth), V.mouth_opening(pred)
         ratio = np.std(o_pred[valid]) / np.std(o_truth[valid])
         corr = [lagged(o_truth, o_pred, valid, lag) for lag in LAGS]
-        yield path.stem, errors, ratio, corr
+        log_level = np.log(level + 1e-5)
+        loud = (V.correlation(o_truth, log_level, valid), V.correlation(o_pred, log_level, valid))
+        yield path.stem, errors, ratio, corr, loud
 
 
 def main() -> None:
@@ -72,14 +77,15 @@ def main() -> None:
     for model in args.models:
         print(
             f"{model}: lip error at scale {' '.join(map(str, SCALES))}; std ratio; "
-            f"opening r at lag {LAGS.start}..{LAGS.stop - 1}"
+            f"opening r at lag {LAGS.start}..{LAGS.stop - 1}; r with log RMS, truth / model"
         )
-        for name, errors, ratio, corr in clip_rows(model, args.wild, args.cache):
+        for name, errors, ratio, corr, loud in clip_rows(model, args.wild, args.cache):
             print(
                 f"  {name:14s} "
                 + " ".join(f"{e:.2f}" for e in errors)
                 + f"  {ratio:.2f}  "
                 + " ".join(f"{c:+.2f}" for c in corr)
+                + f"  {loud[0]:+.2f} / {loud[1]:+.2f}"
             )
 
 
