@@ -55,7 +55,7 @@ def test_atomic_output_keeps_the_old_file_until_the_writer_succeeds(tmp_path):
     for fault, error, says in [
         (OSError(28, "No space left on device"), AvalipsError, r"v\.mp4: cannot write \(No space"),
         (AvalipsError("no frames"), AvalipsError, "no frames"),  # the caller's own error
-        (KeyboardInterrupt(), KeyboardInterrupt, ""),
+        (KeyboardInterrupt(), KeyboardInterrupt, None),  # no message to match
     ]:
         with pytest.raises(error, match=says), atomic_output(out) as tmp:
             Path(tmp).write_bytes(b"part")
