@@ -199,6 +199,26 @@ def test_reg_prior_loss_holds_the_opening_without_landmarks_to_the_prior():
     assert a.grad[0, 1, 1] < a.grad[0, 1, 0]
 
 
+def test_reg_prior_loss_with_labels_takes_the_aligned_class_not_the_head():
+    # One frame without landmarks, aligned class 2, α = (.5, .4, .1), the head's p = (.2, .6, .2).
+    # With the label (p = one-hot 2): silence term 0; speech term ᾱ = (.8, .2) against
+    # 1 − p̄ = (1, 0): .8; the prior gap |.5 − .3| = .2. Total 1.0. With the head: .38 + .2.
+    alpha = torch.tensor([[[0.5, 0.4, 0.1]]], dtype=torch.float64)
+    logp = torch.tensor([[[0.2, 0.6, 0.2]]], dtype=torch.float64).log()
+    mask, valid, classes = torch.tensor([[True]]), torch.tensor([[False]]), torch.tensor([[2]])
+    opening = torch.tensor([0.05, 0.8, 0.3])
+    got = reg_prior_loss(alpha, logp, mask, valid, classes, opening, labels=True).item()
+    assert got == pytest.approx(1.0, abs=1e-6)
+    head = reg_prior_loss(alpha, logp, mask, valid, classes, opening).item()
+    assert head == pytest.approx(0.38 + 0.2, abs=1e-6)
+    # Aligned silence: the mouth is closed by the label's p_0 = 1: (1 − .5) + |.5 − .05|.
+    sil = reg_prior_loss(alpha, logp, mask, valid, torch.tensor([[0]]), opening, labels=True)
+    assert sil.item() == pytest.approx(0.5 + 0.45, abs=1e-6)
+    # Frames with landmarks keep DESIGN's form whatever the labels say.
+    on = reg_prior_loss(alpha, logp, mask, torch.tensor([[True]]), classes, opening, labels=True)
+    assert on.item() == pytest.approx(reg_loss(alpha, logp, mask).item(), abs=1e-12)
+
+
 def test_opening_prior_is_a_per_class_running_mean_of_the_landmark_frames():
     prior = OpeningPrior(3, momentum=0.75)
     # Frames with landmarks: class 1 opens .5 and .7 (mean .6), class 2 opens .2; the frame

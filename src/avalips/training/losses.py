@@ -95,7 +95,10 @@ def reg_shape_loss(alpha: torch.Tensor, logp: torch.Tensor, mask: torch.Tensor) 
 
 
 def _shape_frames(alpha, logp):
-    p = logp.exp()
+    return _shape_frames_p(alpha, logp.exp())
+
+
+def _shape_frames_p(alpha, p):
     eps = torch.finfo(alpha.dtype).eps
     a_rest = alpha[..., 1:] / (alpha[..., 1:].sum(dim=-1, keepdim=True) + eps)
     p_rest = p[..., 1:] / (p[..., 1:].sum(dim=-1, keepdim=True) + eps)
@@ -112,18 +115,28 @@ def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0):
     return _utterance_mean(torch.where(valid, full, elsewhere), mask)
 
 
-def reg_prior_loss(alpha, logp, mask, valid, classes, opening):
+def reg_prior_loss(alpha, logp, mask, valid, classes, opening, labels: bool = False):
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
     ``y`` gets where the landmarks set it, ``opening [C]`` (:class:`OpeningPrior`; NaN for a
     class not seen yet: no term). So a voice without video opens the mouth for each phone as far
     as the network itself opens it on the speaker with video: neither DESIGN's full-weight
-    caricature nor the rest shape, which the amplitude-free form alone drifts to."""
+    caricature nor the rest shape, which the amplitude-free form alone drifts to.
+
+    ``labels``: the amplitude-free form on those frames takes the aligned class (one-hot)
+    instead of the phoneme head's ``p``, so the weights themselves learn the visemes of every
+    voice with a transcript (the head's uncertain ``p̄`` on an unheard voice left ``PP``, ``FF``,
+    ``kk`` and ``O`` never the largest weight)."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
     gap = torch.where(known, (rest - torch.nan_to_num(want)).abs(), torch.zeros_like(rest))
-    elsewhere = _shape_frames(alpha, logp) + gap
+    if labels:
+        y = classes.long().clamp(0, alpha.shape[-1] - 1)
+        shape = _shape_frames_p(alpha, nn.functional.one_hot(y, alpha.shape[-1]).to(alpha.dtype))
+    else:
+        shape = _shape_frames(alpha, logp)
+    elsewhere = shape + gap
     return _utterance_mean(torch.where(valid, _reg_frames(alpha, logp), elsewhere), mask)
 
 
@@ -178,7 +191,8 @@ def total_loss(
 
     ``reg_form`` picks ``L_reg``: ``"full"`` (DESIGN's, :func:`reg_loss`), ``"shape"``
     (:func:`reg_shape_loss`), ``"mixed"`` (:func:`reg_mixed_loss`, with ``reg_full_share``) or
-    ``"prior"`` (:func:`reg_prior_loss`, with ``opening``, an :class:`OpeningPrior`'s).
+    ``"prior"`` (:func:`reg_prior_loss`, with ``opening``, an :class:`OpeningPrior`'s) or
+    ``"label"`` (the same with the aligned classes on frames without landmarks).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -191,8 +205,10 @@ def total_loss(
         ph = phone_loss(logp, classes, mask)
         if reg_form == "mixed":
             reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share)
-        elif reg_form == "prior":
-            reg = reg_prior_loss(alpha, logp, mask, valid, classes, opening)
+        elif reg_form in ("prior", "label"):
+            reg = reg_prior_loss(
+                alpha, logp, mask, valid, classes, opening, labels=reg_form == "label"
+            )
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg

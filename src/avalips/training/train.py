@@ -47,7 +47,7 @@ from avalips.training.derive import recipe_projection
 from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets, rest_mask
 
 # the forms of L_reg that losses.total_loss knows (its reg_form)
-REG_FORMS = ("full", "shape", "mixed", "prior")
+REG_FORMS = ("full", "shape", "mixed", "prior", "label")
 
 
 @dataclass
@@ -81,7 +81,8 @@ class TrainConfig:
     # to L_land and regularises only which visemes carry it (losses.reg_shape_loss); "mixed"
     # is "full" on frames with landmarks and "shape" on the others (losses.reg_mixed_loss);
     # "prior" is "mixed" with the opening on the others held to the one the network gives
-    # each viseme on frames with landmarks (losses.reg_prior_loss)
+    # each viseme on frames with landmarks (losses.reg_prior_loss); "label" is "prior" with
+    # the aligned viseme in place of the phoneme head's p on the frames without landmarks
     reg_form: str = "full"
     # with --reg-form=mixed, the share of DESIGN's form on frames without landmarks (the rest
     # amplitude-free): 0 lets only L_land set the opening, 1 is "full"
@@ -787,7 +788,7 @@ class Learner:
         Pt = torch.tensor(data.P, dtype=torch.float32, device=device)
         lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
         prior = None
-        if cfg.reg_form == "prior":
+        if cfg.reg_form in ("prior", "label"):
             from avalips.training.losses import OpeningPrior
 
             prior = OpeningPrior(data.vmap.n_classes)
