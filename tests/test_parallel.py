@@ -239,13 +239,12 @@ def test_the_parents_exit_never_waits_for_a_deaf_child():
     child did, and multiprocessing's exit hook (SIGTERM, then an unbounded join) waited for
     a child that had missed the signal. The worker's own exit hook asks, waits a second
     and kills."""
-    start = time.monotonic()
+    # (the old code never returns: the timeout, below the deaf child's 90 s, is the hang guard)
     proc = subprocess.run(
         [sys.executable, "-c", _DEAF_CHILD], capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 1, proc.stderr
-    assert time.monotonic() - start < 30
-    child = int(proc.stdout)
+    child = int(proc.stdout)  # killed, not left to sleep out its 90 s:
     stat = Path(f"/proc/{child}/stat")
     assert not stat.exists() or stat.read_text().split(") ")[1].startswith("Z")
 
