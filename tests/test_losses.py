@@ -219,6 +219,31 @@ def test_reg_prior_loss_with_labels_takes_the_aligned_class_not_the_head():
     assert on.item() == pytest.approx(reg_loss(alpha, logp, mask).item(), abs=1e-12)
 
 
+def test_reg_audio_scale_weighs_only_the_frames_without_landmarks():
+    # The two frames of test_reg_prior_loss_holds_the_opening_without_landmarks_to_the_prior:
+    # frame 0 (landmarks) .64 whatever the scale; frame 1 (none) 3 × (.38 + .3).
+    alpha = torch.tensor([[[0.5, 0.4, 0.1], [0.5, 0.4, 0.1]]], dtype=torch.float64)
+    logp = torch.tensor([[[0.2, 0.6, 0.2], [0.2, 0.6, 0.2]]], dtype=torch.float64).log()
+    mask, valid = torch.tensor([[True, True]]), torch.tensor([[True, False]])
+    classes, opening = torch.tensor([[1, 1]]), torch.tensor([0.05, 0.8, 0.3])
+    got = reg_prior_loss(alpha, logp, mask, valid, classes, opening, audio_scale=3.0).item()
+    assert got == pytest.approx((0.64 + 3 * (0.38 + 0.3)) / 2, abs=1e-6)
+    lab = reg_prior_loss(alpha, logp, mask, valid, classes, opening, True, audio_scale=0.0)
+    assert lab.item() == pytest.approx(0.64 / 2, abs=1e-6)
+    mixed = reg_mixed_loss(alpha, logp, mask, valid, audio_scale=2.0).item()
+    assert mixed == pytest.approx((0.64 + 2 * 0.38) / 2, abs=1e-12)
+    # Through total_loss, with λ2 = .5: the landmark term is the same for every scale, so the
+    # difference of two scales is λ2 · (scale difference) · frame 1's term / 2.
+    P = torch.zeros(3, 68, 2, dtype=torch.float64)
+    target = torch.zeros(1, 2, 68, 2, dtype=torch.float64)
+    parts = [
+        total_loss(alpha, logp, target, valid, classes, mask, P, lambda1=0.0, lambda2=0.5,
+                   reg_form="prior", opening=opening, audio_scale=k)[0].item()
+        for k in (1.0, 5.0)
+    ]  # fmt: skip
+    assert parts[1] - parts[0] == pytest.approx(0.5 * 4 * (0.38 + 0.3) / 2, abs=1e-6)
+
+
 def test_opening_prior_is_a_per_class_running_mean_of_the_landmark_frames():
     prior = OpeningPrior(3, momentum=0.75)
     # Frames with landmarks: class 1 opens .5 and .7 (mean .6), class 2 opens .2; the frame

@@ -61,6 +61,11 @@ def test_overrides_parse_types_and_refuse_unknown():
         T.parse_overrides(["--epochs=-1"])
     with pytest.raises(AvalipsError, match="--reg-form must be one of full, shape, mixed"):
         T.parse_overrides(["--reg-form=both"])
+    with pytest.raises(AvalipsError, match="--reg-audio-scale=-1.0: must be 0 or more"):
+        T.parse_overrides(["--reg-form=prior", "--reg-audio-scale=-1"])
+    with pytest.raises(AvalipsError, match="applies to --reg-form mixed, prior or label, not full"):
+        T.parse_overrides(["--reg-audio-scale=4"])
+    assert T.parse_overrides(["--reg-form=label", "--reg-audio-scale=4"]).reg_audio_scale == 4.0
 
 
 def test_train_help_lists_every_option_with_its_type_default_and_comment(capsys):

@@ -106,16 +106,19 @@ def _shape_frames_p(alpha, p):
     return p[..., 0] * (1.0 - alpha[..., 0]) + (1.0 - p[..., 0]) * speech
 
 
-def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0):
+def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0, audio_scale: float = 1.0):
     """DESIGN's ``L_reg`` on frames with landmarks (``valid``), where ``L_land`` holds the
     opening to the truth; elsewhere (audio-only corpora) ``full_share`` of DESIGN's form plus
-    ``1 − full_share`` of the amplitude-free one (0: amplitude-free alone)."""
+    ``1 − full_share`` of the amplitude-free one (0: amplitude-free alone), times
+    ``audio_scale``."""
     full = _reg_frames(alpha, logp)
     elsewhere = full_share * full + (1.0 - full_share) * _shape_frames(alpha, logp)
-    return _utterance_mean(torch.where(valid, full, elsewhere), mask)
+    return _utterance_mean(torch.where(valid, full, audio_scale * elsewhere), mask)
 
 
-def reg_prior_loss(alpha, logp, mask, valid, classes, opening, labels: bool = False):
+def reg_prior_loss(
+    alpha, logp, mask, valid, classes, opening, labels: bool = False, audio_scale: float = 1.0
+):
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
     ``y`` gets where the landmarks set it, ``opening [C]`` (:class:`OpeningPrior`; NaN for a
@@ -126,7 +129,10 @@ def reg_prior_loss(alpha, logp, mask, valid, classes, opening, labels: bool = Fa
     ``labels``: the amplitude-free form on those frames takes the aligned class (one-hot)
     instead of the phoneme head's ``p``, so the weights themselves learn the visemes of every
     voice with a transcript (the head's uncertain ``p̄`` on an unheard voice left ``PP``, ``FF``,
-    ``kk`` and ``O`` never the largest weight)."""
+    ``kk`` and ``O`` never the largest weight).
+
+    ``audio_scale`` multiplies the term on the frames without landmarks, where no ``L_land``
+    competes with it."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
@@ -136,7 +142,7 @@ def reg_prior_loss(alpha, logp, mask, valid, classes, opening, labels: bool = Fa
         shape = _shape_frames_p(alpha, nn.functional.one_hot(y, alpha.shape[-1]).to(alpha.dtype))
     else:
         shape = _shape_frames(alpha, logp)
-    elsewhere = shape + gap
+    elsewhere = audio_scale * (shape + gap)
     return _utterance_mean(torch.where(valid, _reg_frames(alpha, logp), elsewhere), mask)
 
 
@@ -186,6 +192,7 @@ def total_loss(
     reg_form: str = "full",
     reg_full_share: float = 0.0,
     opening: torch.Tensor | None = None,
+    audio_scale: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
@@ -193,6 +200,7 @@ def total_loss(
     (:func:`reg_shape_loss`), ``"mixed"`` (:func:`reg_mixed_loss`, with ``reg_full_share``) or
     ``"prior"`` (:func:`reg_prior_loss`, with ``opening``, an :class:`OpeningPrior`'s) or
     ``"label"`` (the same with the aligned classes on frames without landmarks).
+    ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -204,11 +212,12 @@ def total_loss(
     if logp is not None:
         ph = phone_loss(logp, classes, mask)
         if reg_form == "mixed":
-            reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share)
+            reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share, audio_scale)
         elif reg_form in ("prior", "label"):
             reg = reg_prior_loss(
-                alpha, logp, mask, valid, classes, opening, labels=reg_form == "label"
-            )
+                alpha, logp, mask, valid, classes, opening, labels=reg_form == "label",
+                audio_scale=audio_scale,
+            )  # fmt: skip
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg

@@ -87,6 +87,9 @@ class TrainConfig:
     # with --reg-form=mixed, the share of DESIGN's form on frames without landmarks (the rest
     # amplitude-free): 0 lets only L_land set the opening, 1 is "full"
     reg_full_share: float = 0.0
+    # with --reg-form mixed, prior or label, L_reg's weight on frames without landmarks as a
+    # multiple of lambda2 (1: the same): there no L_land competes, and lambda2 is tuned on s1
+    reg_audio_scale: float = 1.0
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -304,6 +307,12 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-form must be one of {', '.join(REG_FORMS)}")
     if not 0.0 <= cfg.reg_full_share <= 1.0:
         raise AvalipsError(f"--reg-full-share={cfg.reg_full_share}: must be between 0 and 1")
+    if not cfg.reg_audio_scale >= 0.0:
+        raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
+    if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in ("mixed", "prior", "label"):
+        raise AvalipsError(
+            f"--reg-audio-scale applies to --reg-form mixed, prior or label, not {cfg.reg_form}"
+        )
     if cfg.audio_targets not in ("none", "class_mean"):
         raise AvalipsError("--audio-targets must be none or class_mean")
     if cfg.normalisation not in NORMALISATIONS:
@@ -826,8 +835,9 @@ class Learner:
         write_atomic(path, buf.getvalue())
 
     def losses(
-        self, items: list[Utterance], data: TrainData, reg_form: str, reg_full_share: float = 0.0
-    ):
+        self, items: list[Utterance], data: TrainData, reg_form: str, reg_full_share: float = 0.0,
+        reg_audio_scale: float = 1.0,
+    ):  # fmt: skip
         """The training forward pass on a batch: ``(loss, its parts, real frames)``."""
         from avalips.training.losses import total_loss
 
@@ -844,7 +854,7 @@ class Learner:
         loss, parts = total_loss(
             alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
             lambda2=self.lam[1], iod=self.iod, reg_form=reg_form, reg_full_share=reg_full_share,
-            opening=opening,
+            opening=opening, audio_scale=reg_audio_scale,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
@@ -913,7 +923,9 @@ def train_epoch(
         items = [train_u[i] for i in idx]
         if augmenter is not None:
             items = [augmenter.pick(u, rng) for u in items]
-        loss, parts, n_frames = learner.losses(items, data, cfg.reg_form, cfg.reg_full_share)
+        loss, parts, n_frames = learner.losses(
+            items, data, cfg.reg_form, cfg.reg_full_share, cfg.reg_audio_scale
+        )
         if not math.isfinite(float(loss.detach())):
             raise NonFiniteLoss(
                 f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, "
