@@ -11,6 +11,7 @@ from avalips.training.losses import (  # noqa: E402
     OpeningPrior,
     ProjectionLayer,
     g,
+    label_xent_loss,
     land_loss,
     phone_loss,
     reg_loss,
@@ -242,6 +243,43 @@ def test_reg_audio_scale_weighs_only_the_frames_without_landmarks():
         for k in (1.0, 5.0)
     ]  # fmt: skip
     assert parts[1] - parts[0] == pytest.approx(0.5 * 4 * (0.38 + 0.3) / 2, abs=1e-6)
+
+
+def test_label_xent_is_the_aligned_share_s_cross_entropy_by_hand():
+    # α = (.5, .4, .1): shares of the non-silent weights ᾱ = (.8, .2). Aligned class 2:
+    # −log .2; class 1: −log .8; silence: 1 − α_0 = .5.
+    alpha = torch.tensor([[[0.5, 0.4, 0.1]] * 3], dtype=torch.float64)
+    classes, mask = torch.tensor([[2, 1, 0]]), torch.tensor([[True, True, True]])
+    want = (-math.log(0.2) - math.log(0.8) + 0.5) / 3
+    assert label_xent_loss(alpha, classes, mask).item() == pytest.approx(want, abs=1e-9)
+    # Through the prior form on frames without landmarks, plus the opening gap |.5 − o_y|.
+    opening = torch.tensor([0.05, 0.8, 0.3])
+    valid = torch.tensor([[False, False, False]])
+    got = reg_prior_loss(alpha, alpha.log(), mask, valid, classes, opening, labels="xent")
+    assert got.item() == pytest.approx(want + (0.2 + 0.3 + 0.45) / 3, abs=1e-6)
+    assert total_loss(
+        alpha, alpha.log(), torch.zeros(1, 3, 68, 2, dtype=torch.float64), valid, classes, mask,
+        torch.zeros(3, 68, 2, dtype=torch.float64), lambda1=0.0, lambda2=1.0, reg_form="xent",
+        opening=opening,
+    )[0].item() == pytest.approx(got.item(), abs=1e-12)  # fmt: skip
+
+
+def test_label_xent_still_pulls_a_viseme_with_a_tiny_share_where_the_linear_term_does_not():
+    # Logits that give the aligned class 2 a share of ~1e-4: the linear label term's gradient
+    # on its logit is ᾱ_y (1 − ᾱ_y) ≈ 1e-4, the cross-entropy's 1 − ᾱ_y ≈ 1.
+    z = torch.tensor([[[0.0, 4.0, 4.0 - math.log(1e4)]]], dtype=torch.float64, requires_grad=True)
+    classes, mask, valid = torch.tensor([[2]]), torch.tensor([[True]]), torch.tensor([[False]])
+    nan3 = torch.full((3,), NAN)
+    logp = torch.full((1, 1, 3), 1 / 3, dtype=torch.float64).log()
+    grads = []
+    for labels in (True, "xent"):
+        z.grad = None
+        alpha = torch.softmax(z, dim=-1)
+        reg_prior_loss(alpha, logp, mask, valid, classes, nan3, labels=labels).backward()
+        grads.append(-z.grad[0, 0, 2].item())
+    share = 1 / (1 + 1e4)
+    assert grads[0] == pytest.approx(share * (1 - share), rel=1e-6)
+    assert grads[1] == pytest.approx(1 - share, rel=1e-6)
 
 
 def test_opening_prior_is_a_per_class_running_mean_of_the_landmark_frames():

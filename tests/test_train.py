@@ -63,7 +63,7 @@ def test_overrides_parse_types_and_refuse_unknown():
         T.parse_overrides(["--reg-form=both"])
     with pytest.raises(AvalipsError, match="--reg-audio-scale=-1.0: must be 0 or more"):
         T.parse_overrides(["--reg-form=prior", "--reg-audio-scale=-1"])
-    with pytest.raises(AvalipsError, match="applies to --reg-form mixed, prior or label, not full"):
+    with pytest.raises(AvalipsError, match="applies to --reg-form mixed, prior, label or xent, not full"):
         T.parse_overrides(["--reg-audio-scale=4"])
     assert T.parse_overrides(["--reg-form=label", "--reg-audio-scale=4"]).reg_audio_scale == 4.0
 

@@ -131,19 +131,47 @@ def reg_prior_loss(
     voice with a transcript (the head's uncertain ``p̄`` on an unheard voice left ``PP``, ``FF``,
     ``kk`` and ``O`` never the largest weight).
 
+    ``labels="xent"``: the aligned class's cross-entropy in place of the amplitude-free
+    form's speech term (:func:`label_xent_loss`).
+
     ``audio_scale`` multiplies the term on the frames without landmarks, where no ``L_land``
     competes with it."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
     gap = torch.where(known, (rest - torch.nan_to_num(want)).abs(), torch.zeros_like(rest))
-    if labels:
+    if labels == "xent":
+        shape = _label_xent_frames(alpha, classes)
+    elif labels:
         y = classes.long().clamp(0, alpha.shape[-1] - 1)
         shape = _shape_frames_p(alpha, nn.functional.one_hot(y, alpha.shape[-1]).to(alpha.dtype))
     else:
         shape = _shape_frames(alpha, logp)
     elsewhere = audio_scale * (shape + gap)
     return _utterance_mean(torch.where(valid, _reg_frames(alpha, logp), elsewhere), mask)
+
+
+def label_xent_loss(alpha: torch.Tensor, classes: torch.Tensor, mask: torch.Tensor):
+    """The aligned viseme as a cross-entropy on the shares of the non-silent weights:
+    ``Σ_t [1 − α_0]`` on frames aligned to silence and ``− log ᾱ_y`` on the others, with
+    ``ᾱ_k = α_k / Σ_{j≥1} α_j`` (the mouth's opening is left to ``L_land`` and the prior).
+
+    The amplitude-free form's speech term ``Σ_k ᾱ_k (1 − p̄_k)`` is ``1 − ᾱ_y`` for a one-hot
+    label, and ``ᾱ`` is the softmax of the α head's non-silent logits, so its gradient there is
+    ``ᾱ_y (1 − ᾱ_y)``: nothing for a viseme the landmarks of one speaker taught the head to
+    give a small share. The cross-entropy's is ``1 − ᾱ_y``. (With the linear term, ``PP``,
+    ``FF``, ``TH``, ``kk`` and ``O`` were never the largest weight on unheard voices, at any
+    weight of the term.)"""
+    return _utterance_mean(_label_xent_frames(alpha, classes), mask)
+
+
+def _label_xent_frames(alpha, classes):
+    tiny = torch.finfo(alpha.dtype).tiny
+    y = classes.long().clamp(0, alpha.shape[-1] - 1)
+    log_rest = torch.log(alpha[..., 1:].clamp_min(tiny))
+    log_share = log_rest - torch.logsumexp(log_rest, dim=-1, keepdim=True)
+    xent = -log_share.gather(-1, (y - 1).clamp_min(0)[..., None])[..., 0]
+    return torch.where(y == 0, 1.0 - alpha[..., 0], xent)
 
 
 class OpeningPrior:
@@ -199,7 +227,8 @@ def total_loss(
     ``reg_form`` picks ``L_reg``: ``"full"`` (DESIGN's, :func:`reg_loss`), ``"shape"``
     (:func:`reg_shape_loss`), ``"mixed"`` (:func:`reg_mixed_loss`, with ``reg_full_share``) or
     ``"prior"`` (:func:`reg_prior_loss`, with ``opening``, an :class:`OpeningPrior`'s) or
-    ``"label"`` (the same with the aligned classes on frames without landmarks).
+    ``"label"`` (the same with the aligned classes on frames without landmarks) or ``"xent"``
+    (the same with :func:`label_xent_loss`).
     ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
@@ -213,9 +242,10 @@ def total_loss(
         ph = phone_loss(logp, classes, mask)
         if reg_form == "mixed":
             reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share, audio_scale)
-        elif reg_form in ("prior", "label"):
+        elif reg_form in ("prior", "label", "xent"):
+            labels = {"prior": False, "label": True, "xent": "xent"}[reg_form]
             reg = reg_prior_loss(
-                alpha, logp, mask, valid, classes, opening, labels=reg_form == "label",
+                alpha, logp, mask, valid, classes, opening, labels=labels,
                 audio_scale=audio_scale,
             )  # fmt: skip
         else:

@@ -47,7 +47,7 @@ from avalips.training.derive import recipe_projection
 from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets, rest_mask
 
 # the forms of L_reg that losses.total_loss knows (its reg_form)
-REG_FORMS = ("full", "shape", "mixed", "prior", "label")
+REG_FORMS = ("full", "shape", "mixed", "prior", "label", "xent")
 
 
 @dataclass
@@ -82,12 +82,13 @@ class TrainConfig:
     # is "full" on frames with landmarks and "shape" on the others (losses.reg_mixed_loss);
     # "prior" is "mixed" with the opening on the others held to the one the network gives
     # each viseme on frames with landmarks (losses.reg_prior_loss); "label" is "prior" with
-    # the aligned viseme in place of the phoneme head's p on the frames without landmarks
+    # the aligned viseme in place of the phoneme head's p on the frames without landmarks;
+    # "xent" is "label" with that viseme's cross-entropy (losses.label_xent_loss)
     reg_form: str = "full"
     # with --reg-form=mixed, the share of DESIGN's form on frames without landmarks (the rest
     # amplitude-free): 0 lets only L_land set the opening, 1 is "full"
     reg_full_share: float = 0.0
-    # with --reg-form mixed, prior or label, L_reg's weight on frames without landmarks as a
+    # with --reg-form mixed, prior, label or xent, L_reg's weight on frames without landmarks as a
     # multiple of lambda2 (1: the same): there no L_land competes, and lambda2 is tuned on s1
     reg_audio_scale: float = 1.0
     # --- network (DESIGN step 7)
@@ -309,9 +310,10 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-full-share={cfg.reg_full_share}: must be between 0 and 1")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
-    if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in ("mixed", "prior", "label"):
+    if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in ("mixed", "prior", "label", "xent"):
         raise AvalipsError(
-            f"--reg-audio-scale applies to --reg-form mixed, prior or label, not {cfg.reg_form}"
+            f"--reg-audio-scale applies to --reg-form mixed, prior, label or xent, "
+            f"not {cfg.reg_form}"
         )
     if cfg.audio_targets not in ("none", "class_mean"):
         raise AvalipsError("--audio-targets must be none or class_mean")
@@ -797,7 +799,7 @@ class Learner:
         Pt = torch.tensor(data.P, dtype=torch.float32, device=device)
         lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
         prior = None
-        if cfg.reg_form in ("prior", "label"):
+        if cfg.reg_form in ("prior", "label", "xent"):
             from avalips.training.losses import OpeningPrior
 
             prior = OpeningPrior(data.vmap.n_classes)
