@@ -262,6 +262,14 @@ def test_label_xent_is_the_aligned_share_s_cross_entropy_by_hand():
         torch.zeros(3, 68, 2, dtype=torch.float64), lambda1=0.0, lambda2=1.0, reg_form="xent",
         opening=opening,
     )[0].item() == pytest.approx(got.item(), abs=1e-12)  # fmt: skip
+    # On frames with landmarks: DESIGN's form (test_reg_mixed_loss_takes_each_frame_s_form's
+    # α and p give .64), plus video_xent × the cross-entropy; the opening gap is not there.
+    logp = torch.tensor([[[0.2, 0.6, 0.2]] * 3], dtype=torch.float64).log()
+    on = torch.tensor([[True, True, True]])
+    design = reg_prior_loss(alpha, logp, mask, on, classes, opening, labels="xent")
+    assert design.item() == pytest.approx(0.64, abs=1e-9)
+    both = reg_prior_loss(alpha, logp, mask, on, classes, opening, "xent", video_xent=0.5)
+    assert both.item() == pytest.approx(0.64 + 0.5 * want, abs=1e-9)
 
 
 def test_label_xent_still_pulls_a_viseme_with_a_tiny_share_where_the_linear_term_does_not():

@@ -63,9 +63,12 @@ def test_overrides_parse_types_and_refuse_unknown():
         T.parse_overrides(["--reg-form=both"])
     with pytest.raises(AvalipsError, match="--reg-audio-scale=-1.0: must be 0 or more"):
         T.parse_overrides(["--reg-form=prior", "--reg-audio-scale=-1"])
-    with pytest.raises(AvalipsError, match="applies to --reg-form mixed, prior, label or xent, not full"):
+    only = "applies to --reg-form mixed, prior, label or xent, not full"
+    with pytest.raises(AvalipsError, match=only):
         T.parse_overrides(["--reg-audio-scale=4"])
     assert T.parse_overrides(["--reg-form=label", "--reg-audio-scale=4"]).reg_audio_scale == 4.0
+    with pytest.raises(AvalipsError, match="--reg-video-xent applies to --reg-form=xent, not"):
+        T.parse_overrides(["--reg-form=prior", "--reg-video-xent=1"])
 
 
 def test_train_help_lists_every_option_with_its_type_default_and_comment(capsys):

@@ -117,8 +117,9 @@ def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0, audio_scal
 
 
 def reg_prior_loss(
-    alpha, logp, mask, valid, classes, opening, labels: bool = False, audio_scale: float = 1.0
-):
+    alpha, logp, mask, valid, classes, opening, labels: bool | str = False,
+    audio_scale: float = 1.0, video_xent: float = 0.0,
+):  # fmt: skip
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
     ``y`` gets where the landmarks set it, ``opening [C]`` (:class:`OpeningPrior`; NaN for a
@@ -135,7 +136,8 @@ def reg_prior_loss(
     form's speech term (:func:`label_xent_loss`).
 
     ``audio_scale`` multiplies the term on the frames without landmarks, where no ``L_land``
-    competes with it."""
+    competes with it; ``video_xent`` adds that weight of :func:`label_xent_loss` to DESIGN's
+    form on the frames with landmarks."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
@@ -148,7 +150,10 @@ def reg_prior_loss(
     else:
         shape = _shape_frames(alpha, logp)
     elsewhere = audio_scale * (shape + gap)
-    return _utterance_mean(torch.where(valid, _reg_frames(alpha, logp), elsewhere), mask)
+    on_video = _reg_frames(alpha, logp)
+    if video_xent:
+        on_video = on_video + video_xent * _label_xent_frames(alpha, classes)
+    return _utterance_mean(torch.where(valid, on_video, elsewhere), mask)
 
 
 def label_xent_loss(alpha: torch.Tensor, classes: torch.Tensor, mask: torch.Tensor):
@@ -221,6 +226,7 @@ def total_loss(
     reg_full_share: float = 0.0,
     opening: torch.Tensor | None = None,
     audio_scale: float = 1.0,
+    video_xent: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
@@ -229,7 +235,8 @@ def total_loss(
     ``"prior"`` (:func:`reg_prior_loss`, with ``opening``, an :class:`OpeningPrior`'s) or
     ``"label"`` (the same with the aligned classes on frames without landmarks) or ``"xent"``
     (the same with :func:`label_xent_loss`).
-    ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others).
+    ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others);
+    ``video_xent`` (``"xent"``) adds the label cross-entropy on frames with landmarks.
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -246,7 +253,7 @@ def total_loss(
             labels = {"prior": False, "label": True, "xent": "xent"}[reg_form]
             reg = reg_prior_loss(
                 alpha, logp, mask, valid, classes, opening, labels=labels,
-                audio_scale=audio_scale,
+                audio_scale=audio_scale, video_xent=video_xent,
             )  # fmt: skip
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)

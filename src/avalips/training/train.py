@@ -91,6 +91,10 @@ class TrainConfig:
     # with --reg-form mixed, prior, label or xent, L_reg's weight on frames without landmarks as a
     # multiple of lambda2 (1: the same): there no L_land competes, and lambda2 is tuned on s1
     reg_audio_scale: float = 1.0
+    # with --reg-form=xent, the aligned viseme's cross-entropy on frames with landmarks too,
+    # added to DESIGN's form there with this weight (× lambda2; 0: none): the 2-D landmarks
+    # cannot see rounding, so they leave O, U and CH to it
+    reg_video_xent: float = 0.0
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -308,6 +312,10 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-form must be one of {', '.join(REG_FORMS)}")
     if not 0.0 <= cfg.reg_full_share <= 1.0:
         raise AvalipsError(f"--reg-full-share={cfg.reg_full_share}: must be between 0 and 1")
+    if not cfg.reg_video_xent >= 0.0:
+        raise AvalipsError(f"--reg-video-xent={cfg.reg_video_xent}: must be 0 or more")
+    if cfg.reg_video_xent != 0.0 and cfg.reg_form != "xent":
+        raise AvalipsError(f"--reg-video-xent applies to --reg-form=xent, not {cfg.reg_form}")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
     if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in ("mixed", "prior", "label", "xent"):
@@ -836,11 +844,9 @@ class Learner:
         torch.save(state, buf)
         write_atomic(path, buf.getvalue())
 
-    def losses(
-        self, items: list[Utterance], data: TrainData, reg_form: str, reg_full_share: float = 0.0,
-        reg_audio_scale: float = 1.0,
-    ):  # fmt: skip
-        """The training forward pass on a batch: ``(loss, its parts, real frames)``."""
+    def losses(self, items: list[Utterance], data: TrainData, cfg: TrainConfig):
+        """The training forward pass on a batch: ``(loss, its parts, real frames)``; ``cfg``
+        gives L_reg's form and its options."""
         from avalips.training.losses import total_loss
 
         x, tgt, valid, cls, mask = (
@@ -855,8 +861,9 @@ class Learner:
             opening = self.prior.opening.to(alpha.device)
         loss, parts = total_loss(
             alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
-            lambda2=self.lam[1], iod=self.iod, reg_form=reg_form, reg_full_share=reg_full_share,
-            opening=opening, audio_scale=reg_audio_scale,
+            lambda2=self.lam[1], iod=self.iod, reg_form=cfg.reg_form,
+            reg_full_share=cfg.reg_full_share, opening=opening, audio_scale=cfg.reg_audio_scale,
+            video_xent=cfg.reg_video_xent,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
@@ -925,9 +932,7 @@ def train_epoch(
         items = [train_u[i] for i in idx]
         if augmenter is not None:
             items = [augmenter.pick(u, rng) for u in items]
-        loss, parts, n_frames = learner.losses(
-            items, data, cfg.reg_form, cfg.reg_full_share, cfg.reg_audio_scale
-        )
+        loss, parts, n_frames = learner.losses(items, data, cfg)
         if not math.isfinite(float(loss.detach())):
             raise NonFiniteLoss(
                 f"{run_dir}: the loss became {float(loss.detach())} at epoch {epoch}, "
