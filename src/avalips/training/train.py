@@ -48,6 +48,8 @@ from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets
 
 # the forms of L_reg that losses.total_loss knows (its reg_form)
 REG_FORMS = ("full", "shape", "mixed", "prior", "label", "xent")
+PRIOR_FORMS = ("prior", "label", "xent")  # the forms with losses.OpeningPrior's opening
+SCALED_FORMS = ("mixed", *PRIOR_FORMS)  # the forms that --reg-audio-scale weighs
 
 
 @dataclass
@@ -318,7 +320,7 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-video-xent applies to --reg-form=xent, not {cfg.reg_form}")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
-    if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in ("mixed", "prior", "label", "xent"):
+    if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in SCALED_FORMS:
         raise AvalipsError(
             f"--reg-audio-scale applies to --reg-form mixed, prior, label or xent, "
             f"not {cfg.reg_form}"
@@ -807,7 +809,7 @@ class Learner:
         Pt = torch.tensor(data.P, dtype=torch.float32, device=device)
         lam = (cfg.lambda1, cfg.lambda2) if cfg.phoneme_reg else (0.0, 0.0)
         prior = None
-        if cfg.reg_form in ("prior", "label", "xent"):
+        if cfg.reg_form in PRIOR_FORMS:
             from avalips.training.losses import OpeningPrior
 
             prior = OpeningPrior(data.vmap.n_classes)
