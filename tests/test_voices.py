@@ -138,6 +138,7 @@ def test_agreement_of_a_perfect_prediction_is_100_percent(vmap):
     # each class is the largest weight on exactly its share of the speech frames
     speech = cls[cls != 0]
     np.testing.assert_allclose(a.largest, np.bincount(speech, minlength=C) / len(speech))
+    np.testing.assert_allclose(a.spoken, a.largest[1:])  # and is spoken on that share
 
 
 def test_agreement_when_everything_is_called_pp(vmap):
@@ -150,6 +151,27 @@ def test_agreement_when_everything_is_called_pp(vmap):
     assert a.recall[0] == 1.0 and a.recall[1] == 0.0 and a.recall[2] == 0.0
     assert np.isnan(a.recall[3])  # no TH frame
     assert a.confusion[:, 0].sum() == 6 and a.confusion[:, 1:].sum() == 0
+    np.testing.assert_allclose(a.spoken[:4], [2 / 6, 1 / 6, 3 / 6, 0.0])
+
+
+def test_report_agreement_table_has_spoken_recall_largest(vmap):
+    """One row per class: spoken share, recall and largest share for each split, in %."""
+    C = vmap.n_classes
+    cls = np.array([0, 1, 1, 2, 3, 3, 3, 0])
+    alpha = np.tile(np.eye(C)[1], (len(cls), 1))
+    alpha[:, 0] = 0.0
+    a = V.agreement("pp", [(alpha, alpha, cls)], vmap)
+    res = V.VoicesResult(
+        model="m", s1_table="", s1_test={"model": 1.0, "still": 2.0, "floor": 0.5,
+        "loudness": 1.5, "gap_closed": 2 / 3, "utterances": 1}, wild=[], activity=[],
+        agreement=[a], clean=1.0, sheet=[], perturbed={},
+    )  # fmt: skip
+    lines = V.report_markdown(res).splitlines()
+    assert "| class | spoken, pp | recall | largest |" in lines
+    row = {ln.split(" | ")[0]: ln for ln in lines if ln.startswith("| ")}
+    assert row[f"| {vmap.classes[1]}"] == f"| {vmap.classes[1]} | 33.3 % | 100 % | 100.0 % |"
+    assert row[f"| {vmap.classes[3]}"] == f"| {vmap.classes[3]} | 50.0 % | 0 % | 0.0 % |"
+    assert row[f"| {vmap.classes[0]}"] == f"| {vmap.classes[0]} |  |  | 0.0 % |"
 
 
 def test_activity_moves_by_the_ratio():

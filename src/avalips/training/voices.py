@@ -243,7 +243,8 @@ class Agreement:
 
     ``confusion [C−1, C−1]`` counts frames (row: aligned class 1..N, column: argmax_{j≥1});
     ``largest [C]`` the share of speech frames where each class (0 = sil) is the largest of
-    all C weights after post-processing.
+    all C weights after post-processing; :attr:`spoken` the share aligned to each class (a
+    class spoken on under 1 % of the frames is the largest on ≥ 1 % only by false alarms).
     """
 
     name: str
@@ -260,6 +261,12 @@ class Agreement:
     def agreement(self) -> float:
         n = self.confusion.sum()
         return float(np.trace(self.confusion) / n) if n else float("nan")
+
+    @property
+    def spoken(self) -> np.ndarray:
+        """``[C−1]``: the share of the speech frames aligned to each class 1..N."""
+        n = self.confusion.sum()
+        return self.confusion.sum(axis=1) / n if n else np.zeros(len(self.confusion))
 
     @property
     def recall(self) -> np.ndarray:
@@ -1122,7 +1129,9 @@ def report_markdown(res: VoicesResult, command: str = "") -> str:
         "On speech frames (aligned class ≠ sil): agreement is the share where the largest "
         "viseme weight (`argmax_{j≥1} α_j`) is the aligned class; recall per aligned class; "
         "'largest' the share of speech frames where the class is the largest of all 15 "
-        "weights (sil included, after the silence gate).",
+        "weights (sil included, after the silence gate); 'spoken' the share aligned to the "
+        "class (one spoken on under 1 % of the frames reaches 1 % 'largest' only by false "
+        "alarms).",
         "",
         "| split | utterances | speech frames | agreement |",
         "|---|---|---|---|",
@@ -1131,13 +1140,17 @@ def report_markdown(res: VoicesResult, command: str = "") -> str:
         L.append(f"| {a.name} | {a.utterances} | {a.frames} | {_pct(a.agreement, 1)} |")
     if res.agreement:
         head = "| class |" + "".join(
-            f" recall, {a.name} | largest, {a.name} |" for a in res.agreement
+            f" spoken, {a.name} | recall | largest |" for a in res.agreement
         )
-        L += ["", head, "|---|" + "---|---|" * len(res.agreement)]
+        L += ["", head, "|---|" + "---|---|---|" * len(res.agreement)]
         for k, name in enumerate(res.agreement[0].classes):
             row = f"| {name} |"
             for a in res.agreement:
-                row += f" {'' if k == 0 else _pct(a.recall[k - 1])} | {_pct(a.largest[k], 1)} |"
+                if k:
+                    row += f" {_pct(a.spoken[k - 1], 1)} | {_pct(a.recall[k - 1])} |"
+                else:
+                    row += "  |  |"
+                row += f" {_pct(a.largest[k], 1)} |"
             L.append(row)
         L += ["", "![confusion matrices](voices_confusion.png)", ""]
     L += [
@@ -1246,6 +1259,7 @@ def summary(res: VoicesResult) -> dict:
             a.name: {
                 "agreement": a.agreement,
                 "frames": a.frames,
+                "spoken": dict(zip(a.classes[1:], map(float, a.spoken), strict=True)),
                 "recall": dict(zip(a.classes[1:], map(float, a.recall), strict=True)),
                 "largest": dict(zip(a.classes, map(float, a.largest), strict=True)),
             }
