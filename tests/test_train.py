@@ -69,6 +69,8 @@ def test_overrides_parse_types_and_refuse_unknown():
     assert T.parse_overrides(["--reg-form=label", "--reg-audio-scale=4"]).reg_audio_scale == 4.0
     with pytest.raises(AvalipsError, match="--reg-video-xent applies to --reg-form=xent, not"):
         T.parse_overrides(["--reg-form=prior", "--reg-video-xent=1"])
+    with pytest.raises(AvalipsError, match="--init-seed=-2: must be -1"):
+        T.parse_overrides(["--init-seed=-2"])
 
 
 def test_train_help_lists_every_option_with_its_type_default_and_comment(capsys):
@@ -127,6 +129,21 @@ def test_split_is_seeded_and_disjoint():
     s = T.split_ids(spk, 0)
     n = {k: len({u[1] for u in spk if u[0] in set(v)}) for k, v in s.items()}
     assert n == {"train": 24, "val": 6, "test": 4}
+
+
+def test_init_seed_keeps_the_split_and_changes_the_initialisation(tmp_path):
+    from avalips.network.checkpoint import load_checkpoint
+
+    assert T.TrainConfig(seed=4).run_seed == 4 and T.TrainConfig(seed=4, init_seed=0).run_seed == 0
+    runs = {
+        name: load_checkpoint(_run(tmp_path, name, epochs=1, **kw))
+        for name, kw in {"a": {}, "same": {"init_seed": 0}, "other": {"init_seed": 1}}.items()
+    }
+    splits = {n: (c.training["test_ids"], c.training["val_ids"]) for n, c in runs.items()}
+    assert splits["a"] == splits["same"] == splits["other"]
+    w = {n: c.tensors for n, c in runs.items()}
+    assert all(np.array_equal(w["a"][k], w["same"][k]) for k in w["a"])  # init_seed 0 = seed 0
+    assert not all(np.array_equal(w["a"][k], w["other"][k]) for k in w["a"])
 
 
 def test_tiny_run_learns_and_resumes(tmp_path):

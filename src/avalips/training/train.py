@@ -108,6 +108,9 @@ class TrainConfig:
     align: str = "rigid"  # the landmarks the alignment fits: rigid or all
     # --- data
     seed: int = 0  # the split's, the initialisation's and the draws' seed
+    # the initialisation's and the draws' seed alone (-1: --seed's): repeats a recipe on the
+    # same split, for its spread over seeds
+    init_seed: int = -1
     val_fraction: float = 0.1  # of utterances, when there is one speaker
     test_fraction: float = 0.1  # of utterances, when there is one speaker
     limit: int = 0  # use only the first N utterances (0: all)
@@ -141,6 +144,11 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @property
+    def run_seed(self) -> int:
+        """The initialisation's and the draws' seed: ``init_seed``, else ``seed``."""
+        return self.seed if self.init_seed < 0 else self.init_seed
 
     def model_config(self, n_classes: int):
         return ModelConfig(
@@ -310,6 +318,8 @@ def config_with(base: TrainConfig, given, unknown: list[str] = ()) -> TrainConfi
 def _check_config(cfg: TrainConfig) -> None:
     parse_stream_norm(cfg.stream_norm)  # refuses a malformed one with its own message
     parse_source_weights(cfg.source_weights)
+    if cfg.init_seed < -1:
+        raise AvalipsError(f"--init-seed={cfg.init_seed}: must be -1 (--seed's) or a seed ≥ 0")
     if cfg.reg_form not in REG_FORMS:
         raise AvalipsError(f"--reg-form must be one of {', '.join(REG_FORMS)}")
     if not 0.0 <= cfg.reg_full_share <= 1.0:
@@ -788,7 +798,7 @@ class Learner:
         device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
         if world > 1:
             torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        torch.manual_seed(cfg.seed)
+        torch.manual_seed(cfg.run_seed)
         model_cfg = cfg.model_config(data.vmap.n_classes)
         net = AvalipsNet(model_cfg).to(device)
         model = net
@@ -1045,8 +1055,8 @@ def train(
         # Each epoch's draws are seeded by the epoch, so a resumed run draws what the run
         # without a stop would have. Every rank must see the same order, or their shards
         # overlap and miss utterances; the augmentation draws are each rank's own.
-        order_rng = np.random.default_rng((cfg.seed, epoch))
-        rng = np.random.default_rng((cfg.seed, epoch, rank + 1))
+        order_rng = np.random.default_rng((cfg.run_seed, epoch))
+        rng = np.random.default_rng((cfg.run_seed, epoch, rank + 1))
         batches = epoch_batches(len(train_u), cfg, draws, order_rng, rank, world)
         pbar = tqdm(batches, desc=f"epoch {epoch}", leave=False, disable=not show_bar)
         sums, frames = train_epoch(
