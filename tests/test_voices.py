@@ -141,12 +141,15 @@ def test_agreement_of_a_perfect_prediction_is_100_percent(vmap):
     np.testing.assert_allclose(a.spoken, a.largest[1:])  # and is spoken on that share
 
 
-def test_agreement_when_everything_is_called_pp(vmap):
-    C = vmap.n_classes
+def _all_pp(vmap) -> V.Agreement:
+    """Six speech frames (two PP, one FF, three TH) between two silent ones, all called PP."""
     cls = np.array([0, 1, 1, 2, 3, 3, 3, 0])
-    alpha = np.tile(np.eye(C)[1], (len(cls), 1))
-    alpha[:, 0] = 0.0
-    a = V.agreement("pp", [(alpha, alpha, cls)], vmap)
+    alpha = np.tile(np.eye(vmap.n_classes)[1], (len(cls), 1))
+    return V.agreement("pp", [(alpha, alpha, cls)], vmap)
+
+
+def test_agreement_when_everything_is_called_pp(vmap):
+    a = _all_pp(vmap)
     assert a.agreement == pytest.approx(2 / 6)  # the two PP frames of six speech frames
     assert a.recall[0] == 1.0 and a.recall[1] == 0.0 and a.recall[2] == 0.0
     assert np.isnan(a.recall[3])  # no TH frame
@@ -156,11 +159,7 @@ def test_agreement_when_everything_is_called_pp(vmap):
 
 def test_report_agreement_table_has_spoken_recall_largest(vmap):
     """One row per class: spoken share, recall and largest share for each split, in %."""
-    C = vmap.n_classes
-    cls = np.array([0, 1, 1, 2, 3, 3, 3, 0])
-    alpha = np.tile(np.eye(C)[1], (len(cls), 1))
-    alpha[:, 0] = 0.0
-    a = V.agreement("pp", [(alpha, alpha, cls)], vmap)
+    a = _all_pp(vmap)
     res = V.VoicesResult(
         model="m", s1_table="", s1_test={"model": 1.0, "still": 2.0, "floor": 0.5,
         "loudness": 1.5, "gap_closed": 2 / 3, "utterances": 1}, wild=[], activity=[],
