@@ -331,10 +331,8 @@ def _check_config(cfg: TrainConfig) -> None:
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
     if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in SCALED_FORMS:
-        raise AvalipsError(
-            f"--reg-audio-scale applies to --reg-form mixed, prior, label or xent, "
-            f"not {cfg.reg_form}"
-        )
+        forms = f"{', '.join(SCALED_FORMS[:-1])} or {SCALED_FORMS[-1]}"
+        raise AvalipsError(f"--reg-audio-scale applies to --reg-form {forms}, not {cfg.reg_form}")
     if cfg.audio_targets not in ("none", "class_mean"):
         raise AvalipsError("--audio-targets must be none or class_mean")
     if cfg.normalisation not in NORMALISATIONS:
