@@ -273,3 +273,42 @@ def test_delay_frames_option_reaches_the_model_config():
         T.parse_overrides(["--delay-frames=4"])
     with pytest.raises(AvalipsError, match="--delay-frames must lie in"):
         T.parse_overrides(["--delay-frames=-1"])
+
+
+def test_weight_average_follows_the_warmed_up_decay():
+    from avalips.training.average import WeightAverage, warmed_decay
+
+    assert warmed_decay(0.999, 0) == pytest.approx(0.1) and warmed_decay(0.5, 1000) == 0.5
+    live, kept = torch.nn.BatchNorm1d(2), torch.nn.BatchNorm1d(2)
+    with torch.no_grad():
+        live.weight.copy_(torch.tensor([1.0, 2.0]))
+    avg = WeightAverage(live, kept, decay=0.9)
+    assert torch.equal(kept.weight, live.weight)  # starts at the live weights
+    with torch.no_grad():
+        live.weight.copy_(torch.tensor([11.0, 12.0]))
+        live.num_batches_tracked.fill_(7)
+    avg.update(live)  # d_0 = 1/10: 0.1 * old + 0.9 * new
+    assert kept.weight.tolist() == pytest.approx([10.0, 11.0])
+    avg.update(live)  # d_1 = 2/11
+    assert kept.weight.tolist() == pytest.approx([10 * 2 / 11 + 11 * 9 / 11, 11 * 2 / 11 + 12 * 9 / 11])
+    assert int(kept.num_batches_tracked) == 7 and avg.steps == 2
+    assert not kept.weight.requires_grad
+
+
+def test_ema_run_keeps_the_average_and_resumes_it(tmp_path):
+    from avalips.network.checkpoint import load_checkpoint
+
+    best = _run(tmp_path, "ema", epochs=1, ema_decay=0.99)
+    state = torch.load(tmp_path / "ema" / "last.pt", weights_only=False)
+    n_steps = state["weight_average"]["steps"]
+    assert n_steps == 2  # 8 training utterances in batches of 4
+    kept = load_checkpoint(best).tensors  # epoch 0 is the best of one
+    avg, live = state["weight_average"]["net"], state["model"]
+    assert all(np.array_equal(kept[k], avg[k].numpy()) for k in kept)  # the average is kept...
+    assert not all(np.array_equal(kept[k], live[k].numpy()) for k in kept)  # ...not the live net
+    # a resumed run continues the average: two more epochs add their steps
+    _run(tmp_path, "ema", epochs=3, ema_decay=0.99, resume=True)
+    state = torch.load(tmp_path / "ema" / "last.pt", weights_only=False)
+    assert state["weight_average"]["steps"] == 3 * n_steps
+    with pytest.raises(AvalipsError, match="--ema-decay=1.0: must lie in"):
+        _run(tmp_path, "bad", epochs=1, ema_decay=1.0)

@@ -6,9 +6,10 @@ network of step 7 with the losses of step 8 and keeps in ``run_dir``:
 
 - ``config.json``: the resolved training configuration (and the split),
 - ``log.csv``: one row per epoch (losses, validation lip error, learning rate, seconds),
-- ``last.pt``: model, optimiser, scheduler and counters after the last finished epoch,
-  for ``--resume``,
-- ``best/``: the best checkpoint on validation, a checkpoint folder ``load_checkpoint`` reads.
+- ``last.pt``: model, optimiser, scheduler, the weights' average (``--ema-decay``) and
+  counters after the last finished epoch, for ``--resume``,
+- ``best/``: the best checkpoint on validation (of the average, with ``--ema-decay``), a
+  checkpoint folder ``load_checkpoint`` reads.
 
 Multi-process data parallel runs under ``torchrun`` (``LOCAL_RANK``/``WORLD_SIZE`` set):
 NCCL on GPUs, gloo on CPUs; rank 0 writes the run folder.
@@ -69,6 +70,10 @@ class TrainConfig:
     early_stop: int = 20  # epochs without validation improvement before stopping
     batch_size: int = 16  # whole utterances per batch
     grad_clip: float = 0.0  # largest gradient norm (0: off)
+    # the weights validated, kept as the best checkpoint and shipped: their exponential moving
+    # average over the optimiser's steps with this decay (training/average.py; 0: the trained
+    # weights themselves)
+    ema_decay: float = 0.0
     # --- losses (DESIGN step 8): L_land + lambda1 L_ph + lambda2 L_reg
     phoneme_reg: bool = True  # the phoneme head and its losses (off: the seed's baseline)
     # L_land is in units of the avatar's inter-ocular distance (a lip error of 2 % IOD is ~0.2
@@ -324,6 +329,8 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-form must be one of {', '.join(REG_FORMS)}")
     if not 0.0 <= cfg.reg_full_share <= 1.0:
         raise AvalipsError(f"--reg-full-share={cfg.reg_full_share}: must be between 0 and 1")
+    if not 0.0 <= cfg.ema_decay < 1.0:
+        raise AvalipsError(f"--ema-decay={cfg.ema_decay}: must lie in [0, 1) (0: off)")
     if not cfg.reg_video_xent >= 0.0:
         raise AvalipsError(f"--reg-video-xent={cfg.reg_video_xent}: must be 0 or more")
     if cfg.reg_video_xent != 0.0 and cfg.reg_form != "xent":
@@ -786,6 +793,12 @@ class Learner:
     iod: float
     lam: tuple[float, float]  # (lambda1, lambda2); zeros without the phoneme head
     prior: object = None  # losses.OpeningPrior with --reg-form=prior
+    average: object = None  # average.WeightAverage with --ema-decay
+
+    @property
+    def kept(self):
+        """The network validated and saved: the weights' average, else the net itself."""
+        return self.net if self.average is None else self.average.net
 
     @classmethod
     def build(cls, cfg: TrainConfig, data: TrainData, world: int, local_rank: int):
@@ -821,7 +834,12 @@ class Learner:
             from avalips.training.losses import OpeningPrior
 
             prior = OpeningPrior(data.vmap.n_classes)
-        return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior)
+        average = None
+        if cfg.ema_decay > 0:
+            from avalips.training.average import WeightAverage
+
+            average = WeightAverage(net, AvalipsNet(model_cfg).to(device), cfg.ema_decay)
+        return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior, average)
 
     def restore(self, path: Path) -> tuple[int, float, int]:
         """Load ``last.pt`` into the model, optimiser, schedule and torch's RNG; returns
@@ -834,6 +852,8 @@ class Learner:
         torch.set_rng_state(state["torch_rng"])
         if self.prior is not None:
             self.prior.load_state_dict(state["opening_prior"])
+        if self.average is not None:
+            self.average.load_state_dict(state["weight_average"])
         return state["epoch"] + 1, state["best"], state["best_epoch"]
 
     def save(self, path: Path, epoch: int, best: float, best_epoch: int) -> None:
@@ -850,6 +870,8 @@ class Learner:
         }
         if self.prior is not None:
             state["opening_prior"] = self.prior.state_dict()
+        if self.average is not None:
+            state["weight_average"] = self.average.state_dict()
         buf = io.BytesIO()
         torch.save(state, buf)
         write_atomic(path, buf.getvalue())
@@ -885,10 +907,12 @@ class Learner:
         if grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip)
         self.optimizer.step()
+        if self.average is not None:
+            self.average.update(self.net)
 
     def validate(self, data: TrainData, batch_size: int) -> dict:
         return evaluate_split(
-            self.net, data.val_u, data.mean, data.std, self.Pt, self.lam, batch_size,
+            self.kept, data.val_u, data.mean, data.std, self.Pt, self.lam, batch_size,
             self.device, self.iod,
         )  # fmt: skip
 
@@ -1194,7 +1218,7 @@ def _save_best(path: Path, learner: Learner, data: TrainData, summary, epoch, va
     save_checkpoint(
         path,
         learner.model_cfg,
-        learner.net.state_tensors(),
+        learner.kept.state_tensors(),
         viseme_map=data.vmap,
         feature_mean=data.mean,
         feature_std=data.std,
