@@ -312,3 +312,25 @@ def test_ema_run_keeps_the_average_and_resumes_it(tmp_path):
     assert state["weight_average"]["steps"] == 3 * n_steps
     with pytest.raises(AvalipsError, match="--ema-decay=1.0: must lie in"):
         _run(tmp_path, "bad", epochs=1, ema_decay=1.0)
+
+
+def test_init_from_starts_at_the_checkpoint_and_refuses_another_network(tmp_path):
+    from avalips.network.checkpoint import load_checkpoint
+
+    first = load_checkpoint(_run(tmp_path, "first", epochs=1))
+    fresh = load_checkpoint(_run(tmp_path, "fresh", epochs=1, lr=1e-9, limit=10))
+    tuned = load_checkpoint(
+        _run(tmp_path, "tuned", epochs=1, lr=1e-9, limit=10, init_from=str(first.path))
+    )
+    weights = [k for k in first.tensors if "running" not in k]  # batch norm's stats move
+    # Adam's steps are ~lr: a run at lr 1e-9 keeps the weights it started from
+    assert all(np.allclose(tuned.tensors[k], first.tensors[k], atol=1e-6) for k in weights)
+    assert not all(np.allclose(fresh.tensors[k], first.tensors[k], atol=1e-6) for k in weights)
+    # its inputs are normalised as the checkpoint's were, not by its own (other) utterances
+    assert not np.array_equal(fresh.feature_mean, first.feature_mean)
+    assert np.array_equal(tuned.feature_mean, first.feature_mean)
+    assert np.array_equal(tuned.feature_std, first.feature_std)
+    with pytest.raises(AvalipsError, match=r"--init-from=.*network differs.*lstm_hidden 16 \(the run's: 8\)"):
+        _run(tmp_path, "other", epochs=1, lstm_hidden=8, init_from=str(first.path))
+    with pytest.raises(AvalipsError, match="--init-from=.*nowhere"):
+        _run(tmp_path, "missing", epochs=1, init_from=str(tmp_path / "nowhere"))

@@ -108,6 +108,10 @@ class TrainConfig:
     channels: int = 256  # their channels
     lstm_hidden: int = 256  # the LSTM's hidden size
     delay_frames: int = 0  # predict frame t from feature frames <= t - d: lookahead 130 - 40 d ms
+    # start from this checkpoint's weights and feature normalisation (a run's best/ folder or
+    # a packaged model's name) instead of a fresh initialisation: a fine-tuning run; its
+    # network and classes must be this run's
+    init_from: str = ""
     # --- targets (DESIGN step 6)
     normalisation: str = "rest"  # per-speaker normalisation: rest, mean or none
     align: str = "rigid"  # the landmarks the alignment fits: rigid or all
@@ -740,6 +744,26 @@ def load_train_data(prepared, cfg: TrainConfig, avatar, viseme_set, store=None) 
     return TrainData(vmap, av, shapes, P, prepared, utts, norms, split, train_u, val_u, mean, std)
 
 
+def start_checkpoint(cfg: TrainConfig, data: TrainData):
+    """``--init-from``'s checkpoint, refused unless its network and classes are the run's."""
+    where = f"--init-from={cfg.init_from}"
+    try:
+        ck = load_checkpoint(cfg.init_from)
+    except AvalipsError as exc:
+        raise AvalipsError(f"{where}: {exc}") from None
+    if ck.viseme_map.classes != data.vmap.classes:
+        raise AvalipsError(f"{where}: its viseme classes are not the run's ({data.vmap.name})")
+    want = cfg.model_config(data.vmap.n_classes)
+    if ck.config != want:
+        diff = [
+            f"{f.name} {getattr(ck.config, f.name)} (the run's: {getattr(want, f.name)})"
+            for f in dataclasses.fields(want)
+            if getattr(ck.config, f.name) != getattr(want, f.name)
+        ]
+        raise AvalipsError(f"{where}: its network differs from the run's: {', '.join(diff)}")
+    return ck
+
+
 def run_config(data: TrainData, cfg: TrainConfig) -> dict:
     """The run's ``config.json``: the resolved configuration and the split."""
     return {
@@ -840,6 +864,14 @@ class Learner:
 
             average = WeightAverage(net, AvalipsNet(model_cfg).to(device), cfg.ema_decay)
         return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior, average)
+
+    def start_from(self, tensors: dict[str, np.ndarray]) -> None:
+        """Load a checkpoint's weights (``--init-from``) into the net and its average."""
+        torch = require("torch", "train")
+        state = {k: torch.from_numpy(v.copy()) for k, v in tensors.items()}
+        self.net.load_state_dict(state, strict=False)  # batch norm's step counts stay 0
+        if self.average is not None:
+            self.average.net.load_state_dict(self.net.state_dict())
 
     def restore(self, path: Path) -> tuple[int, float, int]:
         """Load ``last.pt`` into the model, optimiser, schedule and torch's RNG; returns
@@ -1046,7 +1078,13 @@ def train(
     resolved = run_config(data, cfg)
     check_run_folder(run_dir, resolved, resume)
 
+    start = None
+    if cfg.init_from:
+        start = start_checkpoint(cfg, data)
+        data = dataclasses.replace(data, mean=start.feature_mean, std=start.feature_std)
     learner = Learner.build(cfg, data, world, local_rank)
+    if start is not None and not resume:
+        learner.start_from(start.tensors)
     augmenter = build_augmenter(cfg, data, run_dir, progress and rank == 0)
     train_u = data.train_u + (augmenter.extra if augmenter is not None else [])
     # Several corpora (or set weights): draws by source weight and speaker, with replacement;
