@@ -290,7 +290,9 @@ def test_weight_average_follows_the_warmed_up_decay():
     avg.update(live)  # d_0 = 1/10: 0.1 * old + 0.9 * new
     assert kept.weight.tolist() == pytest.approx([10.0, 11.0])
     avg.update(live)  # d_1 = 2/11
-    assert kept.weight.tolist() == pytest.approx([10 * 2 / 11 + 11 * 9 / 11, 11 * 2 / 11 + 12 * 9 / 11])
+    assert kept.weight.tolist() == pytest.approx(
+        [10 * 2 / 11 + 11 * 9 / 11, 11 * 2 / 11 + 12 * 9 / 11]
+    )
     assert int(kept.num_batches_tracked) == 7 and avg.steps == 2
     assert not kept.weight.requires_grad
 
@@ -330,7 +332,8 @@ def test_init_from_starts_at_the_checkpoint_and_refuses_another_network(tmp_path
     assert not np.array_equal(fresh.feature_mean, first.feature_mean)
     assert np.array_equal(tuned.feature_mean, first.feature_mean)
     assert np.array_equal(tuned.feature_std, first.feature_std)
-    with pytest.raises(AvalipsError, match=r"--init-from=.*network differs.*lstm_hidden 16 \(the run's: 8\)"):
+    other = r"--init-from=.*network differs.*lstm_hidden 16 \(the run's: 8\)"
+    with pytest.raises(AvalipsError, match=other):
         _run(tmp_path, "other", epochs=1, lstm_hidden=8, init_from=str(first.path))
     with pytest.raises(AvalipsError, match="--init-from=.*nowhere"):
         _run(tmp_path, "missing", epochs=1, init_from=str(tmp_path / "nowhere"))

@@ -3,6 +3,9 @@ on small real inputs (a data/wild clip, a few voices files)."""
 
 from __future__ import annotations
 
+import dataclasses
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -158,7 +161,8 @@ def test_agreement_when_everything_is_called_pp(vmap):
 
 
 def test_report_agreement_table_has_spoken_recall_largest(vmap):
-    """One row per class: spoken share, recall and largest share for each split, in %."""
+    """One row per class: spoken share, recall and largest share for each split, in %; the
+    floor's recall and largest share last."""
     a = _all_pp(vmap)
     res = V.VoicesResult(
         model="m", s1_table="", s1_test={"model": 1.0, "still": 2.0, "floor": 0.5,
@@ -171,6 +175,34 @@ def test_report_agreement_table_has_spoken_recall_largest(vmap):
     assert row[f"| {vmap.classes[1]}"] == f"| {vmap.classes[1]} | 33.3 % | 100 % | 100.0 % |"
     assert row[f"| {vmap.classes[3]}"] == f"| {vmap.classes[3]} | 50.0 % | 0 % | 0.0 % |"
     assert row[f"| {vmap.classes[0]}"] == f"| {vmap.classes[0]} |  |  | 0.0 % |"
+    res.floor_agreement = dataclasses.replace(a, name="floor")
+    lines = V.report_markdown(res).splitlines()
+    assert "| class | spoken, pp | recall | largest | recall, floor | largest, floor |" in lines
+    row = {ln.split(" | ")[0]: ln for ln in lines if ln.startswith("| ")}
+    assert row[f"| {vmap.classes[1]}"].endswith("| 100.0 % | 100 % | 100.0 % |")
+    assert row[f"| {vmap.classes[0]}"] == f"| {vmap.classes[0]} |  |  | 0.0 % |  | 0.0 % |"
+    assert set(V.summary(res)["agreement"]) == {"pp", "floor"}  # the json keeps both
+
+
+def test_floor_agreement_finds_the_shape_the_truth_takes(vmap):
+    """Truth frames that are exactly one viseme's shape: the floor makes it the largest there;
+    a frame without landmarks is left out."""
+    from avalips.core.face68 import MOUTH
+
+    rng = np.random.default_rng(5)
+    C = vmap.n_classes
+    P = np.tile(rng.normal(0, 1, (1, 68, 2)), (C, 1, 1))
+    P[:, MOUTH] += rng.normal(0, 0.3, P[:, MOUTH].shape)  # each viseme moves the mouth its way
+    cls = np.array([0, 1, 1, 4, 10, 10, 10, 0])
+    shown = np.array([0, 1, 1, 4, 10, 10, 2, 0])  # the 7th frame takes FF's shape for aa
+    valid = np.ones(len(cls), bool)
+    valid[5] = False  # no landmarks: left out
+    item = SimpleNamespace(truth=P[shown], classes=cls, valid=valid)
+    a = V.floor_agreement("floor", [item], P, vmap)
+    assert a.frames == 5  # 5 valid speech frames
+    assert a.recall[0] == 1.0 and a.recall[3] == 1.0 and a.recall[9] == pytest.approx(1 / 2)
+    assert a.largest[1] == pytest.approx(2 / 5) and a.largest[2] == pytest.approx(1 / 5)
+    assert a.largest[0] == 0.0
 
 
 def test_activity_moves_by_the_ratio():

@@ -18,6 +18,9 @@ One report on how a model does for people, rooms and microphones it never traine
 - **viseme agreement** on speech frames (``argmax_{j≥1} α_j`` against the aligned class), per
   class recall, the confusion matrix and the share of speech frames each class is the
   largest of all 15 weights; on the s1 test split and speechocean762's held-out speakers.
+  Beside them the same for the s1 test split's *viseme floor* (:func:`floor_agreement`): the
+  weights that best fit the truth's own mouth, the most any model taught by the landmarks
+  alone can give each viseme.
 - **perturbation table**: the s1 test split played back through :mod:`avalips.training.augment`.
 - **contact sheet**: an artist's avatar (TalkingHead) on words that need each viseme.
 
@@ -311,6 +314,7 @@ class VoicesResult:
     wild_traces: dict = field(default_factory=dict, repr=False)
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    floor_agreement: Agreement | None = None  # the s1 test split's viseme floor (the truth's)
 
     def targets(self) -> list[Target]:
         return _targets(self)
@@ -606,6 +610,20 @@ def agreement(name: str, pairs: list, vmap) -> Agreement:
     return Agreement(name, tuple(vmap.classes), len(pairs), conf, largest / n if n else largest)
 
 
+def floor_agreement(name: str, items: list, P: np.ndarray, vmap) -> Agreement:
+    """The agreement of the viseme floor (``evaluate.viseme_floor``: per frame the convex mix
+    whose mouth points best fit the truth) on ``items`` (``EvalItem`` with landmarks): how
+    often the truth's own best weights make each viseme the largest. Frames without valid
+    landmarks are left out (counted as silence)."""
+    pairs = []
+    for it in items:
+        T = min(len(it.truth), len(it.classes))
+        valid = np.asarray(it.valid[:T], bool)
+        alpha = viseme_floor(np.where(valid[:, None, None], it.truth[:T], P[0]), P)
+        pairs.append((alpha, alpha, np.where(valid, it.classes[:T], 0)))
+    return agreement(name, pairs, vmap)
+
+
 # ---------------------------------------------------------------- contact sheet
 
 
@@ -845,6 +863,7 @@ def evaluate_voices(
         raw, post = animator(it.features, frame_rms(load_audio(it.source)))
         s1_pairs.append((raw, post, it.classes))
     agreements = [agreement("GRID s1 test split", s1_pairs, vmap)]
+    floor = floor_agreement("viseme floor, GRID s1 test split", [items[i] for i in ids], P, vmap)
 
     step(f"data/wild: {len(clips)} clips (dlib landmarks cached in {cache})")
     loud = ev.LoudnessBaseline().fit([items[i] for i in result.train_ids], P[0])
@@ -897,6 +916,7 @@ def evaluate_voices(
         wild_traces=traces,
         notes=notes,
         seconds=time.perf_counter() - t_start,
+        floor_agreement=floor,
     )
 
 
@@ -1131,7 +1151,11 @@ def report_markdown(res: VoicesResult, command: str = "") -> str:
         "'largest' the share of speech frames where the class is the largest of all 15 "
         "weights (sil included, after the silence gate); 'spoken' the share aligned to the "
         "class (one spoken on under 1 % of the frames reaches 1 % 'largest' only by false "
-        "alarms).",
+        "alarms). The last two columns are the s1 test split's viseme floor: per frame the "
+        "convex mix of the avatar's visemes whose mouth points best fit the truth, before any "
+        "model. A viseme the floor seldom makes the largest is one whose full-weight shape "
+        "the speaker's mouth does not take on this avatar: the landmarks teach a model to "
+        "keep it small.",
         "",
         "| split | utterances | speech frames | agreement |",
         "|---|---|---|---|",
@@ -1139,10 +1163,13 @@ def report_markdown(res: VoicesResult, command: str = "") -> str:
     for a in res.agreement:
         L.append(f"| {a.name} | {a.utterances} | {a.frames} | {_pct(a.agreement, 1)} |")
     if res.agreement:
+        fl = res.floor_agreement
         head = "| class |" + "".join(
             f" spoken, {a.name} | recall | largest |" for a in res.agreement
         )
-        L += ["", head, "|---|" + "---|---|---|" * len(res.agreement)]
+        head += " recall, floor | largest, floor |" if fl is not None else ""
+        cols = "---|---|---|" * len(res.agreement) + ("---|---|" if fl is not None else "")
+        L += ["", head, "|---|" + cols]
         for k, name in enumerate(res.agreement[0].classes):
             row = f"| {name} |"
             for a in res.agreement:
@@ -1151,6 +1178,8 @@ def report_markdown(res: VoicesResult, command: str = "") -> str:
                 else:
                     row += "  |  |"
                 row += f" {_pct(a.largest[k], 1)} |"
+            if fl is not None:
+                row += f" {_pct(fl.recall[k - 1]) if k else ''} | {_pct(fl.largest[k], 1)} |"
             L.append(row)
         L += ["", "![confusion matrices](voices_confusion.png)", ""]
     L += [
@@ -1263,7 +1292,7 @@ def summary(res: VoicesResult) -> dict:
                 "recall": dict(zip(a.classes[1:], map(float, a.recall), strict=True)),
                 "largest": dict(zip(a.classes, map(float, a.largest), strict=True)),
             }
-            for a in res.agreement
+            for a in res.agreement + ([res.floor_agreement] if res.floor_agreement else [])
         },
         "clean": res.clean,
         "perturbed": res.perturbed,
