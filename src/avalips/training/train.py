@@ -43,6 +43,7 @@ from avalips.core.streamnorm import parse as parse_stream_norm
 from avalips.core.timebase import FPS, HOP_MS, LOOKAHEAD_MS
 from avalips.network.checkpoint import ModelConfig, load_checkpoint, save_checkpoint
 from avalips.training.augment import Augmenter
+from avalips.training.average import WeightAverage
 from avalips.training.dataset import check_store, open_store, record_meta, record_source
 from avalips.training.derive import recipe_projection
 from avalips.training.targets import ALIGN_SUBSETS, NORMALISATIONS, make_targets, rest_mask
@@ -860,8 +861,6 @@ class Learner:
             prior = OpeningPrior(data.vmap.n_classes)
         average = None
         if cfg.ema_decay > 0:
-            from avalips.training.average import WeightAverage
-
             average = WeightAverage(net, AvalipsNet(model_cfg).to(device), cfg.ema_decay)
         return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior, average)
 
