@@ -19,8 +19,7 @@ One report on how a model does for people, rooms and microphones it never traine
   class recall, the confusion matrix and the share of speech frames each class is the
   largest of all 15 weights; on the s1 test split and speechocean762's held-out speakers.
   Beside them the same for the s1 test split's *viseme floor* (:func:`floor_agreement`): the
-  weights that best fit the truth's own mouth, the most any model taught by the landmarks
-  alone can give each viseme.
+  weights that best fit the truth's own mouth, where ``L_land`` alone pulls a model.
 - **perturbation table**: the s1 test split played back through :mod:`avalips.training.augment`.
 - **contact sheet**: an artist's avatar (TalkingHead) on words that need each viseme.
 
