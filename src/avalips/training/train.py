@@ -864,11 +864,9 @@ class Learner:
             average = WeightAverage(net, AvalipsNet(model_cfg).to(device), cfg.ema_decay)
         return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior, average)
 
-    def start_from(self, tensors: dict[str, np.ndarray]) -> None:
+    def start_from(self, tensors: dict[str, np.ndarray], where: str) -> None:
         """Load a checkpoint's weights (``--init-from``) into the net and its average."""
-        torch = require("torch", "train")
-        state = {k: torch.from_numpy(v.copy()) for k, v in tensors.items()}
-        self.net.load_state_dict(state, strict=False)  # batch norm's step counts stay 0
+        self.net.load_tensors(tensors, where)  # batch norm's step counts stay 0
         if self.average is not None:
             self.average.net.load_state_dict(self.net.state_dict())
 
@@ -1083,7 +1081,7 @@ def train(
         data = dataclasses.replace(data, mean=start.feature_mean, std=start.feature_std)
     learner = Learner.build(cfg, data, world, local_rank)
     if start is not None and not resume:
-        learner.start_from(start.tensors)
+        learner.start_from(start.tensors, f"--init-from={cfg.init_from}")
     augmenter = build_augmenter(cfg, data, run_dir, progress and rank == 0)
     train_u = data.train_u + (augmenter.extra if augmenter is not None else [])
     # Several corpora (or set weights): draws by source weight and speaker, with replacement;
