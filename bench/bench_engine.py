@@ -2,14 +2,15 @@
 
 One thread everywhere (OMP/OpenBLAS/MKL threads 1, torch.set_num_threads(1), onnxruntime
 intra/inter-op 1), batch 1, a DESIGN-size model (4 conv layers × 256 channels, LSTM 256,
-15 classes; random weights: the arithmetic does not depend on their values), on the features
-of 60 s of real speech (../shared/data/speech/speech_long.flac, repeated if shorter).
+15 classes; random weights: the arithmetic does not depend on their values), or ``--model``'s
+trained one, on the features of 60 s of real speech (../shared/data/speech/speech_long.flac,
+repeated if shorter).
 
 Prints per-frame streaming compute (median and p99 over every frame of the 60 s) and the
 offline real-time factor (60 s of audio / compute time of the whole pass) for each.
 Features are computed once beforehand; their cost is bench_audio's.
 
-    .venv/bin/python bench/bench_engine.py [--repeats R] [--no-onnx]
+    .venv/bin/python bench/bench_engine.py [--repeats R] [--no-onnx] [--model NAME|DIR]
 """
 
 from __future__ import annotations
@@ -81,11 +82,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5, help="offline passes (best is kept)")
     ap.add_argument("--no-onnx", action="store_true", help="skip onnxruntime")
+    ap.add_argument("--model", help="a model name or folder (default: DESIGN size, random)")
     args = ap.parse_args()
 
     import torch
 
-    from avalips.network.checkpoint import ModelConfig, save_checkpoint, tiny_random
+    from avalips.network.checkpoint import (
+        ModelConfig,
+        load_checkpoint,
+        save_checkpoint,
+        tiny_random,
+    )
     from avalips.network.engine import Engine
     from avalips.network.model import AvalipsNet
 
@@ -94,19 +101,25 @@ def main() -> None:
     feats = _speech_features(SECONDS)
     n_frames = len(feats)
     tmp = Path(tempfile.mkdtemp(prefix="avalips-bench-"))
-    net = AvalipsNet(ModelConfig()).eval()
-    ckpt = save_checkpoint(
-        tmp / "design",
-        net.cfg,
-        net.state_tensors(),
-        viseme_map=tiny_random().viseme_map,
-        feature_mean=feats.mean(0),
-        feature_std=feats.std(0) + 1e-3,
-    )
+    if args.model:
+        ckpt = load_checkpoint(args.model)
+        net = AvalipsNet(ckpt.config).load_tensors(ckpt.tensors, args.model)
+        label = f"{args.model}, sha256 {ckpt.sha256[:12]}"
+    else:
+        net = AvalipsNet(ModelConfig()).eval()
+        ckpt = save_checkpoint(
+            tmp / "design",
+            net.cfg,
+            net.state_tensors(),
+            viseme_map=tiny_random().viseme_map,
+            feature_mean=feats.mean(0),
+            feature_std=feats.std(0) + 1e-3,
+        )
+        label = "DESIGN size, random weights"
     load = os.getloadavg()[0]
     print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f} (other jobs inflate p99)")
     print(
-        f"model: DESIGN size ({sum(v.size for v in ckpt.tensors.values()) / 1e6:.2f} M "
+        f"model: {label} ({sum(v.size for v in ckpt.tensors.values()) / 1e6:.2f} M "
         f"weights), {n_frames} frames = {SECONDS:.0f} s of speech, 1 thread, batch 1"
     )
 
