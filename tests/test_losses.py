@@ -11,6 +11,7 @@ from avalips.training.losses import (  # noqa: E402
     OpeningPrior,
     ProjectionLayer,
     g,
+    label_margin_loss,
     label_xent_loss,
     land_loss,
     phone_loss,
@@ -270,6 +271,34 @@ def test_label_xent_is_the_aligned_share_s_cross_entropy_by_hand():
     assert design.item() == pytest.approx(0.64, abs=1e-9)
     both = reg_prior_loss(alpha, logp, mask, on, classes, opening, "xent", video_xent=0.5)
     assert both.item() == pytest.approx(0.64 + 0.5 * want, abs=1e-9)
+
+
+def test_label_margin_loss_is_the_hinge_on_the_largest_rival_share():
+    # Frame 0, aligned to class 2: shares .8 / .2, own log .1 against the rival's log .4, so
+    # 1 − (log .1 − log .4) = 1 + log 4. Frame 1, class 2: own .5 against .3 leads by log 5/3
+    # < 1: 1 − log 5/3. Frame 2, silence: 1 − α_0 = .4.
+    alpha = torch.tensor([[[0.5, 0.4, 0.1], [0.2, 0.3, 0.5], [0.6, 0.2, 0.2]]], dtype=torch.float64)
+    classes, mask = torch.tensor([[2, 2, 0]]), torch.tensor([[True, True, True]])
+    want = (1 + math.log(4) + 1 - math.log(5 / 3) + 0.4) / 3
+    assert label_margin_loss(alpha, classes, mask, 1.0).item() == pytest.approx(want, abs=1e-9)
+    # With margin .5, frame 1 already leads by log 5/3 = .51: no term there.
+    want_half = (0.5 + math.log(4) + 0.0 + 0.4) / 3
+    assert label_margin_loss(alpha, classes, mask, 0.5).item() == pytest.approx(want_half, abs=1e-9)
+    # Its gradient reaches only the aligned class and its rival: with a third class far below,
+    # that class's logit gets none; the hinge's slope is ±1 on the two log shares.
+    z = torch.tensor([[[0.0, 1.0, 0.5, -3.0]]], dtype=torch.float64, requires_grad=True)
+    loss = label_margin_loss(torch.softmax(z, -1), torch.tensor([[2]]), torch.tensor([[True]]), 1.0)
+    loss.backward()
+    assert loss.item() == pytest.approx(1.5, abs=1e-9)
+    assert z.grad[0, 0].tolist() == pytest.approx([0.0, 1.0, -1.0, 0.0], abs=1e-9)
+    # In reg_prior_loss on frames with landmarks, video_margin swaps it for the cross-entropy.
+    logp = torch.tensor([[[0.2, 0.6, 0.2]] * 3], dtype=torch.float64).log()
+    on, opening = torch.tensor([[True, True, True]]), torch.tensor([0.05, 0.8, 0.3])
+    design = reg_prior_loss(alpha, logp, mask, on, classes, opening, labels="xent").item()
+    both = reg_prior_loss(
+        alpha, logp, mask, on, classes, opening, "xent", video_xent=2.0, video_margin=1.0
+    )
+    assert both.item() == pytest.approx(design + 2.0 * want, abs=1e-9)
 
 
 def test_label_xent_still_pulls_a_viseme_with_a_tiny_share_where_the_linear_term_does_not():

@@ -69,6 +69,10 @@ def test_overrides_parse_types_and_refuse_unknown():
     assert T.parse_overrides(["--reg-form=label", "--reg-audio-scale=4"]).reg_audio_scale == 4.0
     with pytest.raises(AvalipsError, match="--reg-video-xent applies to --reg-form=xent, not"):
         T.parse_overrides(["--reg-form=prior", "--reg-video-xent=1"])
+    with pytest.raises(AvalipsError, match="--reg-video-margin=-0.5: must be 0 or more"):
+        T.parse_overrides(["--reg-form=xent", "--reg-video-xent=1", "--reg-video-margin=-0.5"])
+    with pytest.raises(AvalipsError, match="--reg-video-margin needs --reg-video-xent > 0"):
+        T.parse_overrides(["--reg-form=xent", "--reg-video-margin=0.5"])
     with pytest.raises(AvalipsError, match="--init-seed=-2: must be -1"):
         T.parse_overrides(["--init-seed=-2"])
 

@@ -118,7 +118,7 @@ def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0, audio_scal
 
 def reg_prior_loss(
     alpha, logp, mask, valid, classes, opening, labels: bool | str = False,
-    audio_scale: float = 1.0, video_xent: float = 0.0,
+    audio_scale: float = 1.0, video_xent: float = 0.0, video_margin: float = 0.0,
 ):  # fmt: skip
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
@@ -137,7 +137,8 @@ def reg_prior_loss(
 
     ``audio_scale`` multiplies the term on the frames without landmarks, where no ``L_land``
     competes with it; ``video_xent`` adds that weight of :func:`label_xent_loss` to DESIGN's
-    form on the frames with landmarks."""
+    form on the frames with landmarks, or of :func:`label_margin_loss` with ``video_margin``
+    > 0."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
@@ -151,7 +152,9 @@ def reg_prior_loss(
         shape = _shape_frames(alpha, logp)
     elsewhere = audio_scale * (shape + gap)
     on_video = _reg_frames(alpha, logp)
-    if video_xent:
+    if video_xent and video_margin > 0:
+        on_video = on_video + video_xent * _label_margin_frames(alpha, classes, video_margin)
+    elif video_xent:
         on_video = on_video + video_xent * _label_xent_frames(alpha, classes)
     return _utterance_mean(torch.where(valid, on_video, elsewhere), mask)
 
@@ -177,6 +180,29 @@ def _label_xent_frames(alpha, classes):
     log_share = log_rest - torch.logsumexp(log_rest, dim=-1, keepdim=True)
     xent = -log_share.gather(-1, (y - 1).clamp_min(0)[..., None])[..., 0]
     return torch.where(y == 0, 1.0 - alpha[..., 0], xent)
+
+
+def label_margin_loss(alpha, classes, mask, margin: float):
+    """The aligned viseme as a hinge on the shares of the non-silent weights: on speech frames
+    ``max(0, margin − (log ᾱ_y − max_{k≠y} log ᾱ_k))`` (Crammer and Singer's multi-class
+    hinge, ``ᾱ`` as :func:`label_xent_loss`'s), ``1 − α_0`` on frames aligned to silence.
+
+    It is zero once the aligned viseme's share leads every other's by the factor
+    ``exp(margin)``: it asks for the largest non-silent weight, which is what viseme agreement
+    and recall count, and leaves the blend under it to ``L_land``. The cross-entropy keeps
+    pulling towards a one-hot share, against the landmarks' mix, on every frame."""
+    return _utterance_mean(_label_margin_frames(alpha, classes, margin), mask)
+
+
+def _label_margin_frames(alpha, classes, margin):
+    tiny = torch.finfo(alpha.dtype).tiny
+    y = classes.long().clamp(0, alpha.shape[-1] - 1)
+    log_rest = torch.log(alpha[..., 1:].clamp_min(tiny))
+    at = (y - 1).clamp_min(0)[..., None]
+    own = log_rest.gather(-1, at)[..., 0]
+    rival = log_rest.scatter(-1, at, float("-inf")).amax(dim=-1)
+    hinge = torch.relu(margin - (own - rival))
+    return torch.where(y == 0, 1.0 - alpha[..., 0], hinge)
 
 
 class OpeningPrior:
@@ -227,6 +253,7 @@ def total_loss(
     opening: torch.Tensor | None = None,
     audio_scale: float = 1.0,
     video_xent: float = 0.0,
+    video_margin: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
@@ -236,7 +263,8 @@ def total_loss(
     ``"label"`` (the same with the aligned classes on frames without landmarks) or ``"xent"``
     (the same with :func:`label_xent_loss`).
     ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others);
-    ``video_xent`` (``"xent"``) adds the label cross-entropy on frames with landmarks.
+    ``video_xent`` (``"xent"``) adds the label cross-entropy on frames with landmarks (its
+    hinge, :func:`label_margin_loss`, with ``video_margin`` > 0).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -253,7 +281,7 @@ def total_loss(
             labels = {"prior": False, "label": True, "xent": "xent"}[reg_form]
             reg = reg_prior_loss(
                 alpha, logp, mask, valid, classes, opening, labels=labels,
-                audio_scale=audio_scale, video_xent=video_xent,
+                audio_scale=audio_scale, video_xent=video_xent, video_margin=video_margin,
             )  # fmt: skip
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)

@@ -103,6 +103,10 @@ class TrainConfig:
     # added to DESIGN's form there with this weight (× lambda2; 0: none): the 2-D landmarks
     # cannot see rounding, so they leave O, U and CH to it
     reg_video_xent: float = 0.0
+    # with --reg-video-xent, that term as a hinge instead (losses.label_margin_loss): zero once
+    # the aligned viseme's share of the non-silent weights leads every other's by this log-ratio,
+    # so it asks only for the largest weight and leaves the blend to L_land (0: the cross-entropy)
+    reg_video_margin: float = 0.0
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -340,6 +344,10 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-video-xent={cfg.reg_video_xent}: must be 0 or more")
     if cfg.reg_video_xent != 0.0 and cfg.reg_form != "xent":
         raise AvalipsError(f"--reg-video-xent applies to --reg-form=xent, not {cfg.reg_form}")
+    if not cfg.reg_video_margin >= 0.0:
+        raise AvalipsError(f"--reg-video-margin={cfg.reg_video_margin}: must be 0 or more")
+    if cfg.reg_video_margin != 0.0 and cfg.reg_video_xent == 0.0:
+        raise AvalipsError("--reg-video-margin needs --reg-video-xent > 0 (the term's weight)")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
     if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in SCALED_FORMS:
@@ -924,7 +932,7 @@ class Learner:
             alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
             lambda2=self.lam[1], iod=self.iod, reg_form=cfg.reg_form,
             reg_full_share=cfg.reg_full_share, opening=opening, audio_scale=cfg.reg_audio_scale,
-            video_xent=cfg.reg_video_xent,
+            video_xent=cfg.reg_video_xent, video_margin=cfg.reg_video_margin,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
