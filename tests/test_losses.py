@@ -299,6 +299,11 @@ def test_label_margin_loss_is_the_hinge_on_the_largest_rival_share():
         alpha, logp, mask, on, classes, opening, "xent", video_xent=2.0, video_margin=1.0
     )
     assert both.item() == pytest.approx(design + 2.0 * want, abs=1e-9)
+    # audio_margin swaps it in on the frames without landmarks, beside the opening gap
+    # |Σ_{k≥1} α_k − o_y|: |.5 − .3|, |.8 − .3| and |.4 − .05| for the classes 2, 2, 0.
+    off = torch.tensor([[False, False, False]])
+    audio = reg_prior_loss(alpha, logp, mask, off, classes, opening, "xent", audio_margin=1.0)
+    assert audio.item() == pytest.approx(want + (0.2 + 0.5 + 0.35) / 3, abs=1e-6)
 
 
 def test_label_xent_still_pulls_a_viseme_with_a_tiny_share_where_the_linear_term_does_not():

@@ -119,6 +119,7 @@ def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0, audio_scal
 def reg_prior_loss(
     alpha, logp, mask, valid, classes, opening, labels: bool | str = False,
     audio_scale: float = 1.0, video_xent: float = 0.0, video_margin: float = 0.0,
+    audio_margin: float = 0.0,
 ):  # fmt: skip
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
@@ -138,12 +139,14 @@ def reg_prior_loss(
     ``audio_scale`` multiplies the term on the frames without landmarks, where no ``L_land``
     competes with it; ``video_xent`` adds that weight of :func:`label_xent_loss` to DESIGN's
     form on the frames with landmarks, or of :func:`label_margin_loss` with ``video_margin``
-    > 0."""
+    > 0; ``audio_margin`` > 0 puts that hinge in place of the cross-entropy on the others."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
     gap = torch.where(known, (rest - torch.nan_to_num(want)).abs(), torch.zeros_like(rest))
-    if labels == "xent":
+    if labels == "xent" and audio_margin > 0:
+        shape = _label_margin_frames(alpha, classes, audio_margin)
+    elif labels == "xent":
         shape = _label_xent_frames(alpha, classes)
     elif labels:
         y = classes.long().clamp(0, alpha.shape[-1] - 1)
@@ -254,6 +257,7 @@ def total_loss(
     audio_scale: float = 1.0,
     video_xent: float = 0.0,
     video_margin: float = 0.0,
+    audio_margin: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
@@ -264,7 +268,8 @@ def total_loss(
     (the same with :func:`label_xent_loss`).
     ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others);
     ``video_xent`` (``"xent"``) adds the label cross-entropy on frames with landmarks (its
-    hinge, :func:`label_margin_loss`, with ``video_margin`` > 0).
+    hinge, :func:`label_margin_loss`, with ``video_margin`` > 0; on the frames without
+    landmarks with ``audio_margin`` > 0).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -282,6 +287,7 @@ def total_loss(
             reg = reg_prior_loss(
                 alpha, logp, mask, valid, classes, opening, labels=labels,
                 audio_scale=audio_scale, video_xent=video_xent, video_margin=video_margin,
+                audio_margin=audio_margin,
             )  # fmt: skip
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)

@@ -107,6 +107,9 @@ class TrainConfig:
     # the aligned viseme's share of the non-silent weights leads every other's by this log-ratio,
     # so it asks only for the largest weight and leaves the blend to L_land (0: the cross-entropy)
     reg_video_margin: float = 0.0
+    # with --reg-form=xent, the same hinge in place of the cross-entropy on frames without
+    # landmarks (0: the cross-entropy)
+    reg_audio_margin: float = 0.0
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -348,6 +351,10 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-video-margin={cfg.reg_video_margin}: must be 0 or more")
     if cfg.reg_video_margin != 0.0 and cfg.reg_video_xent == 0.0:
         raise AvalipsError("--reg-video-margin needs --reg-video-xent > 0 (the term's weight)")
+    if not cfg.reg_audio_margin >= 0.0:
+        raise AvalipsError(f"--reg-audio-margin={cfg.reg_audio_margin}: must be 0 or more")
+    if cfg.reg_audio_margin != 0.0 and cfg.reg_form != "xent":
+        raise AvalipsError(f"--reg-audio-margin applies to --reg-form=xent, not {cfg.reg_form}")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
     if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in SCALED_FORMS:
@@ -933,6 +940,7 @@ class Learner:
             lambda2=self.lam[1], iod=self.iod, reg_form=cfg.reg_form,
             reg_full_share=cfg.reg_full_share, opening=opening, audio_scale=cfg.reg_audio_scale,
             video_xent=cfg.reg_video_xent, video_margin=cfg.reg_video_margin,
+            audio_margin=cfg.reg_audio_margin,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
