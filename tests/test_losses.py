@@ -284,6 +284,10 @@ def test_label_margin_loss_is_the_hinge_on_the_largest_rival_share():
     # With margin .5, frame 1 already leads by log 5/3 = .51: no term there.
     want_half = (0.5 + math.log(4) + 0.0 + 0.4) / 3
     assert label_margin_loss(alpha, classes, mask, 0.5).item() == pytest.approx(want_half, abs=1e-9)
+    # with_sil: α_0 is a rival on speech frames too: frame 0's rival is then sil's .5.
+    want_sil = (1 + math.log(5) + 1 - math.log(5 / 3) + 0.4) / 3
+    got_sil = label_margin_loss(alpha, classes, mask, 1.0, with_sil=True).item()
+    assert got_sil == pytest.approx(want_sil, abs=1e-9)
     # Its gradient reaches only the aligned class and its rival: with a third class far below,
     # that class's logit gets none; the hinge's slope is ±1 on the two log shares.
     z = torch.tensor([[[0.0, 1.0, 0.5, -3.0]]], dtype=torch.float64, requires_grad=True)

@@ -75,6 +75,8 @@ def test_overrides_parse_types_and_refuse_unknown():
         T.parse_overrides(["--reg-form=xent", "--reg-video-margin=0.5"])
     with pytest.raises(AvalipsError, match="--reg-audio-margin applies to --reg-form=xent, not"):
         T.parse_overrides(["--reg-form=prior", "--reg-audio-margin=0.5"])
+    with pytest.raises(AvalipsError, match="--reg-audio-margin-sil needs --reg-audio-margin > 0"):
+        T.parse_overrides(["--reg-form=xent", "--reg-audio-margin-sil"])
     with pytest.raises(AvalipsError, match="--init-seed=-2: must be -1"):
         T.parse_overrides(["--init-seed=-2"])
 

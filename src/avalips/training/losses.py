@@ -119,7 +119,7 @@ def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0, audio_scal
 def reg_prior_loss(
     alpha, logp, mask, valid, classes, opening, labels: bool | str = False,
     audio_scale: float = 1.0, video_xent: float = 0.0, video_margin: float = 0.0,
-    audio_margin: float = 0.0,
+    audio_margin: float = 0.0, audio_margin_sil: bool = False,
 ):  # fmt: skip
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
@@ -139,13 +139,14 @@ def reg_prior_loss(
     ``audio_scale`` multiplies the term on the frames without landmarks, where no ``L_land``
     competes with it; ``video_xent`` adds that weight of :func:`label_xent_loss` to DESIGN's
     form on the frames with landmarks, or of :func:`label_margin_loss` with ``video_margin``
-    > 0; ``audio_margin`` > 0 puts that hinge in place of the cross-entropy on the others."""
+    > 0; ``audio_margin`` > 0 puts that hinge in place of the cross-entropy on the others
+    (with ``α_0`` among its rivals if ``audio_margin_sil``)."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
     gap = torch.where(known, (rest - torch.nan_to_num(want)).abs(), torch.zeros_like(rest))
     if labels == "xent" and audio_margin > 0:
-        shape = _label_margin_frames(alpha, classes, audio_margin)
+        shape = _label_margin_frames(alpha, classes, audio_margin, audio_margin_sil)
     elif labels == "xent":
         shape = _label_xent_frames(alpha, classes)
     elif labels:
@@ -185,7 +186,7 @@ def _label_xent_frames(alpha, classes):
     return torch.where(y == 0, 1.0 - alpha[..., 0], xent)
 
 
-def label_margin_loss(alpha, classes, mask, margin: float):
+def label_margin_loss(alpha, classes, mask, margin: float, with_sil: bool = False):
     """The aligned viseme as a hinge on the shares of the non-silent weights: on speech frames
     ``max(0, margin − (log ᾱ_y − max_{k≠y} log ᾱ_k))`` (Crammer and Singer's multi-class
     hinge, ``ᾱ`` as :func:`label_xent_loss`'s), ``1 − α_0`` on frames aligned to silence.
@@ -193,17 +194,21 @@ def label_margin_loss(alpha, classes, mask, margin: float):
     It is zero once the aligned viseme's share leads every other's by the factor
     ``exp(margin)``: it asks for the largest non-silent weight, which is what viseme agreement
     and recall count, and leaves the blend under it to ``L_land``. The cross-entropy keeps
-    pulling towards a one-hot share, against the landmarks' mix, on every frame."""
-    return _utterance_mean(_label_margin_frames(alpha, classes, margin), mask)
+    pulling towards a one-hot share, against the landmarks' mix, on every frame.
+
+    ``with_sil``: ``α_0`` is a rival too on speech frames, so the aligned viseme must lead all
+    the weights (the 'largest' of ``avalips eval --voices``), not only the non-silent ones."""
+    return _utterance_mean(_label_margin_frames(alpha, classes, margin, with_sil), mask)
 
 
-def _label_margin_frames(alpha, classes, margin):
+def _label_margin_frames(alpha, classes, margin, with_sil: bool = False):
     tiny = torch.finfo(alpha.dtype).tiny
     y = classes.long().clamp(0, alpha.shape[-1] - 1)
-    log_rest = torch.log(alpha[..., 1:].clamp_min(tiny))
-    at = (y - 1).clamp_min(0)[..., None]
-    own = log_rest.gather(-1, at)[..., 0]
-    rival = log_rest.scatter(-1, at, float("-inf")).amax(dim=-1)
+    skip = 0 if with_sil else 1  # log-share differences are log-weight differences
+    log_w = torch.log(alpha[..., skip:].clamp_min(tiny))
+    at = (y - skip).clamp_min(0)[..., None]
+    own = log_w.gather(-1, at)[..., 0]
+    rival = log_w.scatter(-1, at, float("-inf")).amax(dim=-1)
     hinge = torch.relu(margin - (own - rival))
     return torch.where(y == 0, 1.0 - alpha[..., 0], hinge)
 
@@ -258,6 +263,7 @@ def total_loss(
     video_xent: float = 0.0,
     video_margin: float = 0.0,
     audio_margin: float = 0.0,
+    audio_margin_sil: bool = False,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
@@ -269,7 +275,7 @@ def total_loss(
     ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others);
     ``video_xent`` (``"xent"``) adds the label cross-entropy on frames with landmarks (its
     hinge, :func:`label_margin_loss`, with ``video_margin`` > 0; on the frames without
-    landmarks with ``audio_margin`` > 0).
+    landmarks with ``audio_margin`` > 0, ``α_0`` a rival there too with ``audio_margin_sil``).
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -287,7 +293,7 @@ def total_loss(
             reg = reg_prior_loss(
                 alpha, logp, mask, valid, classes, opening, labels=labels,
                 audio_scale=audio_scale, video_xent=video_xent, video_margin=video_margin,
-                audio_margin=audio_margin,
+                audio_margin=audio_margin, audio_margin_sil=audio_margin_sil,
             )  # fmt: skip
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)

@@ -110,6 +110,9 @@ class TrainConfig:
     # with --reg-form=xent, the same hinge in place of the cross-entropy on frames without
     # landmarks (0: the cross-entropy)
     reg_audio_margin: float = 0.0
+    # with --reg-audio-margin, the silence weight is a rival too on speech frames: the aligned
+    # viseme must lead all the weights there (what "largest" counts), not only the non-silent
+    reg_audio_margin_sil: bool = False
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -355,6 +358,8 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-audio-margin={cfg.reg_audio_margin}: must be 0 or more")
     if cfg.reg_audio_margin != 0.0 and cfg.reg_form != "xent":
         raise AvalipsError(f"--reg-audio-margin applies to --reg-form=xent, not {cfg.reg_form}")
+    if cfg.reg_audio_margin_sil and cfg.reg_audio_margin == 0.0:
+        raise AvalipsError("--reg-audio-margin-sil needs --reg-audio-margin > 0")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
     if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in SCALED_FORMS:
@@ -940,7 +945,7 @@ class Learner:
             lambda2=self.lam[1], iod=self.iod, reg_form=cfg.reg_form,
             reg_full_share=cfg.reg_full_share, opening=opening, audio_scale=cfg.reg_audio_scale,
             video_xent=cfg.reg_video_xent, video_margin=cfg.reg_video_margin,
-            audio_margin=cfg.reg_audio_margin,
+            audio_margin=cfg.reg_audio_margin, audio_margin_sil=cfg.reg_audio_margin_sil,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
