@@ -367,6 +367,8 @@ def test_total_loss_weights_the_parts():
     )
     want = land.item() + 0.5 * ph.item() + 2 * reg_shape_loss(alpha, logp, mask).item()
     assert shaped.item() == pytest.approx(want)
+    with pytest.raises(TypeError, match=r"unknown L_reg options \['video_xnet'\]"):
+        total_loss(alpha, logp, target, valid, classes, mask, P, reg_form="xent", video_xnet=1)
     # Without the phoneme head the loss is L_land alone.
     total, parts = total_loss(alpha, None, target, valid, classes, mask, P)
     assert total.item() == pytest.approx(3.0625)

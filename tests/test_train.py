@@ -81,6 +81,18 @@ def test_overrides_parse_types_and_refuse_unknown():
         T.parse_overrides(["--init-seed=-2"])
 
 
+def test_every_l_reg_option_total_loss_passes_on_is_a_train_flag_and_a_loss_keyword():
+    """Learner.losses reads each of losses.PRIOR_OPTIONS from TrainConfig's reg_<name>."""
+    import inspect
+
+    from avalips.training.losses import PRIOR_OPTIONS, reg_prior_loss
+
+    keywords = inspect.signature(reg_prior_loss).parameters
+    fields = {f.name for f in dataclasses.fields(T.TrainConfig)}
+    assert PRIOR_OPTIONS and all(name in keywords for name in PRIOR_OPTIONS)
+    assert all(f"reg_{name}" in fields for name in PRIOR_OPTIONS)
+
+
 def test_train_help_lists_every_option_with_its_type_default_and_comment(capsys):
     """The options are built from TrainConfig's fields: each one is in `avalips train --help`
     with its type, its default and its source comment; `avalips --help` does not load them."""

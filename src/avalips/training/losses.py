@@ -244,6 +244,10 @@ class OpeningPrior:
         self.opening = state["opening"].clone().float()
 
 
+# reg_prior_loss's options: total_loss passes them on, and TrainConfig's reg_<name> set them
+PRIOR_OPTIONS = ("audio_scale", "video_xent", "video_margin", "audio_margin", "audio_margin_sil")
+
+
 def total_loss(
     alpha: torch.Tensor,
     logp: torch.Tensor | None,
@@ -259,11 +263,7 @@ def total_loss(
     reg_form: str = "full",
     reg_full_share: float = 0.0,
     opening: torch.Tensor | None = None,
-    audio_scale: float = 1.0,
-    video_xent: float = 0.0,
-    video_margin: float = 0.0,
-    audio_margin: float = 0.0,
-    audio_margin_sil: bool = False,
+    **options,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
 
@@ -272,14 +272,15 @@ def total_loss(
     ``"prior"`` (:func:`reg_prior_loss`, with ``opening``, an :class:`OpeningPrior`'s) or
     ``"label"`` (the same with the aligned classes on frames without landmarks) or ``"xent"``
     (the same with :func:`label_xent_loss`).
-    ``audio_scale`` weighs those forms' term on frames without landmarks (1: as the others);
-    ``video_xent`` (``"xent"``) adds the label cross-entropy on frames with landmarks (its
-    hinge, :func:`label_margin_loss`, with ``video_margin`` > 0; on the frames without
-    landmarks with ``audio_margin`` > 0, ``α_0`` a rival there too with ``audio_margin_sil``).
+    ``options`` are :func:`reg_prior_loss`'s (:data:`PRIOR_OPTIONS`, each ``avalips train``'s
+    ``--reg-<name>``); ``audio_scale`` weighs ``"mixed"``'s term on frames without landmarks too.
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
     """
+    unknown = sorted(set(options) - set(PRIOR_OPTIONS))
+    if unknown:
+        raise TypeError(f"total_loss: unknown L_reg options {unknown}")
     valid = valid & mask
     land = land_loss(alpha, target, valid, P, iod)
     parts = {"land": land.detach()}
@@ -287,14 +288,11 @@ def total_loss(
     if logp is not None:
         ph = phone_loss(logp, classes, mask)
         if reg_form == "mixed":
-            reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share, audio_scale)
+            scale = options.get("audio_scale", 1.0)
+            reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share, scale)
         elif reg_form in ("prior", "label", "xent"):
             labels = {"prior": False, "label": True, "xent": "xent"}[reg_form]
-            reg = reg_prior_loss(
-                alpha, logp, mask, valid, classes, opening, labels=labels,
-                audio_scale=audio_scale, video_xent=video_xent, video_margin=video_margin,
-                audio_margin=audio_margin, audio_margin_sil=audio_margin_sil,
-            )  # fmt: skip
+            reg = reg_prior_loss(alpha, logp, mask, valid, classes, opening, labels, **options)
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg

@@ -928,7 +928,7 @@ class Learner:
     def losses(self, items: list[Utterance], data: TrainData, cfg: TrainConfig):
         """The training forward pass on a batch: ``(loss, its parts, real frames)``; ``cfg``
         gives L_reg's form and its options."""
-        from avalips.training.losses import total_loss
+        from avalips.training.losses import PRIOR_OPTIONS, total_loss
 
         x, tgt, valid, cls, mask = (
             a.to(self.device) for a in pad_batch(items, data.mean, data.std)
@@ -940,12 +940,11 @@ class Learner:
         if self.prior is not None:
             self.prior.update(alpha, cls, valid & mask)
             opening = self.prior.opening.to(alpha.device)
+        options = {name: getattr(cfg, f"reg_{name}") for name in PRIOR_OPTIONS}
         loss, parts = total_loss(
             alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
             lambda2=self.lam[1], iod=self.iod, reg_form=cfg.reg_form,
-            reg_full_share=cfg.reg_full_share, opening=opening, audio_scale=cfg.reg_audio_scale,
-            video_xent=cfg.reg_video_xent, video_margin=cfg.reg_video_margin,
-            audio_margin=cfg.reg_audio_margin, audio_margin_sil=cfg.reg_audio_margin_sil,
+            reg_full_share=cfg.reg_full_share, opening=opening, **options,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
