@@ -288,6 +288,21 @@ def test_label_margin_loss_is_the_hinge_on_the_largest_rival_share():
     want_sil = (1 + math.log(5) + 1 - math.log(5 / 3) + 0.4) / 3
     got_sil = label_margin_loss(alpha, classes, mask, 1.0, with_sil=True).item()
     assert got_sil == pytest.approx(want_sil, abs=1e-9)
+    # sil_share scales the margin against α_0 alone. α = (.6, .1, .3), class 2: the viseme
+    # rival .1 is log 3 > 1 behind (no term); against sil's .6 the own .3 is log 2 behind, so
+    # the hinge is share × 1 + log 2 at shares 1, .5 and 0.
+    one = torch.tensor([[[0.6, 0.1, 0.3]]], dtype=torch.float64)
+    two, yes = torch.tensor([[2]]), torch.tensor([[True]])
+    for share in (1.0, 0.5, 0.0):
+        got = label_margin_loss(one, two, yes, 1.0, with_sil=True, sil_share=share).item()
+        assert got == pytest.approx(share + math.log(2), abs=1e-9)
+    assert label_margin_loss(one, two, yes, 1.0, sil_share=0.0).item() == 0.0  # sil no rival
+    # reg_prior_loss passes it on, on frames without landmarks (no opening known: no gap).
+    apart = reg_prior_loss(
+        one, one.log(), yes, ~yes, two, torch.full((3,), NAN), "xent", audio_margin=1.0,
+        audio_margin_sil=True, audio_sil_share=0.0,
+    )  # fmt: skip
+    assert apart.item() == pytest.approx(math.log(2), abs=1e-9)
     # Its gradient reaches only the aligned class and its rival: with a third class far below,
     # that class's logit gets none; the hinge's slope is ±1 on the two log shares.
     z = torch.tensor([[[0.0, 1.0, 0.5, -3.0]]], dtype=torch.float64, requires_grad=True)

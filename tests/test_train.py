@@ -77,6 +77,12 @@ def test_overrides_parse_types_and_refuse_unknown():
         T.parse_overrides(["--reg-form=prior", "--reg-audio-margin=0.5"])
     with pytest.raises(AvalipsError, match="--reg-audio-margin-sil needs --reg-audio-margin > 0"):
         T.parse_overrides(["--reg-form=xent", "--reg-audio-margin-sil"])
+    sil = ["--reg-form=xent", "--reg-audio-margin=0.5", "--reg-audio-margin-sil"]
+    with pytest.raises(AvalipsError, match=r"--reg-audio-sil-share=1.5: must be in \[0, 1\]"):
+        T.parse_overrides([*sil, "--reg-audio-sil-share=1.5"])
+    with pytest.raises(AvalipsError, match="--reg-audio-sil-share needs --reg-audio-margin-sil"):
+        T.parse_overrides([*sil[:2], "--reg-audio-sil-share=0.5"])
+    assert T.parse_overrides([*sil, "--reg-audio-sil-share=0"]).reg_audio_sil_share == 0.0
     with pytest.raises(AvalipsError, match="--init-seed=-2: must be -1"):
         T.parse_overrides(["--init-seed=-2"])
 

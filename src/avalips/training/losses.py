@@ -119,7 +119,7 @@ def reg_mixed_loss(alpha, logp, mask, valid, full_share: float = 0.0, audio_scal
 def reg_prior_loss(
     alpha, logp, mask, valid, classes, opening, labels: bool | str = False,
     audio_scale: float = 1.0, video_xent: float = 0.0, video_margin: float = 0.0,
-    audio_margin: float = 0.0, audio_margin_sil: bool = False,
+    audio_margin: float = 0.0, audio_margin_sil: bool = False, audio_sil_share: float = 1.0,
 ):  # fmt: skip
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
@@ -140,13 +140,16 @@ def reg_prior_loss(
     competes with it; ``video_xent`` adds that weight of :func:`label_xent_loss` to DESIGN's
     form on the frames with landmarks, or of :func:`label_margin_loss` with ``video_margin``
     > 0; ``audio_margin`` > 0 puts that hinge in place of the cross-entropy on the others
-    (with ``α_0`` among its rivals if ``audio_margin_sil``)."""
+    (with ``α_0`` among its rivals if ``audio_margin_sil``, at ``audio_sil_share`` of the
+    margin)."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
     gap = torch.where(known, (rest - torch.nan_to_num(want)).abs(), torch.zeros_like(rest))
     if labels == "xent" and audio_margin > 0:
-        shape = _label_margin_frames(alpha, classes, audio_margin, audio_margin_sil)
+        shape = _label_margin_frames(
+            alpha, classes, audio_margin, audio_margin_sil, audio_sil_share
+        )
     elif labels == "xent":
         shape = _label_xent_frames(alpha, classes)
     elif labels:
@@ -186,7 +189,9 @@ def _label_xent_frames(alpha, classes):
     return torch.where(y == 0, 1.0 - alpha[..., 0], xent)
 
 
-def label_margin_loss(alpha, classes, mask, margin: float, with_sil: bool = False):
+def label_margin_loss(
+    alpha, classes, mask, margin: float, with_sil: bool = False, sil_share: float = 1.0
+):
     """The aligned viseme as a hinge on the shares of the non-silent weights: on speech frames
     ``max(0, margin − (log ᾱ_y − max_{k≠y} log ᾱ_k))`` (Crammer and Singer's multi-class
     hinge, ``ᾱ`` as :func:`label_xent_loss`'s), ``1 − α_0`` on frames aligned to silence.
@@ -197,15 +202,21 @@ def label_margin_loss(alpha, classes, mask, margin: float, with_sil: bool = Fals
     pulling towards a one-hot share, against the landmarks' mix, on every frame.
 
     ``with_sil``: ``α_0`` is a rival too on speech frames, so the aligned viseme must lead all
-    the weights (the 'largest' of ``avalips eval --voices``), not only the non-silent ones."""
-    return _utterance_mean(_label_margin_frames(alpha, classes, margin, with_sil), mask)
+    the weights (the 'largest' of ``avalips eval --voices``), not only the non-silent ones;
+    ``sil_share`` of the margin against it (0: only larger than ``α_0``), so the mouth need not
+    open as far as the visemes' margin would make it."""
+    frames = _label_margin_frames(alpha, classes, margin, with_sil, sil_share)
+    return _utterance_mean(frames, mask)
 
 
-def _label_margin_frames(alpha, classes, margin, with_sil: bool = False):
+def _label_margin_frames(alpha, classes, margin, with_sil: bool = False, sil_share=1.0):
     tiny = torch.finfo(alpha.dtype).tiny
     y = classes.long().clamp(0, alpha.shape[-1] - 1)
     skip = 0 if with_sil else 1  # log-share differences are log-weight differences
     log_w = torch.log(alpha[..., skip:].clamp_min(tiny))
+    if with_sil and sil_share != 1.0:
+        # margin − (own − log α_0) at sil_share × margin: α_0 as a rival, log(α_0) less the rest
+        log_w = torch.cat([log_w[..., :1] - margin * (1.0 - sil_share), log_w[..., 1:]], dim=-1)
     at = (y - skip).clamp_min(0)[..., None]
     own = log_w.gather(-1, at)[..., 0]
     rival = log_w.scatter(-1, at, float("-inf")).amax(dim=-1)
@@ -245,7 +256,10 @@ class OpeningPrior:
 
 
 # reg_prior_loss's options: total_loss passes them on, and TrainConfig's reg_<name> set them
-PRIOR_OPTIONS = ("audio_scale", "video_xent", "video_margin", "audio_margin", "audio_margin_sil")
+PRIOR_OPTIONS = (
+    "audio_scale", "video_xent", "video_margin", "audio_margin", "audio_margin_sil",
+    "audio_sil_share",
+)  # fmt: skip
 
 
 def total_loss(

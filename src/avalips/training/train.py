@@ -113,6 +113,9 @@ class TrainConfig:
     # with --reg-audio-margin, the silence weight is a rival too on speech frames: the aligned
     # viseme must lead all the weights there (what "largest" counts), not only the non-silent
     reg_audio_margin_sil: bool = False
+    # with --reg-audio-margin-sil, the margin against the silence weight as a share of
+    # --reg-audio-margin's (1: the same; 0: the aligned viseme need only outweigh it)
+    reg_audio_sil_share: float = 1.0
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -360,6 +363,10 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-audio-margin applies to --reg-form=xent, not {cfg.reg_form}")
     if cfg.reg_audio_margin_sil and cfg.reg_audio_margin == 0.0:
         raise AvalipsError("--reg-audio-margin-sil needs --reg-audio-margin > 0")
+    if not 0.0 <= cfg.reg_audio_sil_share <= 1.0:
+        raise AvalipsError(f"--reg-audio-sil-share={cfg.reg_audio_sil_share}: must be in [0, 1]")
+    if cfg.reg_audio_sil_share != 1.0 and not cfg.reg_audio_margin_sil:
+        raise AvalipsError("--reg-audio-sil-share needs --reg-audio-margin-sil")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
     if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in SCALED_FORMS:
