@@ -64,6 +64,19 @@ def test_export_refuses_a_missing_checkpoint(tmp_path):
     assert not (tmp_path / "x.bin").exists()
 
 
+def test_export_refuses_a_model_with_a_stream_normalisation_the_web_runtime_lacks(tmp_path):
+    # js/lib normalises by the training mean and std only: such a file would animate wrongly.
+    model = tmp_path / "sn"
+    shutil.copytree(ROOT / "src" / "avalips" / "data" / "models" / "default", model)
+    config = json.loads((model / "config.json").read_text())
+    config["model"]["stream_norm"] = {"kind": "ema", "tau_s": 3.0}
+    (model / "config.json").write_text(json.dumps(config))
+    run = _export("--model", str(model), "-o", str(tmp_path / "x.bin"))
+    assert run.returncode == 1
+    assert run.stderr.count("\n") == 1 and "normalisation (ema) is not in the web" in run.stderr
+    assert not (tmp_path / "x.bin").exists()
+
+
 @pytest.fixture()
 def static_server(tmp_path):
     """``python -m http.server`` on a free port over ``tmp_path/www``; yields (url, www)."""

@@ -90,6 +90,11 @@ def export(model="default", dtype: str = "float16") -> bytes:
         raise AvalipsError(f"dtype {dtype!r}: expected one of {', '.join(DTYPES)}")
     ckpt = load_checkpoint(model)
     cfg = ckpt.config
+    if cfg.stream_norm is not None:  # js/lib feeds the network the training mean and std alone
+        raise AvalipsError(
+            f"model {model}: its per-stream feature normalisation ({cfg.stream_norm.kind}) is "
+            "not in the web runtime (js/lib); export a model without one"
+        )
     vm = ckpt.viseme_map
     classes = list(vm["classes"] if isinstance(vm, dict) else vm.classes)
     vm_name = vm["name"] if isinstance(vm, dict) else vm.name
