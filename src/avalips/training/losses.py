@@ -215,7 +215,7 @@ def _label_margin_frames(alpha, classes, margin, with_sil: bool = False, sil_sha
     skip = 0 if with_sil else 1  # log-share differences are log-weight differences
     log_w = torch.log(alpha[..., skip:].clamp_min(tiny))
     if with_sil and sil_share != 1.0:
-        # margin − (own − log α_0) at sil_share × margin: α_0 as a rival, log(α_0) less the rest
+        # α_0 a rival at sil_share × margin: its log lowered by the rest of the margin
         log_w = torch.cat([log_w[..., :1] - margin * (1.0 - sil_share), log_w[..., 1:]], dim=-1)
     at = (y - skip).clamp_min(0)[..., None]
     own = log_w.gather(-1, at)[..., 0]
