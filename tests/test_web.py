@@ -64,17 +64,15 @@ def test_export_refuses_a_missing_checkpoint(tmp_path):
     assert not (tmp_path / "x.bin").exists()
 
 
-def test_export_refuses_a_model_with_a_stream_normalisation_the_web_runtime_lacks(tmp_path):
-    # js/lib normalises by the training mean and std only: such a file would animate wrongly.
-    model = tmp_path / "sn"
-    shutil.copytree(ROOT / "src" / "avalips" / "data" / "models" / "default", model)
+def _with_stream_norm(tmp_path: Path, base: str, settings: dict) -> Path:
+    """A copy of shipped checkpoint ``base`` with the per-stream stage ``settings`` (its
+    weights unchanged: the stage's arithmetic is what the JS must match)."""
+    model = tmp_path / f"{base}-sn"
+    shutil.copytree(ROOT / "src" / "avalips" / "data" / "models" / base, model)
     config = json.loads((model / "config.json").read_text())
-    config["model"]["stream_norm"] = {"kind": "ema", "tau_s": 3.0}
+    config["model"]["stream_norm"] = {"kind": "ema", **settings}
     (model / "config.json").write_text(json.dumps(config))
-    run = _export("--model", str(model), "-o", str(tmp_path / "x.bin"))
-    assert run.returncode == 1
-    assert run.stderr.count("\n") == 1 and "normalisation (ema) is not in the web" in run.stderr
-    assert not (tmp_path / "x.bin").exists()
+    return model
 
 
 @pytest.fixture()
@@ -241,8 +239,10 @@ def test_talkinghead_example_drives_visemes_from_the_microphone(
 
 def test_js_under_node_equals_animate_for_every_shipped_model(speech_dir, tmp_path):
     """The same JS under Node (no browser), on float32 exports of the default, fast and
-    lowlat50 checkpoints: within 1e-5 of ``avalips.animate`` in 128-sample pushes, through
-    the WebAssembly and the plain-JS paths (lowlat50 starts with its delayed lead-in)."""
+    lowlat50 checkpoints, and of two with the per-stream normalisation (with and without its
+    scale; on lowlat50, the lead-in frames are past the stage): within 1e-5 of
+    ``avalips.animate`` in 128-sample pushes, through the WebAssembly and the plain-JS paths
+    (lowlat50 starts with its delayed lead-in)."""
     if shutil.which("node") is None:
         msg = "needs node: apt-get install -y nodejs"
         if os.environ.get("CI"):
@@ -252,11 +252,17 @@ def test_js_under_node_equals_animate_for_every_shipped_model(speech_dir, tmp_pa
 
     www = tmp_path / "clips_root"
     write_clips(www, speech_dir, ("english", "arctic_a0009"))
+    sources = {name: name for name in ("default", "fast", "lowlat50")}
+    sources["default-sn"] = str(_with_stream_norm(tmp_path, "default", {"tau_s": 2.0}))
+    sn = {"tau_s": 3.0, "prior_s": 0.5, "scale": False}
+    sources["lowlat50-sn"] = str(_with_stream_norm(tmp_path, "lowlat50", sn))
     models = {}
-    for name in ("default", "fast", "lowlat50"):
-        models[name] = tmp_path / f"{name}.bin"
-        run = _export("--model", name, "--dtype", "float32", "-o", str(models[name]))
+    for name, source in sources.items():
+        models[source] = tmp_path / f"{name}.bin"
+        run = _export("--model", source, "--dtype", "float32", "-o", str(models[source]))
         assert run.returncode == 0, run.stderr
+        # an older reader (version 1) refuses a file whose stage it would not apply
+        assert _header(models[source].read_bytes())["version"] == (2 if "-sn" in name else 1)
     out = tmp_path / "node.json"
     run = subprocess.run(
         ["node", "node_check.mjs", str(out), str(www / "clips"), *map(str, models.values())],
@@ -267,7 +273,7 @@ def test_js_under_node_equals_animate_for_every_shipped_model(speech_dir, tmp_pa
     )
     assert run.returncode == 0, run.stderr
     result = json.loads(out.read_text())
-    assert len(result) == 3 * 2 * 2
+    assert len(result) == len(models) * 2 * 2
     for name, path in models.items():
         for clip in ("english", "arctic_a0009"):
             want = avalips.animate(speech_dir / f"{clip}.wav", model=name)

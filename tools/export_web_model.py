@@ -36,6 +36,9 @@ from avalips.network.checkpoint import load_checkpoint  # noqa: E402
 MAGIC = b"AVLW"
 FORMAT = "avalips.web-model"
 VERSION = 1
+# a model with a per-stream normalisation (header model.stream_norm, js/lib/streamnorm.js): a
+# reader older than the stage refuses the file instead of animating it without the stage
+STREAM_NORM_VERSION = 2
 DTYPES = ("float16", "float32")
 DEFAULT_OUT = ROOT / "js" / "models" / "default.avalips.bin"
 _ALIGN = 8
@@ -90,11 +93,6 @@ def export(model="default", dtype: str = "float16") -> bytes:
         raise AvalipsError(f"dtype {dtype!r}: expected one of {', '.join(DTYPES)}")
     ckpt = load_checkpoint(model)
     cfg = ckpt.config
-    if cfg.stream_norm is not None:  # js/lib feeds the network the training mean and std alone
-        raise AvalipsError(
-            f"model {model}: its per-stream feature normalisation ({cfg.stream_norm.kind}) is "
-            "not in the web runtime (js/lib); export a model without one"
-        )
     vm = ckpt.viseme_map
     classes = list(vm["classes"] if isinstance(vm, dict) else vm.classes)
     vm_name = vm["name"] if isinstance(vm, dict) else vm.name
@@ -108,7 +106,7 @@ def export(model="default", dtype: str = "float16") -> bytes:
         offset += len(data) + pad
     header = {
         "format": FORMAT,
-        "version": VERSION,
+        "version": VERSION if cfg.stream_norm is None else STREAM_NORM_VERSION,
         "name": ckpt.name,
         "source_sha256": ckpt.sha256,
         "model": cfg.to_dict(),

@@ -103,7 +103,7 @@ export class LipSync {
     const C = this.classes.length, d = this.net.delayFrames;
     // a delayed model's first d frames: d steps of the features' mean (zero once normalised)
     this.lead = new Float32Array(d * C);
-    for (let i = 0; i < d; i++) this.net.step(this.model.tensors.feature_mean, 0, this.lead, i * C);
+    for (let i = 0; i < d; i++) this.net.step(this.model.tensors.feature_mean, 0, this.lead, i * C, true);
     this.leadSent = 0;
     this.featureFrames = 0;
     this.frames = 0;

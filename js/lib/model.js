@@ -4,7 +4,7 @@
 
 const MAGIC = "AVLW";
 const FORMAT = "avalips.web-model";
-const VERSION = 1;
+const VERSION = 2; // 2: model.stream_norm (lib/streamnorm.js)
 
 // float16 → float32 through a 64 Ki-entry table: decoding 1.2 M weights takes a few ms.
 let HALF = null;

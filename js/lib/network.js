@@ -4,6 +4,8 @@
 // at a time (step) for live audio; run() over many frames convolves four frames per pass
 // over the weights (each weight read once for four products), then runs the recurrence.
 
+import { streamNormOf } from "./streamnorm.js";
+
 const BLOCK = 4;
 
 export class Network {
@@ -18,6 +20,7 @@ export class Network {
     this.delayFrames = cfg.delay_frames || 0;
     this.mean = t.feature_mean;
     this.invStd = t.feature_inv_std;
+    this.sn = streamNormOf(cfg); // the per-stream stage, or null
     this.conv = [];
     for (let l = 0; l < cfg.conv_layers; l++) {
       const nIn = l === 0 ? cfg.n_features : cfg.channels;
@@ -40,15 +43,19 @@ export class Network {
     this.c = new Float64Array(this.hidden);
     // out of the convolutions for a block of frames (run)
     this.blockBufs = null;
+    this.sn?.reset();
   }
 
-  /** One frame: raw features (65, unnormalised) → alpha (nClasses) written into out. */
-  step(raw, rawOffset, out, outOffset = 0) {
+  /** One frame: raw features (65, unnormalised) → alpha (nClasses) written into out.
+   * `lead`: a delayed model's lead-in frame, zero inputs past every normalisation (raw is
+   * the features' mean; the stream stage neither sees it nor changes it). */
+  step(raw, rawOffset, out, outOffset = 0, lead = false) {
     const F = this.nFeatures, k = this.k;
     let win = this.windows[0];
     let top = (k - 1) * F;
     win.copyWithin(0, F);
     for (let i = 0; i < F; i++) win[top + i] = (raw[rawOffset + i] - this.mean[i]) * this.invStd[i];
+    if (this.sn && !lead) this.sn.frame(win, top);
     for (let l = 0; l < this.conv.length; l++) {
       const { w, b } = this.conv[l];
       const n = win.length;
@@ -120,6 +127,7 @@ export class Network {
       for (let t = 0; t < m; t++) {
         const src = (t0 + t) * F, dst = (k - 1 + t) * F;
         for (let i = 0; i < F; i++) x[dst + i] = (raw[src + i] - this.mean[i]) * this.invStd[i];
+        if (this.sn) this.sn.frame(x, dst);
       }
       for (let l = 0; l < this.conv.length; l++) {
         const { w, b } = this.conv[l];

@@ -5,6 +5,7 @@
 
 import { instantiate, kernels } from "./kernels.js";
 import { Network } from "./network.js";
+import { streamNormOf } from "./streamnorm.js";
 
 const BLOCK = 4; // frames per mm4 pass
 
@@ -35,6 +36,7 @@ export class WasmNetwork {
     this.delayFrames = cfg.delay_frames || 0;
     this.mean = t.feature_mean;
     this.invStd = t.feature_inv_std;
+    this.sn = streamNormOf(cfg); // the per-stream stage, or null
     const k = this.k, C = this.channels, H = this.hidden;
     // memory plan (byte offsets, 16-aligned)
     let top = 16;
@@ -127,11 +129,13 @@ export class WasmNetwork {
   reset() {
     this._zeroState(this.f32); // (the image's state is zero too: a load after this keeps it)
     this.c.fill(0);
+    this.sn?.reset();
   }
 
-  step(raw, rawOffset, out, outOffset = 0) {
+  /** As Network.step (`lead`: a lead-in frame, past the stream stage). */
+  step(raw, rawOffset, out, outOffset = 0, lead = false) {
     if (this.pending) this.load();
-    this._frames(raw, rawOffset, 1, out, outOffset);
+    this._frames(raw, rawOffset, 1, out, outOffset, lead);
   }
 
   run(raw, n, out) {
@@ -143,12 +147,14 @@ export class WasmNetwork {
   }
 
   // m <= BLOCK consecutive frames through the convolutions, then the LSTM frame by frame
-  _frames(raw, rawOffset, m, out, outOffset) {
+  _frames(raw, rawOffset, m, out, outOffset, lead = false) {
     const f = this.f32, k = this.k, C = this.channels, F = this.nFeatures;
     const x0 = this.layers[0].x / 4 + (k - 1) * F;
-    for (let t = 0; t < m; t++)
+    for (let t = 0; t < m; t++) {
       for (let i = 0; i < F; i++)
         f[x0 + t * F + i] = (raw[rawOffset + t * F + i] - this.mean[i]) * this.invStd[i];
+      if (this.sn && !lead) this.sn.frame(f, x0 + t * F);
+    }
     const L = this.layers;
     for (let l = 0; l < L.length; l++) {
       const { nIn, stride, w, b, x } = L[l];
