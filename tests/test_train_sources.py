@@ -67,6 +67,20 @@ def test_each_corpus_keeps_its_own_split():
     assert len(val_spk) == 1 and not (val_spk & train_spk) and not (test_spk & train_spk)
 
 
+def test_a_corpus_without_a_split_of_its_own_is_split_by_utterance():
+    # prepare writes corpus_split, gender and age as null for GRID (meta as in a real
+    # record): its one speaker must still get validation and test utterances
+    store = make_store(n_utt=10)
+    for r in store.records:
+        r.meta = json.dumps({"corpus": "grid", "corpus_split": None, "gender": None, "age": None})
+    cfg = _cfg()
+    grid, _ = T.load_utterances(store, FakeMap(), FakeAvatar().P[0], cfg)
+    assert all(u.extra == {} for u in grid)
+    split = T.split_sources(grid, cfg)
+    assert split == T.split_ids([(u.id, u.speaker) for u in grid], cfg.seed, 0.2, 0.2)
+    assert len(split["val"]) == 2 and len(split["test"]) == 2
+
+
 def test_draws_weigh_sources_then_speakers_equally():
     grid, audio, _ = _utts()
     # one GRID speaker with 10 utterances, 6 audio speakers with 3 each

@@ -499,7 +499,11 @@ def load_utterances(store, vmap, neutral, cfg: TrainConfig) -> tuple[list[Uttera
                 valid=valid,
                 classes=vmap.phone_ids_to_classes(np.asarray(r.phones)).astype(np.int64),
                 source=record_source(r),
-                extra={k: meta[k] for k in ("corpus_split", "gender", "age") if k in meta},
+                # prepare writes null where a corpus gives none (GRID has no split of its
+                # own): such a key is absent here, so split_sources splits it by utterance
+                extra={
+                    k: meta[k] for k in ("corpus_split", "gender", "age") if meta.get(k) is not None
+                },
                 corpus=record_corpus(r),
                 video=r.id in targets,
             )
