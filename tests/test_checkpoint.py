@@ -232,7 +232,7 @@ def test_unreadable_files(tmp_path):
     assert str(tmp_path / "nothing") in str(info.value)
     with pytest.raises(
         AvalipsError,
-        match=r"model defualt: .*names: default, fast, lowlat50, multivoice, tiny-random",
+        match=r"model defualt: .*names: default, fast, lowlat50, multivoice, grid-s1, tiny-random",
     ):
         load_checkpoint("defualt")
     folder = _corrupt(tmp_path)
@@ -300,13 +300,14 @@ def test_lowlat50_is_the_fast_network_with_two_frames_of_delay():
     assert saved["model"]["delay_frames"] == 2
 
 
-def test_multivoice_card_names_every_data_source_its_licence_and_counts():
+@pytest.mark.parametrize("name", ["default", "multivoice"])
+def test_multi_voice_cards_name_every_data_source_its_licence_and_counts(name):
     """The card must list what the checkpoint says it was trained on (issue 19)."""
-    from avalips.network.checkpoint import MULTIVOICE_MODEL_DIR
+    from avalips.network.checkpoint import model_folder
 
-    ck = load_checkpoint("multivoice")
+    ck = load_checkpoint(name)
     corpora = ck.training["corpora"]
-    card = (MULTIVOICE_MODEL_DIR / "MODEL_CARD.md").read_text()
+    card = (model_folder(name) / "MODEL_CARD.md").read_text()
     assert set(corpora) == {"grid", "speechocean762"}
     assert corpora["speechocean762"]["video"] is False and corpora["grid"]["video"] is True
     assert "GRID" in card and "speechocean762" in card and card.count("CC BY 4.0") >= 2

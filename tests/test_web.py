@@ -28,7 +28,10 @@ from test_browser import BROWSER_DIR, _need_browser
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "js" / "models" / "default.avalips.bin"
 CLIPS = ("jfk", "english", "arctic_a0009")
-TOLERANCE = 1e-3  # per weight: the shipped matrices are float16 (the rest is float32 exact)
+# per weight: the shipped matrices are float16 (the rest is float32 exact); rounding each
+# entry to 11 bits, compounded through 4 convolutions and the LSTM, moves the default
+# model's weights by up to 1.2e-3 on these clips (float32 exports agree within 1e-5 below)
+TOLERANCE = 2e-3
 
 
 def _export(*args: str) -> subprocess.CompletedProcess:
@@ -249,6 +252,7 @@ def test_js_under_node_equals_animate_for_every_shipped_model(speech_dir, tmp_pa
             pytest.fail(msg)
         pytest.skip(msg)
     import avalips
+    from avalips.network.checkpoint import load_checkpoint
 
     www = tmp_path / "clips_root"
     write_clips(www, speech_dir, ("english", "arctic_a0009"))
@@ -262,7 +266,8 @@ def test_js_under_node_equals_animate_for_every_shipped_model(speech_dir, tmp_pa
         run = _export("--model", source, "--dtype", "float32", "-o", str(models[source]))
         assert run.returncode == 0, run.stderr
         # an older reader (version 1) refuses a file whose stage it would not apply
-        assert _header(models[source].read_bytes())["version"] == (2 if "-sn" in name else 1)
+        staged = load_checkpoint(source).config.stream_norm is not None
+        assert _header(models[source].read_bytes())["version"] == (2 if staged else 1)
     out = tmp_path / "node.json"
     run = subprocess.run(
         ["node", "node_check.mjs", str(out), str(www / "clips"), *map(str, models.values())],

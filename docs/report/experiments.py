@@ -1,12 +1,14 @@
-"""Train, compare and ship the default model; write the evaluation report (docs/report/).
+"""Train, compare and ship the s1-only model (``grid-s1``, the default until issue 19); write its
+evaluation report (docs/report/grid-s1/).
 
     OMP_NUM_THREADS=2 .venv/bin/python docs/report/experiments.py PHASE... [--prepared prepared]
 
 Phases, in order: ``train`` (the runs below, each skipped when finished, resumed when killed),
-``ship`` (the run best on validation → src/avalips/data/models/default/, with the run without
-phoneme regularisation as its ablation), ``report`` (``avalips eval default`` with ``--report
-docs/report``), ``extras`` (normalisation rest/mean/none, augmentation under perturbed playback,
-the ICT identity variant) → docs/report/experiments.md. Runs live under runs/ (not in git).
+``ship`` (the run best on validation → src/avalips/data/models/grid-s1/, with the run without
+phoneme regularisation as its ablation), ``report`` (``avalips eval grid-s1`` with
+``--report docs/report/grid-s1``), ``extras`` (normalisation rest/mean/none, augmentation under
+perturbed playback, the ICT identity variant) → docs/report/experiments.md. Runs live under
+runs/ (not in git).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 RUNS = ROOT / "runs"
-SHIP = ROOT / "src" / "avalips" / "data" / "models" / "default"
+SHIP = ROOT / "src" / "avalips" / "data" / "models" / "grid-s1"
 REPORT = ROOT / "docs" / "report"
 ICT = ROOT.parent / "shared" / "assets" / "ict-facekit" / "ict_face.npz"
 
@@ -156,7 +158,7 @@ def ship():
 def report(prepared):
     from avalips.cli import main
 
-    rc = main(["eval", "default", str(prepared), "--report", str(REPORT)])
+    rc = main(["eval", "grid-s1", str(prepared), "--report", str(REPORT / "grid-s1")])
     if rc:
         sys.exit(rc)
 

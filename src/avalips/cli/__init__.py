@@ -19,7 +19,8 @@ from avalips.runtime import export_formats
 # checkpoint.MODEL_NAMES, spelt out so that --help imports nothing heavy (tests/test_cli.py
 # checks the two agree)
 MODEL_HELP = (
-    "checkpoint folder or name: default, fast, lowlat50, multivoice, tiny-random (default: default)"
+    "checkpoint folder or name: default, fast, lowlat50, multivoice, grid-s1, tiny-random "
+    "(default: default)"
 )
 # phonemes.DEFAULT_MAP, named here for the same reason (the commands fill it in when None)
 VISEME_SET_HELP = "viseme map (default: oculus15)"

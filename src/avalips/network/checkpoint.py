@@ -424,7 +424,22 @@ FAST_MODEL_DIR = DATA_MODELS / "fast"  # the smaller GRID model: 3 x 128 channel
 LOWLAT50_MODEL_DIR = DATA_MODELS / "lowlat50"  # "fast" trained with delay_frames=2: 50 ms
 # default's network trained on GRID video + speechocean762 audio with voice/channel augmentation
 MULTIVOICE_MODEL_DIR = DATA_MODELS / "multivoice"
-MODEL_NAMES = ("default", "fast", "lowlat50", "multivoice", "tiny-random")
+# the DESIGN model trained on GRID s1 alone (the default until issue 19's), with its ablation
+GRID_S1_MODEL_DIR = DATA_MODELS / "grid-s1"
+NAMED_MODEL_DIRS = {
+    "fast": FAST_MODEL_DIR,
+    "lowlat50": LOWLAT50_MODEL_DIR,
+    "multivoice": MULTIVOICE_MODEL_DIR,
+    "grid-s1": GRID_S1_MODEL_DIR,
+}
+MODEL_NAMES = ("default", "fast", "lowlat50", "multivoice", "grid-s1", "tiny-random")
+
+
+def model_folder(name: str) -> Path | None:
+    """The folder of a packaged model's name (None for another name, and for tiny-random)."""
+    if name == "default":
+        return DEFAULT_MODEL_DIR
+    return NAMED_MODEL_DIRS.get(name)
 
 
 def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") -> Checkpoint:
@@ -439,11 +454,7 @@ def load_checkpoint(path_or_name: str | os.PathLike | Checkpoint = "default") ->
         return tiny_random()
     if path_or_name == "default":
         return _default()
-    if path_or_name == "fast":
-        return _load_folder(FAST_MODEL_DIR, "fast")
-    if path_or_name == "lowlat50":
-        return _load_folder(LOWLAT50_MODEL_DIR, "lowlat50")
-    if path_or_name == "multivoice":
-        return _load_folder(MULTIVOICE_MODEL_DIR, "multivoice")
+    if isinstance(path_or_name, str) and path_or_name in NAMED_MODEL_DIRS:
+        return _load_folder(NAMED_MODEL_DIRS[path_or_name], path_or_name)
     path = Path(path_or_name)
     return _load_folder(path, path.name)

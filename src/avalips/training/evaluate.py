@@ -29,7 +29,7 @@ from avalips.core.face68 import MOUTH, g, lip_error_frames, seed_lip_error_frame
 from avalips.core.phonemes import VisemeMap
 from avalips.core.streamnorm import network_inputs
 from avalips.core.timebase import HOP, WINDOW
-from avalips.network.checkpoint import DEFAULT_MODEL_DIR, load_checkpoint
+from avalips.network.checkpoint import load_checkpoint, model_folder
 from avalips.network.engine import Engine
 from avalips.runtime.render import AUDIO_RATE, Renderer, write_video
 from avalips.training import augment
@@ -180,8 +180,8 @@ def load_net(ckpt):
 
 def resolve_model(path) -> tuple[object, Path | None]:
     """A checkpoint name/folder or a run folder → (Checkpoint, folder holding its log or None)."""
-    if str(path) == "default":
-        return load_checkpoint("default"), DEFAULT_MODEL_DIR
+    if model_folder(str(path)) is not None:
+        return load_checkpoint(str(path)), model_folder(str(path))
     p = Path(path)
     if (p / "best" / "config.json").exists():
         return load_checkpoint(p / "best"), p
@@ -721,7 +721,7 @@ def require_av():
 
 def _bundled_compare(model) -> list:
     """Ablation checkpoints shipped inside a model folder (``<model>/ablations/*``)."""
-    folder = DEFAULT_MODEL_DIR if str(model) == "default" else Path(model)
+    folder = model_folder(str(model)) or Path(model)
     abl = folder / "ablations"
     if not abl.is_dir():
         return []
