@@ -300,7 +300,7 @@ def test_lowlat50_is_the_fast_network_with_two_frames_of_delay():
     assert saved["model"]["delay_frames"] == 2
 
 
-@pytest.mark.parametrize("name", ["default", "multivoice"])
+@pytest.mark.parametrize("name", ["default", "fast", "lowlat50", "multivoice"])
 def test_multi_voice_cards_name_every_data_source_its_licence_and_counts(name):
     """The card must list what the checkpoint says it was trained on (issue 19)."""
     from avalips.network.checkpoint import model_folder

@@ -126,8 +126,9 @@ def test_cli_export_onnx_bad_outputs_are_one_line(tmp_path, capsys, monkeypatch)
 
 def test_delayed_model_runs_with_its_lead_in(tmp_path, speech_dir):
     """lowlat50 (delay 2 frames, 50 ms lookahead): the metadata says so, and d lead-in steps
-    fed the feature mean, then one step per feature frame, give the numpy engine's offline
-    output frame for frame."""
+    fed the feature mean (the per-stream stage's states kept through them, as the module
+    says), then one step per feature frame, give the numpy engine's offline output frame for
+    frame (1e-4: the graph runs the stage in float32, the engine in float64)."""
     from avalips.core.audio import features, load_audio
     from avalips.network.checkpoint import load_checkpoint
     from avalips.network.engine import Engine
@@ -141,13 +142,17 @@ def test_delayed_model_runs_with_its_lead_in(tmp_path, speech_dir):
     raw = features(load_audio(speech_dir / "arctic_a0009.wav"))[:60]
     expected = Engine(ckpt).run(raw)
     sess = _session(path)
-    names = state_names(ckpt.config)
+    names = json.loads(meta["avalips.state"])
+    assert names[: len(state_names(ckpt.config))] == state_names(ckpt.config)
+    assert (ckpt.config.stream_norm is not None) == (names[-2:] == ["sn_count", "sn_stats"])
     state = [np.zeros([1 if s == "batch" else s for s in i.shape], np.float32)
              for i in sess.get_inputs()[1:]]  # fmt: skip
     mean = ckpt.feature_mean.astype(np.float32)[None]
     got = []
-    for x in [mean] * d + [f[None] for f in raw[: len(raw) - d]]:
+    for i, x in enumerate([mean] * d + [f[None] for f in raw[: len(raw) - d]]):
         out = sess.run(None, {"features": x, **dict(zip(names, state, strict=True))})
         got.append(out[0][0])
-        state = out[1:]
-    np.testing.assert_allclose(np.array(got), expected, atol=1e-5)
+        lead = i < d
+        state = [s if lead and n.startswith("sn_") else o
+                 for n, s, o in zip(names, state, out[1:], strict=True)]  # fmt: skip
+    np.testing.assert_allclose(np.array(got), expected, atol=1e-4)

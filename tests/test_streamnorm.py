@@ -223,7 +223,7 @@ def test_checkpoint_records_the_stage_and_old_checkpoints_load_unchanged(models,
     # without the stage the key is absent (not null), as in every checkpoint before it
     assert "stream_norm" not in json.loads((plain.path / "config.json").read_text())["model"]
     assert load_checkpoint(plain.path).config.stream_norm is None
-    assert load_checkpoint("fast").config.stream_norm is None  # shipped before the stage
+    assert load_checkpoint("grid-s1").config.stream_norm is None  # shipped before the stage
     assert tiny_random().config.stream_norm is None
     # a bad stage is refused in one line naming the file
     cfg_json["model"]["stream_norm"] = {"kind": "cmvn"}
