@@ -11,6 +11,7 @@ temporary folder: the arithmetic is the same, only the weights differ. Audio: th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -37,8 +38,12 @@ def _design_model(tmp: Path):
 
     if (DEFAULT_MODEL_DIR / "config.json").is_file():
         ckpt = load_checkpoint("default")
-        if ckpt.config == ModelConfig(n_classes=ckpt.config.n_classes):
-            return ckpt, "default (trained)"
+        # the DESIGN network, with or without the per-stream stage in front (it runs as part
+        # of the step, so its cost is measured with the rest)
+        bare = dataclasses.replace(ckpt.config, stream_norm=None)
+        if bare == ModelConfig(n_classes=ckpt.config.n_classes):
+            stage = " with its per-stream normalisation" if ckpt.config.stream_norm else ""
+            return ckpt, f"default (trained){stage}"
     cfg = ModelConfig()
     rng = np.random.default_rng(0)
     tensors = {}
@@ -60,7 +65,7 @@ def _design_model(tmp: Path):
         feature_mean=tiny.feature_mean,
         feature_std=tiny.feature_std,
     )
-    return ckpt, "random DESIGN-size (4x256 conv, LSTM 256; no trained default installed)"
+    return ckpt, "random DESIGN-size (4x256 conv, LSTM 256; the default is another network)"
 
 
 def _worker_cpu() -> float:
