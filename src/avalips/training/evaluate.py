@@ -180,8 +180,9 @@ def load_net(ckpt):
 
 def resolve_model(path) -> tuple[object, Path | None]:
     """A checkpoint name/folder or a run folder → (Checkpoint, folder holding its log or None)."""
-    if model_folder(str(path)) is not None:
-        return load_checkpoint(str(path)), model_folder(str(path))
+    folder = model_folder(str(path))
+    if folder is not None:  # a packaged model's name
+        return load_checkpoint(str(path)), folder
     p = Path(path)
     if (p / "best" / "config.json").exists():
         return load_checkpoint(p / "best"), p
