@@ -8,13 +8,20 @@
 from __future__ import annotations
 
 import os
+import sys
 
 # avalips's matrix products are small (a frame, a 4097x52 filterbank): BLAS threads only
-# add contention, and on a loaded 2-core machine they made feature extraction 10x slower.
-# Set before numpy loads; a user's own setting wins.
+# add contention, and on a loaded 2-core machine they made feature extraction 10x slower
+# and animate 14x (core/blas.py). Set before numpy loads; where the program loaded numpy
+# first, its OpenBLAS is asked directly. A user's own setting wins.
+_USER_BLAS_THREADS = os.environ.get("OPENBLAS_NUM_THREADS")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+if "numpy" in sys.modules:
+    from avalips.core import blas as _blas
 
-from avalips.core.errors import AvalipsError
+    _blas.limit(_USER_BLAS_THREADS)
+
+from avalips.core.errors import AvalipsError  # noqa: E402  (after the BLAS setting)
 
 __version__ = "0.1.0"
 __all__ = ["AvalipsError", "animate", "Streamer", "Animation", "__version__"]
