@@ -204,7 +204,25 @@ def test_refuses_other_options_on_resume_and_a_used_folder(tmp_path):
     with pytest.raises(AvalipsError, match="already holds a run"):
         _run(tmp_path, epochs=1)
     with pytest.raises(AvalipsError, match="other options"):
-        _run(tmp_path, epochs=1, resume=True, lr=0.1)
+        _run(tmp_path, epochs=1, resume=True, beta1=0.5)
+
+
+def test_a_resumed_run_goes_on_at_a_new_rate(tmp_path):
+    # --lr on --resume: the rate from the resumed epoch on (what a hand-lowered schedule does)
+    def adam_steps():
+        state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+        opt = state["optimizer"]
+        return {float(v["step"]) for v in opt["state"].values()}, opt["param_groups"][0]["lr"]
+
+    _run(tmp_path, epochs=3, lr_patience=100)
+    (after_3,), _ = adam_steps()
+    _run(tmp_path, epochs=5, lr_patience=100, lr=1e-3, resume=True)
+    log = T.read_log(tmp_path / "run" / "log.csv")
+    assert [r["epoch"] for r in log] == [0, 1, 2, 3, 4]
+    assert [r["lr"] for r in log] == [1e-2, 1e-2, 1e-2, 1e-3, 1e-3]
+    # the optimiser's moments came along: Adam counted the steps of all five epochs
+    (after_5,), lr = adam_steps()
+    assert lr == 1e-3 and after_5 == after_3 * 5 / 3
 
 
 def test_nan_loss_stops_with_epoch_and_batch(tmp_path):

@@ -60,7 +60,7 @@ class TrainConfig:
     ``# ---`` comment opens a group of options; a field's comment is its help."""
 
     # --- optimiser (DESIGN step 8): Adam, its rate halved on validation plateaus
-    lr: float = 1e-3  # Adam's learning rate
+    lr: float = 1e-3  # Adam's learning rate (with --resume: the rate from the resumed epoch on)
     beta1: float = 0.9  # Adam's beta1
     beta2: float = 0.999  # Adam's beta2
     eps: float = 1e-8  # Adam's epsilon
@@ -390,8 +390,9 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError("--val-fraction and --test-fraction must lie in [0, 1)")
 
 
-# options a resumed run may change: they do not alter what was learnt so far
-RESUMABLE = frozenset({"epochs", "early_stop", "threads", "augment_workers", "augment_cache"})
+# options a resumed run may change: they do not alter what was learnt so far (``lr``: the
+# rate from the resumed epoch on, as when a schedule lowers it by hand)
+RESUMABLE = frozenset({"epochs", "early_stop", "threads", "augment_workers", "augment_cache", "lr"})
 
 
 # ---------------------------------------------------------------- splits
@@ -1126,6 +1127,10 @@ def train(
     start_epoch, best, best_epoch = 0, math.inf, -1
     if resume:
         start_epoch, best, best_epoch = learner.restore(run_dir / "last.pt")
+        was = _read_json(run_dir / "config.json").get("train", {}).get("lr", TrainConfig().lr)
+        if cfg.lr != was:  # a new --lr: the rate from here on (the plateau schedule goes on)
+            for group in learner.optimizer.param_groups:
+                group["lr"] = cfg.lr
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", resolved)
