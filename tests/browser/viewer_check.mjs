@@ -22,10 +22,11 @@ const result = { errors: [], phases: {} };
 const T0 = Date.now();
 const phase = (name) => (result.phases[name] = (Date.now() - T0) / 1000);
 const browser = await chromium.launch({ executablePath: CHROMIUM, args });
+let page = null;
 try {
   const context = await browser.newContext({ viewport: { width: 960, height: 600 } });
   await context.grantPermissions(["microphone"]);
-  const page = await context.newPage();
+  page = await context.newPage();
   page.on("pageerror", (e) => result.errors.push(e.message));
   page.on("console", (m) => {
     if (m.type() === "error") result.errors.push(m.text());
@@ -92,7 +93,9 @@ try {
   await page.screenshot({ path: join(outDir, "viewer_glb.png") });
   phase("glb");
 } catch (e) {
-  result.errors.push(`driver: ${e.message}`);
+  // what the page said when it gave up: a wait that timed out shows only its timeout
+  const shown = page ? await page.evaluate(() => document.getElementById("status").textContent).catch(() => "?") : "?";
+  result.errors.push(`driver: ${e.message} (status: ${shown}; last phase: ${Object.keys(result.phases).pop()})`);
 } finally {
   await browser.close();
   writeFileSync(join(outDir, "result.json"), JSON.stringify(result));
