@@ -810,13 +810,14 @@ def run_config(data: TrainData, cfg: TrainConfig) -> dict:
     }
 
 
-def check_run_folder(run_dir: Path, resolved: dict, resume: bool) -> None:
+def check_run_folder(run_dir: Path, resolved: dict, resume: bool) -> dict | None:
     """A new run needs a folder without one; a resumed one, its ``last.pt`` and the same
-    avatar, split, map and options (but the RESUMABLE ones)."""
+    avatar, split, map and options (but the RESUMABLE ones) → the resumed run's
+    ``config.json`` as it was (None for a new run)."""
     if not resume:
         if (run_dir / "last.pt").exists():
             raise AvalipsError(f"{run_dir}: already holds a run; use --resume or another folder")
-        return
+        return None
     old = _read_json(run_dir / "config.json")
     for key in ("avatar", "split", "viseme_map"):
         if old.get(key) != json.loads(json.dumps(resolved[key])):
@@ -834,6 +835,7 @@ def check_run_folder(run_dir: Path, resolved: dict, resume: bool) -> None:
         raise AvalipsError(f"{run_dir}: cannot resume with other options ({', '.join(diff)})")
     if not (run_dir / "last.pt").exists():
         raise AvalipsError(f"{run_dir}: nothing to resume (no last.pt)")
+    return old
 
 
 @dataclass
@@ -902,13 +904,18 @@ class Learner:
         if self.average is not None:
             self.average.net.load_state_dict(self.net.state_dict())
 
-    def restore(self, path: Path) -> tuple[int, float, int]:
+    def restore(self, path: Path, lr: float, was: float) -> tuple[int, float, int]:
         """Load ``last.pt`` into the model, optimiser, schedule and torch's RNG; returns
-        ``(first epoch to run, best validation L_land, its epoch)``."""
+        ``(first epoch to run, best validation L_land, its epoch)``. ``lr``: the ``--lr`` of
+        this run; where it is not the one the checkpoint was trained with (recorded in it;
+        ``was`` for a checkpoint without the record), the rate from here on."""
         torch = require("torch", "train")
         state = torch.load(path, map_location=self.device, weights_only=False)
         self.net.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if lr != state.get("lr_option", was):  # a new --lr (the plateau schedule goes on)
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
         self.scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         if self.prior is not None:
@@ -917,12 +924,14 @@ class Learner:
             self.average.load_state_dict(state["weight_average"])
         return state["epoch"] + 1, state["best"], state["best_epoch"]
 
-    def save(self, path: Path, epoch: int, best: float, best_epoch: int) -> None:
-        """``last.pt``, written whole or not at all: what :meth:`restore` reads."""
+    def save(self, path: Path, epoch: int, best: float, best_epoch: int, lr: float) -> None:
+        """``last.pt``, written whole or not at all: what :meth:`restore` reads (``lr``: the
+        run's ``--lr``, which a resumed run compares its own with)."""
         torch = require("torch", "train")
         state = {
             "model": self.net.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "lr_option": lr,
             "scheduler": self.scheduler.state_dict(),
             "epoch": epoch,
             "best": best,
@@ -1105,7 +1114,7 @@ def train(
     # --- everything that can refuse happens before the first step
     data = load_train_data(prepared, cfg, avatar, viseme_set, store)
     resolved = run_config(data, cfg)
-    check_run_folder(run_dir, resolved, resume)
+    old_config = check_run_folder(run_dir, resolved, resume)
 
     start = None
     if cfg.init_from:
@@ -1126,11 +1135,9 @@ def train(
     )
     start_epoch, best, best_epoch = 0, math.inf, -1
     if resume:
-        start_epoch, best, best_epoch = learner.restore(run_dir / "last.pt")
-        was = _read_json(run_dir / "config.json").get("train", {}).get("lr", TrainConfig().lr)
-        if cfg.lr != was:  # a new --lr: the rate from here on (the plateau schedule goes on)
-            for group in learner.optimizer.param_groups:
-                group["lr"] = cfg.lr
+        # every rank decides from last.pt (config.json is rewritten by rank 0 below)
+        was = old_config.get("train", {}).get("lr", TrainConfig().lr)
+        start_epoch, best, best_epoch = learner.restore(run_dir / "last.pt", cfg.lr, was)
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", resolved)
@@ -1173,7 +1180,7 @@ def train(
                 for k, v in row.items():
                     if k != "epoch":
                         writer.add_scalar(k, v, epoch)
-            learner.save(run_dir / "last.pt", epoch, best, best_epoch)
+            learner.save(run_dir / "last.pt", epoch, best, best_epoch, cfg.lr)
             if progress:
                 print(
                     f"epoch {epoch}: train land {row['train_land']:.4f}  "
