@@ -10,6 +10,7 @@ torch = pytest.importorskip("torch")
 from avalips.training.losses import (  # noqa: E402
     OpeningPrior,
     ProjectionLayer,
+    class_balance_weights,
     g,
     label_margin_loss,
     label_xent_loss,
@@ -323,6 +324,47 @@ def test_label_margin_loss_is_the_hinge_on_the_largest_rival_share():
     off = torch.tensor([[False, False, False]])
     audio = reg_prior_loss(alpha, logp, mask, off, classes, opening, "xent", audio_margin=1.0)
     assert audio.item() == pytest.approx(want + (0.2 + 0.5 + 0.35) / 3, abs=1e-6)
+
+
+def test_class_balance_weights_by_hand():
+    # counts: sil 50 (ignored), 10, 40, 0 frames. power 0.5: raw 10^-.5, 40^-.5 = .3162, .1581;
+    # scaled so that (10 w1 + 40 w2) / 50 = 1: k = 50 / (10 · .3162 + 40 · .1581) = 5.2705,
+    # w = 1.6667, .8333 (exactly 5/3 and 5/6: w2 = w1 / 2, 10 w1 + 20 w1 = 50).
+    w = class_balance_weights([50, 10, 40, 0], 0.5)
+    assert w.tolist() == pytest.approx([1.0, 5 / 3, 5 / 6, 1.0], abs=1e-6)
+    # power 1: each class the same total (10 w1 = 40 w2 = 25); power 0: no weighting.
+    assert class_balance_weights([50, 10, 40, 0], 1.0).tolist() == pytest.approx([1, 2.5, 0.625, 1])
+    assert class_balance_weights([50, 10, 40, 0], 0.0).tolist() == [1.0, 1.0, 1.0, 1.0]
+    assert class_balance_weights([7, 0, 0], 0.5).tolist() == [1.0, 1.0, 1.0]  # nothing seen
+
+
+def test_class_weight_scales_the_label_term_on_frames_without_landmarks_only():
+    # The earlier margin test's frames: hinges 1 + log 4, 1 − log 5/3 (class 2) and .4
+    # (silence); gaps .2, .5, .35 to the opening. Weight 3 on class 2, 2 on silence (sil's
+    # weight is used as given; class_balance_weights sets it to 1).
+    alpha = torch.tensor([[[0.5, 0.4, 0.1], [0.2, 0.3, 0.5], [0.6, 0.2, 0.2]]], dtype=torch.float64)
+    classes, mask = torch.tensor([[2, 2, 0]]), torch.tensor([[True, True, True]])
+    logp = torch.tensor([[[0.2, 0.6, 0.2]] * 3], dtype=torch.float64).log()
+    opening = torch.tensor([0.05, 0.8, 0.3])
+    weight = torch.tensor([2.0, 1.0, 3.0])
+    off, on = torch.tensor([[False] * 3]), torch.tensor([[True] * 3])
+    got = reg_prior_loss(
+        alpha, logp, mask, off, classes, opening, "xent", audio_margin=1.0, class_weight=weight
+    )
+    hinge = 3 * (1 + math.log(4)) + 3 * (1 - math.log(5 / 3)) + 2 * 0.4
+    assert got.item() == pytest.approx((hinge + 0.2 + 0.5 + 0.35) / 3, abs=1e-6)
+    # on frames with landmarks nothing changes
+    plain = reg_prior_loss(alpha, logp, mask, on, classes, opening, "xent", video_xent=2.0)
+    weighted = reg_prior_loss(
+        alpha, logp, mask, on, classes, opening, "xent", video_xent=2.0, class_weight=weight
+    )
+    assert weighted.item() == pytest.approx(plain.item(), abs=1e-12)
+    # total_loss hands it on
+    P = torch.zeros(3, 68, 2, dtype=torch.float64)
+    tgt = torch.zeros(1, 3, 68, 2, dtype=torch.float64)
+    kw = dict(lambda1=0.0, lambda2=1.0, reg_form="xent", opening=opening, audio_margin=1.0)
+    total, _ = total_loss(alpha, logp, tgt, off, classes, mask, P, class_weight=weight, **kw)
+    assert total.item() == pytest.approx(got.item(), abs=1e-9)
 
 
 def test_label_xent_still_pulls_a_viseme_with_a_tiny_share_where_the_linear_term_does_not():

@@ -83,6 +83,12 @@ def test_overrides_parse_types_and_refuse_unknown():
     with pytest.raises(AvalipsError, match="--reg-audio-sil-share needs --reg-audio-margin-sil"):
         T.parse_overrides([*sil[:2], "--reg-audio-sil-share=0.5"])
     assert T.parse_overrides([*sil, "--reg-audio-sil-share=0"]).reg_audio_sil_share == 0.0
+    with pytest.raises(AvalipsError, match=r"--reg-audio-balance=2.0: must be in \[0, 1\]"):
+        T.parse_overrides(["--reg-form=xent", "--reg-audio-balance=2"])
+    with pytest.raises(AvalipsError, match="--reg-audio-balance applies to --reg-form prior"):
+        T.parse_overrides(["--reg-form=mixed", "--reg-audio-balance=0.5"])
+    balanced = T.parse_overrides(["--reg-form=xent", "--reg-audio-balance=0.5"])
+    assert balanced.reg_audio_balance == 0.5
     with pytest.raises(AvalipsError, match="--init-seed=-2: must be -1"):
         T.parse_overrides(["--init-seed=-2"])
 
@@ -381,3 +387,18 @@ def test_init_from_starts_at_the_checkpoint_and_refuses_another_network(tmp_path
         _run(tmp_path, "other", epochs=1, lstm_hidden=8, init_from=str(first.path))
     with pytest.raises(AvalipsError, match="--init-from=.*nowhere"):
         _run(tmp_path, "missing", epochs=1, init_from=str(tmp_path / "nowhere"))
+
+
+def test_audio_class_weights_count_the_frames_without_video_only():
+    # Audio-only frames: class 1 ×10, class 2 ×40 (and 5 silent); the video utterance's 100
+    # frames of class 1 must not count, or class 1 would be the common one.
+    from types import SimpleNamespace
+
+    def utt(video, classes):
+        return SimpleNamespace(video=video, classes=np.asarray(classes, np.int64))
+
+    data = SimpleNamespace(
+        vmap=SimpleNamespace(n_classes=3),
+        train_u=[utt(False, [0] * 5 + [1] * 10), utt(False, [2] * 40), utt(True, [1] * 100)],
+    )
+    assert T.audio_class_weights(data, 0.5).tolist() == pytest.approx([1.0, 5 / 3, 5 / 6])

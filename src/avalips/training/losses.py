@@ -120,6 +120,7 @@ def reg_prior_loss(
     alpha, logp, mask, valid, classes, opening, labels: bool | str = False,
     audio_scale: float = 1.0, video_xent: float = 0.0, video_margin: float = 0.0,
     audio_margin: float = 0.0, audio_margin_sil: bool = False, audio_sil_share: float = 1.0,
+    class_weight: torch.Tensor | None = None,
 ):  # fmt: skip
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
     ``|Σ_{k≥1} α_k − o_y|``: the opening (the non-silent mass) that the frame's aligned viseme
@@ -141,7 +142,11 @@ def reg_prior_loss(
     form on the frames with landmarks, or of :func:`label_margin_loss` with ``video_margin``
     > 0; ``audio_margin`` > 0 puts that hinge in place of the cross-entropy on the others
     (with ``α_0`` among its rivals if ``audio_margin_sil``, at ``audio_sil_share`` of the
-    margin)."""
+    margin).
+
+    ``class_weight [C]``: each frame's label term (the cross-entropy or hinge) on the frames
+    without landmarks times its aligned class's weight (:func:`class_balance_weights`); the
+    opening's term is left as it is."""
     rest = alpha[..., 1:].sum(dim=-1)
     want = opening.to(alpha.dtype)[classes.long().clamp(0, len(opening) - 1)]
     known = torch.isfinite(want)
@@ -157,6 +162,9 @@ def reg_prior_loss(
         shape = _shape_frames_p(alpha, nn.functional.one_hot(y, alpha.shape[-1]).to(alpha.dtype))
     else:
         shape = _shape_frames(alpha, logp)
+    if class_weight is not None:
+        y = classes.long().clamp(0, len(class_weight) - 1)
+        shape = shape * class_weight.to(alpha.dtype)[y]
     elsewhere = audio_scale * (shape + gap)
     on_video = _reg_frames(alpha, logp)
     if video_xent and video_margin > 0:
@@ -224,6 +232,22 @@ def _label_margin_frames(alpha, classes, margin, with_sil: bool = False, sil_sha
     return torch.where(y == 0, 1.0 - alpha[..., 0], hinge)
 
 
+def class_balance_weights(counts, power: float):
+    """Per-class weights ``w_c ∝ n_c^(−power)`` from the frame counts ``n_c`` of the viseme
+    classes ``[C]``, the classes 1.. scaled so that their frame-weighted mean is 1 (the loss's
+    size over speech frames is kept; a rare class's frames count more, a common one's less);
+    silence (class 0) and a class with no frame get 1. ``power`` 0: all 1; 0.5: the inverse
+    square root of the frequency; 1: every class the same total weight."""
+    counts = torch.as_tensor(counts, dtype=torch.float64)
+    w = torch.ones_like(counts)
+    seen = counts > 0
+    seen[0] = False
+    if bool(seen.any()):
+        raw = counts[seen] ** (-float(power))
+        w[seen] = raw * counts[seen].sum() / (raw * counts[seen]).sum()
+    return w.float()
+
+
 class OpeningPrior:
     """The running mean, per viseme class, of the network's opening ``Σ_{k≥1} α_k`` on frames
     with landmarks (where ``L_land`` sets it to the truth's): :func:`reg_prior_loss`'s targets.
@@ -277,6 +301,7 @@ def total_loss(
     reg_form: str = "full",
     reg_full_share: float = 0.0,
     opening: torch.Tensor | None = None,
+    class_weight: torch.Tensor | None = None,
     **options,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``L = L_land + λ1 L_ph + λ2 L_reg`` (just ``L_land`` when ``logp`` is None).
@@ -287,7 +312,8 @@ def total_loss(
     ``"label"`` (the same with the aligned classes on frames without landmarks) or ``"xent"``
     (the same with :func:`label_xent_loss`).
     ``options`` are :func:`reg_prior_loss`'s (:data:`PRIOR_OPTIONS`, each ``avalips train``'s
-    ``--reg-<name>``); ``audio_scale`` weighs ``"mixed"``'s term on frames without landmarks too.
+    ``--reg-<name>``), and so is ``class_weight`` (``--reg-audio-balance``'s weights);
+    ``audio_scale`` weighs ``"mixed"``'s term on frames without landmarks too.
 
     Returns (L, parts): parts holds detached ``land``, ``phone``, ``reg`` (the latter two only
     with a phoneme head) and ``total``.
@@ -306,7 +332,10 @@ def total_loss(
             reg = reg_mixed_loss(alpha, logp, mask, valid, reg_full_share, scale)
         elif reg_form in ("prior", "label", "xent"):
             labels = {"prior": False, "label": True, "xent": "xent"}[reg_form]
-            reg = reg_prior_loss(alpha, logp, mask, valid, classes, opening, labels, **options)
+            reg = reg_prior_loss(
+                alpha, logp, mask, valid, classes, opening, labels, class_weight=class_weight,
+                **options,
+            )  # fmt: skip
         else:
             reg = (reg_shape_loss if reg_form == "shape" else reg_loss)(alpha, logp, mask)
         total = land + lambda1 * ph + lambda2 * reg

@@ -116,6 +116,10 @@ class TrainConfig:
     # with --reg-audio-margin-sil, the margin against the silence weight as a share of
     # --reg-audio-margin's (1: the same; 0: the aligned viseme need only outweigh it)
     reg_audio_sil_share: float = 1.0
+    # with --reg-form prior, label or xent, the label term on frames without landmarks weighted
+    # per aligned viseme by its frame count there to the power −this (losses.class_balance_
+    # weights; 0: unweighted, 0.5: inverse square root), so rare visemes (TH, PP) count more
+    reg_audio_balance: float = 0.0
     # --- network (DESIGN step 7)
     conv_layers: int = 4  # causal convolution layers
     kernel_size: int = 3  # their kernel, in frames
@@ -367,6 +371,11 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-audio-sil-share={cfg.reg_audio_sil_share}: must be in [0, 1]")
     if cfg.reg_audio_sil_share != 1.0 and not cfg.reg_audio_margin_sil:
         raise AvalipsError("--reg-audio-sil-share needs --reg-audio-margin-sil")
+    if not 0.0 <= cfg.reg_audio_balance <= 1.0:
+        raise AvalipsError(f"--reg-audio-balance={cfg.reg_audio_balance}: must be in [0, 1]")
+    if cfg.reg_audio_balance != 0.0 and cfg.reg_form not in PRIOR_FORMS:
+        forms = f"{', '.join(PRIOR_FORMS[:-1])} or {PRIOR_FORMS[-1]}"
+        raise AvalipsError(f"--reg-audio-balance applies to --reg-form {forms}, not {cfg.reg_form}")
     if not cfg.reg_audio_scale >= 0.0:
         raise AvalipsError(f"--reg-audio-scale={cfg.reg_audio_scale}: must be 0 or more")
     if cfg.reg_audio_scale != 1.0 and cfg.reg_form not in SCALED_FORMS:
@@ -838,6 +847,20 @@ def check_run_folder(run_dir: Path, resolved: dict, resume: bool) -> dict | None
     return old
 
 
+def audio_class_weights(data: TrainData, power: float):
+    """``--reg-audio-balance``'s weights: :func:`losses.class_balance_weights` of the viseme
+    classes' frame counts over the training utterances without video (the frames the weighted
+    term is on)."""
+    from avalips.training.losses import class_balance_weights
+
+    n = data.vmap.n_classes
+    counts = np.zeros(n, np.int64)
+    for u in data.train_u:
+        if not u.video:
+            counts += np.bincount(u.classes, minlength=n)[:n]
+    return class_balance_weights(counts, power)
+
+
 @dataclass
 class Learner:
     """One process's model, optimiser and loss constants (DESIGN steps 7-8)."""
@@ -853,6 +876,7 @@ class Learner:
     lam: tuple[float, float]  # (lambda1, lambda2); zeros without the phoneme head
     prior: object = None  # losses.OpeningPrior with --reg-form=prior
     average: object = None  # average.WeightAverage with --ema-decay
+    class_weight: object = None  # [C] tensor of --reg-audio-balance's weights, or None
 
     @property
     def kept(self):
@@ -896,7 +920,13 @@ class Learner:
         average = None
         if cfg.ema_decay > 0:
             average = WeightAverage(net, AvalipsNet(model_cfg).to(device), cfg.ema_decay)
-        return cls(net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior, average)
+        class_weight = None
+        if cfg.reg_audio_balance > 0:
+            class_weight = audio_class_weights(data, cfg.reg_audio_balance).to(device)
+        return cls(
+            net, model, model_cfg, opt, sched, device, Pt, data.iod, lam, prior, average,
+            class_weight,
+        )  # fmt: skip
 
     def start_from(self, tensors: dict[str, np.ndarray], where: str) -> None:
         """Load a checkpoint's weights (``--init-from``) into the net and its average."""
@@ -965,7 +995,8 @@ class Learner:
         loss, parts = total_loss(
             alpha, logp, tgt, valid, cls, mask, self.Pt, lambda1=self.lam[0],
             lambda2=self.lam[1], iod=self.iod, reg_form=cfg.reg_form,
-            reg_full_share=cfg.reg_full_share, opening=opening, **options,
+            reg_full_share=cfg.reg_full_share, opening=opening, class_weight=self.class_weight,
+            **options,
         )  # fmt: skip
         return loss, parts, int(mask.sum())
 
@@ -1148,6 +1179,9 @@ def train(
     summary = training_summary(data, cfg)
     show_bar = (progress if bar is None else bar) and rank == 0
 
+    if progress and rank == 0 and learner.class_weight is not None:
+        pairs = zip(data.vmap.classes, learner.class_weight.tolist(), strict=True)
+        print("--reg-audio-balance weights: " + ", ".join(f"{c} {w:.2f}" for c, w in pairs))
     t_start = time.perf_counter()
     epoch = start_epoch - 1
     for epoch in range(start_epoch, cfg.epochs):
