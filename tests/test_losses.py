@@ -304,6 +304,17 @@ def test_label_margin_loss_is_the_hinge_on_the_largest_rival_share():
         audio_margin_sil=True, audio_sil_share=0.0,
     )  # fmt: skip
     assert apart.item() == pytest.approx(math.log(2), abs=1e-9)
+    # On frames with landmarks video_margin_sil does the same for the video hinge: without it
+    # the term is 0 there (the viseme rival is log 3 > 1 behind), with it share + log 2.
+    lp = torch.full((1, 1, 3), 1 / 3, dtype=torch.float64).log()
+    nan3 = torch.full((3,), NAN)
+    base = reg_prior_loss(one, lp, yes, yes, two, nan3, "xent", video_xent=2.0, video_margin=1.0)
+    for share in (1.0, 0.0):
+        sil = reg_prior_loss(
+            one, lp, yes, yes, two, nan3, "xent", video_xent=2.0, video_margin=1.0,
+            video_margin_sil=True, video_sil_share=share,
+        )  # fmt: skip
+        assert sil.item() - base.item() == pytest.approx(2.0 * (share + math.log(2)), abs=1e-9)
     # Its gradient reaches only the aligned class and its rival: with a third class far below,
     # that class's logit gets none; the hinge's slope is ±1 on the two log shares.
     z = torch.tensor([[[0.0, 1.0, 0.5, -3.0]]], dtype=torch.float64, requires_grad=True)

@@ -87,6 +87,13 @@ def test_overrides_parse_types_and_refuse_unknown():
         T.parse_overrides(["--reg-form=xent", "--reg-audio-balance=2"])
     with pytest.raises(AvalipsError, match="--reg-audio-balance applies to --reg-form prior"):
         T.parse_overrides(["--reg-form=mixed", "--reg-audio-balance=0.5"])
+    with pytest.raises(AvalipsError, match="--reg-video-margin-sil needs --reg-video-margin"):
+        T.parse_overrides(["--reg-form=xent", "--reg-video-xent=1", "--reg-video-margin-sil"])
+    vsil = ["--reg-form=xent", "--reg-video-xent=1", "--reg-video-margin=0.5"]
+    with pytest.raises(AvalipsError, match="--reg-video-sil-share needs --reg-video-margin-sil"):
+        T.parse_overrides([*vsil, "--reg-video-sil-share=0"])
+    got = T.parse_overrides([*vsil, "--reg-video-margin-sil", "--reg-video-sil-share=0"])
+    assert (got.reg_video_margin_sil, got.reg_video_sil_share) == (True, 0.0)
     balanced = T.parse_overrides(["--reg-form=xent", "--reg-audio-balance=0.5"])
     assert balanced.reg_audio_balance == 0.5
     with pytest.raises(AvalipsError, match="--init-seed=-2: must be -1"):

@@ -120,6 +120,7 @@ def reg_prior_loss(
     alpha, logp, mask, valid, classes, opening, labels: bool | str = False,
     audio_scale: float = 1.0, video_xent: float = 0.0, video_margin: float = 0.0,
     audio_margin: float = 0.0, audio_margin_sil: bool = False, audio_sil_share: float = 1.0,
+    video_margin_sil: bool = False, video_sil_share: float = 1.0,
     class_weight: torch.Tensor | None = None,
 ):  # fmt: skip
     """DESIGN's ``L_reg`` on frames with landmarks; on the others the amplitude-free form plus
@@ -142,7 +143,7 @@ def reg_prior_loss(
     form on the frames with landmarks, or of :func:`label_margin_loss` with ``video_margin``
     > 0; ``audio_margin`` > 0 puts that hinge in place of the cross-entropy on the others
     (with ``α_0`` among its rivals if ``audio_margin_sil``, at ``audio_sil_share`` of the
-    margin).
+    margin); ``video_margin_sil`` and ``video_sil_share`` do the same for ``video_margin``'s.
 
     ``class_weight [C]``: each frame's label term (the cross-entropy or hinge) on the frames
     without landmarks times its aligned class's weight (:func:`class_balance_weights`); the
@@ -168,7 +169,10 @@ def reg_prior_loss(
     elsewhere = audio_scale * (shape + gap)
     on_video = _reg_frames(alpha, logp)
     if video_xent and video_margin > 0:
-        on_video = on_video + video_xent * _label_margin_frames(alpha, classes, video_margin)
+        hinge = _label_margin_frames(
+            alpha, classes, video_margin, video_margin_sil, video_sil_share
+        )
+        on_video = on_video + video_xent * hinge
     elif video_xent:
         on_video = on_video + video_xent * _label_xent_frames(alpha, classes)
     return _utterance_mean(torch.where(valid, on_video, elsewhere), mask)
@@ -282,7 +286,7 @@ class OpeningPrior:
 # reg_prior_loss's options: total_loss passes them on, and TrainConfig's reg_<name> set them
 PRIOR_OPTIONS = (
     "audio_scale", "video_xent", "video_margin", "audio_margin", "audio_margin_sil",
-    "audio_sil_share",
+    "audio_sil_share", "video_margin_sil", "video_sil_share",
 )  # fmt: skip
 
 

@@ -107,6 +107,10 @@ class TrainConfig:
     # the aligned viseme's share of the non-silent weights leads every other's by this log-ratio,
     # so it asks only for the largest weight and leaves the blend to L_land (0: the cross-entropy)
     reg_video_margin: float = 0.0
+    # with --reg-video-margin, the silence weight is a rival too on s1's speech frames (as
+    # --reg-audio-margin-sil), at this share of the margin (--reg-video-sil-share)
+    reg_video_margin_sil: bool = False
+    reg_video_sil_share: float = 1.0
     # with --reg-form=xent, the same hinge in place of the cross-entropy on frames without
     # landmarks (0: the cross-entropy)
     reg_audio_margin: float = 0.0
@@ -361,6 +365,12 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-video-margin={cfg.reg_video_margin}: must be 0 or more")
     if cfg.reg_video_margin != 0.0 and cfg.reg_video_xent == 0.0:
         raise AvalipsError("--reg-video-margin needs --reg-video-xent > 0 (the term's weight)")
+    if cfg.reg_video_margin_sil and cfg.reg_video_margin == 0.0:
+        raise AvalipsError("--reg-video-margin-sil needs --reg-video-margin > 0")
+    if not 0.0 <= cfg.reg_video_sil_share <= 1.0:
+        raise AvalipsError(f"--reg-video-sil-share={cfg.reg_video_sil_share}: must be in [0, 1]")
+    if cfg.reg_video_sil_share != 1.0 and not cfg.reg_video_margin_sil:
+        raise AvalipsError("--reg-video-sil-share needs --reg-video-margin-sil")
     if not cfg.reg_audio_margin >= 0.0:
         raise AvalipsError(f"--reg-audio-margin={cfg.reg_audio_margin}: must be 0 or more")
     if cfg.reg_audio_margin != 0.0 and cfg.reg_form != "xent":
