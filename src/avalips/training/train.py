@@ -346,6 +346,18 @@ def config_with(base: TrainConfig, given, unknown: list[str] = ()) -> TrainConfi
     return dataclasses.replace(base, **{k: v for k, v in vars(given).items() if k in fields})
 
 
+def _check_margin_sil(cfg: TrainConfig, frames: str) -> None:
+    """``--reg-{frames}-margin-sil`` and ``--reg-{frames}-sil-share`` (frames: video or audio)."""
+    margin, sil = getattr(cfg, f"reg_{frames}_margin"), getattr(cfg, f"reg_{frames}_margin_sil")
+    share = getattr(cfg, f"reg_{frames}_sil_share")
+    if sil and margin == 0.0:
+        raise AvalipsError(f"--reg-{frames}-margin-sil needs --reg-{frames}-margin > 0")
+    if not 0.0 <= share <= 1.0:
+        raise AvalipsError(f"--reg-{frames}-sil-share={share}: must be in [0, 1]")
+    if share != 1.0 and not sil:
+        raise AvalipsError(f"--reg-{frames}-sil-share needs --reg-{frames}-margin-sil")
+
+
 def _check_config(cfg: TrainConfig) -> None:
     parse_stream_norm(cfg.stream_norm)  # refuses a malformed one with its own message
     parse_source_weights(cfg.source_weights)
@@ -365,22 +377,12 @@ def _check_config(cfg: TrainConfig) -> None:
         raise AvalipsError(f"--reg-video-margin={cfg.reg_video_margin}: must be 0 or more")
     if cfg.reg_video_margin != 0.0 and cfg.reg_video_xent == 0.0:
         raise AvalipsError("--reg-video-margin needs --reg-video-xent > 0 (the term's weight)")
-    if cfg.reg_video_margin_sil and cfg.reg_video_margin == 0.0:
-        raise AvalipsError("--reg-video-margin-sil needs --reg-video-margin > 0")
-    if not 0.0 <= cfg.reg_video_sil_share <= 1.0:
-        raise AvalipsError(f"--reg-video-sil-share={cfg.reg_video_sil_share}: must be in [0, 1]")
-    if cfg.reg_video_sil_share != 1.0 and not cfg.reg_video_margin_sil:
-        raise AvalipsError("--reg-video-sil-share needs --reg-video-margin-sil")
+    _check_margin_sil(cfg, "video")
     if not cfg.reg_audio_margin >= 0.0:
         raise AvalipsError(f"--reg-audio-margin={cfg.reg_audio_margin}: must be 0 or more")
     if cfg.reg_audio_margin != 0.0 and cfg.reg_form != "xent":
         raise AvalipsError(f"--reg-audio-margin applies to --reg-form=xent, not {cfg.reg_form}")
-    if cfg.reg_audio_margin_sil and cfg.reg_audio_margin == 0.0:
-        raise AvalipsError("--reg-audio-margin-sil needs --reg-audio-margin > 0")
-    if not 0.0 <= cfg.reg_audio_sil_share <= 1.0:
-        raise AvalipsError(f"--reg-audio-sil-share={cfg.reg_audio_sil_share}: must be in [0, 1]")
-    if cfg.reg_audio_sil_share != 1.0 and not cfg.reg_audio_margin_sil:
-        raise AvalipsError("--reg-audio-sil-share needs --reg-audio-margin-sil")
+    _check_margin_sil(cfg, "audio")
     if not 0.0 <= cfg.reg_audio_balance <= 1.0:
         raise AvalipsError(f"--reg-audio-balance={cfg.reg_audio_balance}: must be in [0, 1]")
     if cfg.reg_audio_balance != 0.0 and cfg.reg_form not in PRIOR_FORMS:
